@@ -1,0 +1,1 @@
+"""Forensic braking workbench library."""

@@ -1,0 +1,174 @@
+"""Load and validate ``params/<crossing>.yaml``.
+
+A params file holds one crossing's settings: top-level ``crossing`` (name) and ``clips`` (video
+clip stems under ``data/raw/<crossing>/videos``), an optional ``scene`` (simulator spec, for
+synthetic crossings only) and one section per stage (``calibration``, ``detection``, ...).
+
+Each section's JSON Schema lives in ``lib/schemas/<section>.json`` (owned by the stage's module);
+:data:`SECTIONS` lists them. Validation reports every problem with its key path and the file,
+e.g. ``params/demo.yaml: calibration.click_sigma_px: -1 is less than the minimum of 0``; unknown
+keys are errors (``additionalProperties: false``), missing optional keys take the schema
+``default``.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import os
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Mapping
+
+import yaml
+from jsonschema import Draft202012Validator
+
+from . import paths
+
+SCHEMA_DIR = Path(__file__).resolve().parent / "schemas"
+
+
+class ParamsError(ValueError):
+    """A params file is missing, unreadable, or fails validation; the message names the file
+    and the key path of every problem."""
+
+
+def available_sections() -> list[str]:
+    """Stage sections that have a schema in ``lib/schemas``."""
+    return sorted(p.stem for p in SCHEMA_DIR.glob("*.json") if p.stem != "params")
+
+
+@lru_cache(maxsize=None)
+def section_schema(name: str) -> dict:
+    """JSON Schema of one section (``lib/schemas/<name>.json``)."""
+    with open(SCHEMA_DIR / f"{name}.json", encoding="utf-8") as f:
+        return json.load(f)
+
+
+def schema() -> dict:
+    """The full params schema: top-level keys plus every section schema."""
+    props: dict[str, Any] = {
+        "crossing": {"type": "string", "pattern": r"^[A-Za-z0-9_.-]+$",
+                     "description": "crossing / scene name; selects data/raw/<crossing>"},
+        "clips": {"type": "array", "items": {"type": "string", "pattern": r"^[A-Za-z0-9_.-]+$"},
+                  "default": ["cam1"],
+                  "description": "video clip stems under data/raw/<crossing>/videos"},
+        "description": {"type": "string", "default": ""},
+        # the simulator validates its own spec (lib.simulate); here only its type is checked
+        "scene": {"type": ["object", "null"], "default": None},
+    }
+    for name in available_sections():
+        sch = copy.deepcopy(section_schema(name))
+        sch.setdefault("default", {})
+        props[name] = sch
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "type": "object",
+        "required": ["crossing"],
+        "additionalProperties": False,
+        "properties": props,
+    }
+
+
+def _key_path(error) -> str:
+    parts = [str(p) for p in error.absolute_path]
+    return ".".join(parts) if parts else "<top level>"
+
+
+def fill_defaults(instance: Any, sch: Mapping) -> Any:
+    """Return a copy of ``instance`` with missing object properties set to the schema
+    ``default`` (recursively, also inside defaults)."""
+    if not isinstance(instance, dict) or sch.get("type") not in ("object", ["object", "null"], None):
+        return instance
+    out = dict(instance)
+    for key, sub in (sch.get("properties") or {}).items():
+        if key not in out and "default" in sub:
+            out[key] = copy.deepcopy(sub["default"])
+        if key in out and isinstance(out[key], dict):
+            out[key] = fill_defaults(out[key], sub)
+    return out
+
+
+def validate(data: Any, source: str | os.PathLike = "<params>") -> dict:
+    """Validate a params mapping and fill defaults.
+
+    Parameters
+    ----------
+    data : dict
+        Parsed params.
+    source : str or path
+        File name used in error messages.
+
+    Returns
+    -------
+    dict
+        Validated params with defaults filled in.
+
+    Raises
+    ------
+    ParamsError
+        Listing every problem as ``<source>: <key.path>: <message>``.
+    """
+    if not isinstance(data, dict):
+        raise ParamsError(f"{source}: expected a mapping of keys at the top level, got "
+                          f"{type(data).__name__}")
+    sch = schema()
+    errors = sorted(Draft202012Validator(sch).iter_errors(data), key=lambda e: list(e.absolute_path))
+    if errors:
+        lines = []
+        for e in errors:
+            msg = e.message
+            if e.validator == "additionalProperties":
+                msg = "unknown key(s): " + msg.split("(")[-1].rstrip(")") if "(" in msg else msg
+            if e.validator == "required":
+                msg = "missing required key: " + msg
+            lines.append(f"{source}: {_key_path(e)}: {msg}")
+        raise ParamsError("invalid params\n  " + "\n  ".join(lines))
+    return fill_defaults(data, sch)
+
+
+def load(path: str | os.PathLike) -> dict:
+    """Read and validate a params YAML file (relative paths are taken from the project root).
+
+    Raises
+    ------
+    ParamsError
+        When the file is missing, is not YAML, or fails validation.
+    """
+    p = paths.resolve(path)
+    if not p.is_file():
+        raise ParamsError(f"{path}: params file not found")
+    try:
+        with open(p, encoding="utf-8") as f:
+            data = yaml.safe_load(f)
+    except yaml.YAMLError as exc:
+        raise ParamsError(f"{path}: not valid YAML: {exc}") from exc
+    return validate(data if data is not None else {}, source=path)
+
+
+def deep_merge(base: Mapping, override: Mapping) -> dict:
+    """Recursive dict merge; ``override`` wins on conflicts."""
+    out = dict(base)
+    for k, v in override.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+            out[k] = deep_merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def for_notebook(params_file: str | os.PathLike, **overrides: Any) -> dict:
+    """Params for a stage notebook: the file's content, with the notebook's (papermill-
+    injected or hand-edited) sections merged on top, validated again.
+
+    ``None`` or empty-dict overrides are ignored, so the parameters cell can default every
+    section to ``{}``.
+    """
+    p = paths.resolve(params_file)
+    if not p.is_file():
+        raise ParamsError(f"{params_file}: params file not found")
+    with open(p, encoding="utf-8") as f:
+        data = yaml.safe_load(f) or {}
+    if not isinstance(data, dict):
+        raise ParamsError(f"{params_file}: expected a mapping of keys at the top level")
+    ov = {k: v for k, v in overrides.items() if v not in (None, {}, [])}
+    return validate(deep_merge(data, ov), source=params_file)

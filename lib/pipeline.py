@@ -1,0 +1,127 @@
+"""Run one stage notebook for a crossing: papermill execution + HTML rendering.
+
+Used by the Snakefile (one rule per stage) and usable by hand::
+
+    python -m lib.pipeline 40-trajectories demo --clip cam1
+
+executes ``notebooks/40-trajectories.ipynb`` with the keys of ``params/demo.yaml`` injected
+(as ``papermill -f params/demo.yaml`` does) plus ``params_file``, ``crossing`` and ``clip``,
+writes ``data/processed/demo/notebooks/40-trajectories.cam1.ipynb`` and renders the ``.html``
+beside it. Both files are written atomically (temp file + rename), so an interrupted run leaves
+no half-written notebook under the final name.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+import yaml
+
+from . import params as params_mod
+from . import paths
+from .provenance import atomic_path, write_text
+
+
+def notebook_source(stage: str) -> Path:
+    """``notebooks/<stage>.ipynb``; raises ``FileNotFoundError`` naming it when absent."""
+    nb = paths.ROOT / "notebooks" / f"{stage}.ipynb"
+    if not nb.is_file():
+        raise FileNotFoundError(f"{nb}: no such stage notebook")
+    return nb
+
+
+def executed_notebook(crossing: str, stage: str, clip: str | None = None) -> Path:
+    """Where the executed copy of a stage notebook goes."""
+    name = f"{stage}.{clip}.ipynb" if clip else f"{stage}.ipynb"
+    return paths.notebooks_out_dir(crossing) / name
+
+
+def injected_parameters(crossing: str, clip: str | None = None,
+                        params_file: str | os.PathLike | None = None) -> dict:
+    """The papermill parameters of a stage run: every top-level key of the (validated) params
+    file, as ``papermill -f`` would inject them, plus ``params_file``, ``crossing``, ``clip``."""
+    pf = Path(params_file) if params_file else paths.params_file(crossing)
+    params_mod.load(pf)  # validate first: a bad params file fails here with key paths
+    with open(paths.resolve(pf), encoding="utf-8") as f:
+        raw = yaml.safe_load(f) or {}
+    try:
+        rel = str(paths.resolve(pf).relative_to(paths.ROOT))
+    except ValueError:
+        rel = str(pf)
+    out = dict(raw)
+    out.update(params_file=rel, crossing=crossing)
+    if clip is not None:
+        out["clip"] = clip
+    return out
+
+
+def render_html(ipynb: Path, html: Path, no_input: bool = False) -> Path:
+    """Render an executed notebook to standalone HTML (atomic write)."""
+    import nbformat
+    from nbconvert import HTMLExporter
+
+    nb = nbformat.read(ipynb, as_version=4)
+    exporter = HTMLExporter()
+    if no_input:
+        exporter.exclude_input = True
+        exporter.exclude_input_prompt = True
+        exporter.exclude_output_prompt = True
+    body, _ = exporter.from_notebook_node(nb)
+    return write_text(html, body)
+
+
+def run_stage(stage: str, crossing: str, clip: str | None = None,
+              params_file: str | os.PathLike | None = None, html: Path | None = None,
+              no_input: bool = False, log_output: bool = False) -> Path:
+    """Execute a stage notebook with papermill and render it to HTML.
+
+    Returns the path of the executed notebook. Raises ``papermill.PapermillExecutionError``
+    (with the failing cell's traceback) when a cell fails; the failed notebook is kept beside
+    the target as ``<name>.failed.ipynb`` for inspection.
+    """
+    import papermill as pm
+
+    src = notebook_source(stage)
+    out = executed_notebook(crossing, stage, clip)
+    parameters = injected_parameters(crossing, clip, params_file)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(out) as tmp:
+        try:
+            pm.execute_notebook(str(src), str(tmp), parameters=parameters, cwd=str(paths.ROOT),
+                                kernel_name="python3", log_output=log_output, progress_bar=False)
+        except Exception:
+            failed = out.with_suffix(".failed.ipynb")
+            if Path(tmp).exists():
+                os.replace(tmp, failed)
+                print(f"executed notebook with the error kept at {failed}", file=sys.stderr)
+            raise
+    render_html(out, html or out.with_suffix(".html"), no_input=no_input)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m lib.pipeline", description=__doc__.split("\n\n")[0])
+    ap.add_argument("stage", help="notebook stem, e.g. 10-calibrate-camera")
+    ap.add_argument("crossing", help="crossing name (params/<crossing>.yaml)")
+    ap.add_argument("--clip", default=None, help="clip stem for per-clip stages")
+    ap.add_argument("--params", default=None, help="params file (default params/<crossing>.yaml)")
+    ap.add_argument("--html", default=None, help="HTML output (default beside the notebook)")
+    ap.add_argument("--no-input", action="store_true", help="hide code cells in the HTML")
+    ap.add_argument("--log-output", action="store_true", help="stream cell output to the log")
+    a = ap.parse_args(argv)
+    try:
+        run_stage(a.stage, a.crossing, a.clip, a.params, Path(a.html) if a.html else None,
+                  a.no_input, a.log_output)
+    except params_mod.ParamsError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except FileNotFoundError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
