@@ -50,8 +50,23 @@ wildcard_constraints:
     clip=r"[A-Za-z0-9_-]+",
 
 
+def has_truth(c):
+    """Synthetic crossings (and any crossing whose raw folder has truth/) get the sweep and
+    the simulation validation."""
+    return bool(PARAMS[c].get("scene")) or (paths.raw_dir(c) / "truth").is_dir()
+
+
+def has_gnss(c):
+    """A crossing with GNSS logs (simulated GNSS vehicles, or files in raw/<c>/gnss)."""
+    scene = PARAMS[c].get("scene") or {}
+    if any(v.get("gnss") for v in scene.get("vehicles", []) or []):
+        return True
+    g = paths.gnss_dir(c)
+    return g.is_dir() and any(g.iterdir())
+
+
 def final_targets(c):
-    out = [rel(paths.calibration_file(c)), nb(c, "10-calibrate-camera")]
+    out = [f"data/processed/{c}/report.html"]
     return out
 
 
@@ -85,10 +100,27 @@ def raw(c, p):
     return rel(p)
 
 
+# ---- 05 simulate-scene notebook: a rendered frame, contact sheet and truth plots ----------
+rule simulate_scene_notebook:
+    input:
+        raw=lambda w: raw(w.c, paths.scene_file(w.c)),
+        notebook="notebooks/05-simulate-scene.ipynb",
+    output:
+        notebook="data/processed/{c}/notebooks/05-simulate-scene.ipynb",
+        html="data/processed/{c}/notebooks/05-simulate-scene.html",
+    log:
+        "logs/{c}/05-simulate-scene.notebook.log",
+    params:
+        scene=section("scene"),
+    shell:
+        stage_cmd("05-simulate-scene")
+
+
 # ---- 10 calibrate-camera -------------------------------------------------------------------
 rule calibrate_camera:
     input:
         points=lambda w: raw(w.c, paths.raw_dir(w.c) / PARAMS[w.c]["calibration"]["points_file"]),
+        notebook="notebooks/10-calibrate-camera.ipynb",
     output:
         calibration="data/interim/{c}/calibration.json",
         notebook="data/processed/{c}/notebooks/10-calibrate-camera.ipynb",
@@ -99,3 +131,191 @@ rule calibrate_camera:
         section=section("calibration"),
     shell:
         stage_cmd("10-calibrate-camera")
+
+
+# ---- 20 detect-vehicles (per clip) -----------------------------------------------------------
+rule detect_vehicles:
+    input:
+        video=lambda w: raw(w.c, paths.video_file(w.c, w.clip)),
+        notebook="notebooks/20-detect-vehicles.ipynb",
+    output:
+        detections="data/interim/{c}/{clip}.detections.parquet",
+        notebook="data/processed/{c}/notebooks/20-detect-vehicles.{clip}.ipynb",
+        html="data/processed/{c}/notebooks/20-detect-vehicles.{clip}.html",
+    log:
+        "logs/{c}/20-detect-vehicles.{clip}.log",
+    params:
+        section=section("detection"),
+    threads: 2
+    shell:
+        stage_cmd("20-detect-vehicles", clip=True)
+
+
+# ---- 30 track-vehicles (per clip) ------------------------------------------------------------
+rule track_vehicles:
+    input:
+        detections="data/interim/{c}/{clip}.detections.parquet",
+        video=lambda w: raw(w.c, paths.video_file(w.c, w.clip)),
+        notebook="notebooks/30-track-vehicles.ipynb",
+    output:
+        tracks="data/interim/{c}/{clip}.tracks.parquet",
+        notebook="data/processed/{c}/notebooks/30-track-vehicles.{clip}.ipynb",
+        html="data/processed/{c}/notebooks/30-track-vehicles.{clip}.html",
+    log:
+        "logs/{c}/30-track-vehicles.{clip}.log",
+    params:
+        section=section("tracking"),
+    threads: 2
+    shell:
+        stage_cmd("30-track-vehicles", clip=True)
+
+
+# ---- 40 trajectories (per clip) --------------------------------------------------------------
+rule trajectories:
+    input:
+        calibration="data/interim/{c}/calibration.json",
+        tracks="data/interim/{c}/{clip}.tracks.parquet",
+        notebook="notebooks/40-trajectories.ipynb",
+    output:
+        kinematics="data/processed/{c}/{clip}.kinematics.parquet",
+        notebook="data/processed/{c}/notebooks/40-trajectories.{clip}.ipynb",
+        html="data/processed/{c}/notebooks/40-trajectories.{clip}.html",
+    log:
+        "logs/{c}/40-trajectories.{clip}.log",
+    params:
+        section=section("trajectory"),
+    shell:
+        stage_cmd("40-trajectories", clip=True)
+
+
+def kinematics(w):
+    return [f"data/processed/{w.c}/{clip}.kinematics.parquet" for clip in clips(w.c)]
+
+
+# ---- 45 smoothing-sweep (crossings with truth) -----------------------------------------------
+rule smoothing_sweep:
+    input:
+        kinematics=kinematics,
+        truth=lambda w: [raw(w.c, paths.truth_file(w.c, clip)) for clip in clips(w.c)],
+        notebook="notebooks/45-smoothing-sweep.ipynb",
+    output:
+        sweep="data/processed/{c}/smoothing_sweep.csv",
+        recommended="data/processed/{c}/smoothing.recommended.yaml",
+        notebook="data/processed/{c}/notebooks/45-smoothing-sweep.ipynb",
+        html="data/processed/{c}/notebooks/45-smoothing-sweep.html",
+    log:
+        "logs/{c}/45-smoothing-sweep.log",
+    params:
+        section=section("sweep"),
+        trajectory=section("trajectory"),
+    shell:
+        stage_cmd("45-smoothing-sweep")
+
+
+# ---- 50 align-gnss (crossings with GNSS logs) ------------------------------------------------
+rule align_gnss:
+    input:
+        calibration="data/interim/{c}/calibration.json",
+        kinematics=kinematics,
+        gnss=lambda w: raw(w.c, paths.gnss_dir(w.c)),
+        notebook="notebooks/50-align-gnss.ipynb",
+    output:
+        alignment="data/processed/{c}/gnss_alignment.json",
+        notebook="data/processed/{c}/notebooks/50-align-gnss.ipynb",
+        html="data/processed/{c}/notebooks/50-align-gnss.html",
+    log:
+        "logs/{c}/50-align-gnss.log",
+    params:
+        section=section("gnss"),
+    shell:
+        stage_cmd("50-align-gnss")
+
+
+# ---- 60 validate-simulation (crossings with truth) -------------------------------------------
+rule validate_simulation:
+    input:
+        kinematics=kinematics,
+        tracks=lambda w: [f"data/interim/{w.c}/{clip}.tracks.parquet" for clip in clips(w.c)],
+        truth=lambda w: [raw(w.c, paths.truth_file(w.c, clip)) for clip in clips(w.c)],
+        notebook="notebooks/60-validate-simulation.ipynb",
+    output:
+        validation="data/processed/{c}/validation.json",
+        notebook="data/processed/{c}/notebooks/60-validate-simulation.ipynb",
+        html="data/processed/{c}/notebooks/60-validate-simulation.html",
+    log:
+        "logs/{c}/60-validate-simulation.log",
+    params:
+        section=section("validation"),
+    shell:
+        stage_cmd("60-validate-simulation")
+
+
+# ---- 70 braking-events -------------------------------------------------------------------------
+rule braking_events:
+    input:
+        kinematics=kinematics,
+        notebook="notebooks/70-braking-events.ipynb",
+    output:
+        events="data/processed/{c}/events.csv",
+        xlsx="data/processed/{c}/events.xlsx",
+        rejected="data/processed/{c}/events.rejected.csv",
+        notebook="data/processed/{c}/notebooks/70-braking-events.ipynb",
+        html="data/processed/{c}/notebooks/70-braking-events.html",
+    log:
+        "logs/{c}/70-braking-events.log",
+    params:
+        section=section("events"),
+    shell:
+        stage_cmd("70-braking-events")
+
+
+# ---- 80 braking-statistics ---------------------------------------------------------------------
+rule braking_statistics:
+    input:
+        events="data/processed/{c}/events.csv",
+        notebook="notebooks/80-braking-statistics.ipynb",
+    output:
+        summary="data/processed/{c}/summary.json",
+        notebook="data/processed/{c}/notebooks/80-braking-statistics.ipynb",
+        html="data/processed/{c}/notebooks/80-braking-statistics.html",
+    log:
+        "logs/{c}/80-braking-statistics.log",
+    params:
+        section=section("stats"),
+    shell:
+        stage_cmd("80-braking-statistics")
+
+
+# ---- 90 report ---------------------------------------------------------------------------------
+def report_inputs(w):
+    c = w.c
+    out = {
+        "calibration": f"data/interim/{c}/calibration.json",
+        "tracks": [f"data/interim/{c}/{clip}.tracks.parquet" for clip in clips(c)],
+        "events": f"data/processed/{c}/events.csv",
+        "summary": f"data/processed/{c}/summary.json",
+        "notebook": "notebooks/90-report.ipynb",
+        "stages": [nb(c, "10-calibrate-camera")],
+    }
+    if PARAMS[c].get("scene"):
+        out["simulate"] = nb(c, "05-simulate-scene")
+    if has_truth(c):
+        out["validation"] = f"data/processed/{c}/validation.json"
+        out["sweep"] = f"data/processed/{c}/smoothing.recommended.yaml"
+    if has_gnss(c):
+        out["gnss"] = f"data/processed/{c}/gnss_alignment.json"
+    return out
+
+
+rule report:
+    input:
+        unpack(report_inputs),
+    output:
+        report="data/processed/{c}/report.html",
+        notebook="data/processed/{c}/notebooks/90-report.ipynb",
+    log:
+        "logs/{c}/90-report.log",
+    params:
+        section=section("report"),
+    shell:
+        stage_cmd("90-report", extra="--no-input --html {output.report}")

@@ -1,0 +1,251 @@
+"""Throughput benchmarks of the detection + tracking stages (``python -m lib.bench``).
+
+On a synthetic 1920x1080 25 fps clip (moving box "vehicles" on a textured road, made by
+:func:`synthetic_clip`; no dependency on the scene simulator) it measures
+
+* decode-only fps (PyAV, BGR conversion at full size, as the pipeline does),
+* ``mog2`` + ``deepsort`` fps (decode, detect, embed, track),
+* ``ssd-mobilenet-coco`` + ``deepsort`` fps,
+
+prints each with its ratio to decode-only speed and a cProfile summary of where the time
+goes. ``--quick`` uses a shorter clip. Results depend on the machine and on other load.
+
+:func:`synthetic_clip` is also used by the unit tests (small sizes) to make clips with exact
+timestamps, optional dropped frames and truth boxes.
+"""
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io
+import os
+import pstats
+import tempfile
+import time
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from . import video as _video
+
+__all__ = ["synthetic_clip", "run_pipeline", "main"]
+
+
+def synthetic_clip(path: str | os.PathLike, width: int = 320, height: int = 180,
+                   fps: float = 25.0, duration_s: float = 4.0, n_vehicles: int = 2,
+                   drop_prob: float = 0.0, seed: int = 0, noise_sigma: float = 2.0,
+                   write_timestamps: bool = True, vehicles: bool = True,
+                   time_base: Fraction | None = None) -> pd.DataFrame:
+    """Write a small synthetic traffic clip (H.264 MP4) and return its truth boxes.
+
+    Vehicles are textured boxes (body panels + darker window band) moving at constant speed along
+    horizontal lanes on a textured static background with Gaussian sensor noise.
+
+    Parameters
+    ----------
+    path : path
+        Output ``.mp4``; ``<stem>.timestamps.csv`` is written beside it when
+        ``write_timestamps``.
+    width, height : int
+        Frame size, px (even).
+    fps : float
+        Nominal rate (may be fractional, e.g. ``30000/1001``).
+    duration_s : float
+        Length, s.
+    n_vehicles : int
+        Number of vehicles (alternating directions, staggered entry).
+    drop_prob : float
+        Probability that a frame is missing (the kept frames keep their true times).
+    seed : int
+        Seed of the ``numpy.random.Generator`` (background, colours, noise, drops).
+    vehicles : bool
+        ``False``: an empty road (no moving objects).
+    time_base : Fraction, optional
+        Stream time base; default ``1/90000`` for integer rates, ``1/numerator`` of the rate
+        as a fraction otherwise (1/30000 for 30000/1001), so that every PTS is exact.
+
+    Returns
+    -------
+    DataFrame
+        Truth: ``frame, t, vehicle_id, x1, y1, x2, y2, visibility`` (frame = index of the
+        decoded frame in the file).
+    """
+    rng = np.random.default_rng(seed)
+    path = Path(path)
+    n_nominal = int(np.floor(duration_s * fps))
+    k = np.arange(n_nominal)
+    keep = rng.random(n_nominal) >= drop_prob
+    keep[0] = True
+    k = k[keep]
+    if time_base is None:
+        fr = Fraction(fps).limit_denominator(100000)
+        time_base = Fraction(1, fr.numerator) if fr.denominator > 1 else Fraction(1, 90000)
+    t = np.array([float(Fraction(int(i)) / Fraction(fps).limit_denominator(100000)) for i in k])
+    # background: smooth shading + texture + lane markings
+    yy, xx = np.mgrid[0:height, 0:width]
+    base = 90 + 30 * np.sin(xx / width * 3.1) * np.cos(yy / height * 2.3)
+    tex = rng.normal(0, 6, (height // 4 + 1, width // 4 + 1))
+    tex = np.kron(tex, np.ones((4, 4)))[:height, :width]
+    bg = np.clip(base + tex, 0, 255)
+    bg = np.dstack([bg * 0.95, bg, bg * 1.05])
+    lanes = [int(height * f) for f in (0.45, 0.72)]
+    for v in lanes:
+        bg[v - 1:v + 1, ::16][:, :, :] = 200
+    bg = bg.astype(np.float32)
+    # vehicles
+    L, H = int(width * 0.16), int(height * 0.13)
+    vs = []
+    for i in range(n_vehicles if vehicles else 0):
+        d = 1 if i % 2 == 0 else -1
+        speed = width * (0.28 + 0.06 * rng.random())        # px/s
+        enter = 0.8 + i * (duration_s - 0.8) / max(1, n_vehicles + 1) * 0.6   # after MOG2 start-up
+        lane = lanes[i % 2] - H // 2 - (i // 2) % 2 * 2
+        # strong body colours (BGR): white, red, blue, yellow, dark grey, green
+        palette = [(235, 235, 235), (40, 40, 210), (200, 80, 30), (40, 210, 230), (25, 25, 25),
+                   (60, 180, 60)]
+        col = np.array(palette[(i + seed) % len(palette)], dtype=np.float32)
+        # body texture that moves with the vehicle (panels, lights): MOG2 and the appearance
+        # embedder see structure, not a flat patch
+        tex_v = col * (0.75 + 0.5 * rng.random((H, L, 1))).astype(np.float32)
+        tex_v[:, :: max(2, L // 6)] *= 0.6
+        tex_v[H // 5:H // 5 + H // 4, L // 4:L - L // 4] = col * 0.45
+        vs.append((i + 1, d, speed, enter, lane, np.clip(tex_v, 0, 255)))
+    rows = []
+
+    def frames():
+        for fi, ti in enumerate(t):
+            img = bg.copy()
+            for vid, d, speed, enter, top, col in vs:
+                x0 = -L + (ti - enter) * speed if d > 0 else width - (ti - enter) * speed
+                x1, x2 = int(round(x0)), int(round(x0)) + L
+                if x2 <= 0 or x1 >= width or ti < enter:
+                    continue
+                a, b = max(0, x1), min(width, x2)
+                img[top:top + H, a:b] = col[:, a - x1:b - x1]
+                img[top + H - 2:top + H, a:b] = 20
+                vis = (b - a) / L
+                rows.append((fi, ti, vid, float(a), float(top), float(b), float(top + H), vis))
+            img += rng.normal(0, noise_sigma, img.shape).astype(np.float32)
+            yield np.clip(img, 0, 255).astype(np.uint8)
+
+    _video.write_video(path, frames(), t, time_base=time_base)
+    if write_timestamps:
+        from .provenance import write_csv
+
+        write_csv(_video.timestamps_path(path), pd.DataFrame({"frame": np.arange(len(t)), "t": t}))
+    return pd.DataFrame(rows, columns=["frame", "t", "vehicle_id", "x1", "y1", "x2", "y2",
+                                       "visibility"])
+
+
+def decode_fps(path, max_frames=None) -> tuple[float, float]:
+    """(wall-clock fps, CPU-seconds per frame) of decoding + BGR conversion."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    n = 0
+    for _ in _video.iter_frames(path, stop=max_frames):
+        n += 1
+    return n / (time.perf_counter() - t0), (time.process_time() - c0) / max(1, n)
+
+
+def run_pipeline(path, det_params: dict, trk_params: dict, max_frames: int | None = None
+                 ) -> tuple[float, pd.DataFrame, dict]:
+    """Decode + detect + track in one pass (as the two stages do together).
+
+    Returns (wall-clock fps, tracks table, per-frame ms {decode, detect, track: wall clock;
+    cpu: CPU time of this process, all threads})."""
+    from . import detection, tracking
+
+    det = detection.make_detector(det_params)
+    times = _video.frame_times(path)
+    tr = tracking.make_tracker(trk_params, _video.median_frame_interval(times))
+    parts = {"decode": 0.0, "detect": 0.0, "track": 0.0}
+    n = 0
+    t_start, c_start = time.perf_counter(), time.process_time()
+    it = _video.iter_frames(path, stop=max_frames)
+    while True:
+        a = time.perf_counter()
+        try:
+            fr = next(it)
+        except StopIteration:
+            break
+        b = time.perf_counter()
+        d = det.detect(fr.image)
+        c = time.perf_counter()
+        tr.update(fr.index, fr.t, d.boxes, d.scores, d.classes, fr.image)
+        e = time.perf_counter()
+        parts["decode"] += b - a
+        parts["detect"] += c - b
+        parts["track"] += e - c
+        n += 1
+    fps = n / (time.perf_counter() - t_start)
+    parts = {k: v / max(1, n) * 1000 for k, v in parts.items()}
+    parts["cpu"] = (time.process_time() - c_start) / max(1, n) * 1000
+    return fps, tr.result(), parts
+
+
+def _profile(fn, top=12) -> str:
+    pr = cProfile.Profile()
+    pr.enable()
+    fn()
+    pr.disable()
+    s = io.StringIO()
+    pstats.Stats(pr, stream=s).sort_stats("tottime").print_stats(top)
+    lines = [ln for ln in s.getvalue().splitlines() if ln.strip()]
+    start = next(i for i, ln in enumerate(lines) if "ncalls" in ln)
+    return "\n".join(lines[start:start + top + 1])
+
+
+def main(argv=None) -> int:
+    from . import params as _params
+
+    ap = argparse.ArgumentParser(prog="python -m lib.bench", description=__doc__.split("\n")[0])
+    ap.add_argument("--duration", type=float, default=12.0, help="clip length (s)")
+    ap.add_argument("--width", type=int, default=1920)
+    ap.add_argument("--height", type=int, default=1080)
+    ap.add_argument("--fps", type=float, default=25.0)
+    ap.add_argument("--vehicles", type=int, default=4)
+    ap.add_argument("--no-profile", action="store_true")
+    ap.add_argument("--quick", action="store_true", help="4 s clip")
+    a = ap.parse_args(argv)
+    if a.quick:
+        a.duration = 4.0
+    P = _params.validate({"crossing": "bench"})
+    with tempfile.TemporaryDirectory() as tmp:
+        clip = Path(tmp) / "bench.mp4"
+        t0 = time.perf_counter()
+        synthetic_clip(clip, a.width, a.height, a.fps, a.duration, a.vehicles, seed=1,
+                       noise_sigma=1.5)
+        print(f"synthetic clip {a.width}x{a.height} {a.fps:g} fps {a.duration:g} s "
+              f"({_video.probe(clip).n_frames} frames) written in {time.perf_counter() - t0:.1f} s"
+              f"; cores {os.cpu_count()}, load {os.getloadavg()[0]:.2f}")
+        dec, dec_cpu = decode_fps(clip)
+        print(f"decode-only (PyAV, BGR, threads AUTO): {dec:7.1f} fps  [cpu {dec_cpu * 1000:.1f} ms "
+              "per frame]")
+        results = {"decode": dec}
+        cfgs = [("mog2+deepsort", dict(P["detection"], backend="mog2"), P["tracking"]),
+                ("ssd-mobilenet-coco+deepsort", dict(P["detection"], backend="ssd-mobilenet-coco"),
+                 P["tracking"]),
+                ("mog2+bytetrack", dict(P["detection"], backend="mog2"),
+                 dict(P["tracking"], backend="bytetrack"))]
+        for name, dp, tp in cfgs:
+            fps, tracks, parts = run_pipeline(clip, dp, tp)
+            results[name] = fps
+            part = ", ".join(f"{k} {v:.1f} ms" for k, v in parts.items())
+            print(f"{name:28s}: {fps:7.1f} fps  ratio to decode {fps / dec:5.2f}  "
+                  f"[{part} per frame; {tracks.track_id.nunique()} tracks]")
+        if not a.no_profile:
+            for name, dp, tp in cfgs[:2]:
+                print(f"\n--- cProfile of {name} (first 100 frames, by own time) ---")
+                print(_profile(lambda: run_pipeline(clip, dp, tp, max_frames=100)))
+        print(f"load average after the runs: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores "
+              "(other processes share the cores: fps are lower bounds; cpu ms/frame is this "
+              "process's own CPU time, 2 cores = 2000 ms of CPU per wall second)")
+        tgt = {"mog2+deepsort": 25.0, "ssd-mobilenet-coco+deepsort": 10.0}
+        print("\ntargets:", ", ".join(f"{k} >= {v:g} fps: {'met' if results[k] >= v else 'NOT met'}"
+                                      f" ({results[k]:.1f})" for k, v in tgt.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,813 @@
+"""Braking-to-stop events in kinematics, and the per-event quantities of the braking study.
+
+Input: the ``<clip>.kinematics.parquet`` tables of a crossing (columns ``track_id, t, frame,
+segment, x, y, s, v, a, heading, matched, ...``; SI units, ``a`` signed along travel so that
+braking is negative). Output: one row per accepted braking-to-stop manoeuvre
+(:func:`detect_events`) and one row per rejected candidate with the reason.
+
+Definitions (all thresholds are params keys of the ``events`` section; see params/README.md)
+-------------------------------------------------------------------------------------------
+candidate
+    Within one track, the speed ``v`` rises above ``v_min_ms`` and later falls below
+    ``v_stop_ms``. Each such fall is one candidate (a track may hold several stops).
+stop time ``t_stop``
+    The first time, after being above ``v_min_ms``, at which ``v`` falls below ``v_stop_ms``
+    (linear interpolation between the two samples around the crossing).
+onset time ``t_onset``
+    The braking run is the stretch of samples with ``a <= -thr`` that contains the strongest
+    deceleration of the fully developed phase; interruptions of that run shorter than
+    ``onset_hold_s`` (noise) are bridged. ``t_onset`` is the last time before that run at
+    which ``a > -thr``, i.e. the interpolated down-crossing of ``a = -thr``. The threshold is
+    adaptive: ``thr = max(onset_threshold_ms2, onset_fraction * a_dev)`` with ``a_dev`` the
+    developed deceleration (median of ``-a`` while ``v`` is between 80 % and 20 % of the
+    highest speed before the stop). With ``onset_fraction = 0.5`` the onset is the half-rise
+    of the deceleration, which a symmetric smoother leaves at the true onset of a step, and a
+    cruise-phase noise excursion of ``a`` must reach half the braking level to move the onset
+    (a fixed small threshold is moved by every excursion).
+braking phase
+    ``[t_onset, t_stop]``; ``duration_s = t_stop - t_onset``.
+``v0_ms``
+    Speed at onset, ``v(t_onset)``.
+``mean_decel_ms2`` (the study's quantity)
+    Mean deceleration over the braking phase, ``(v(t_onset) - v(t_stop)) / duration``. This
+    equals the time average of ``-a`` over the phase (``integral a dt = delta v``) and, for a
+    constant-deceleration stop, the deceleration itself.
+``mfdd_decel_ms2``
+    Mean fully developed deceleration, UN ECE R13-H Annex 4:
+    ``MFDD = (vb^2 - ve^2) / (25.92 (se - sb))`` with ``vb = 0.8 v0``, ``ve = 0.1 v0`` in km/h
+    and ``sb, se`` the distances travelled (m) when ``vb`` and ``ve`` are reached. In SI units
+    this is ``(vb^2 - ve^2) / (2 (se - sb))`` with speeds in m/s (``25.92 = 2 * 3.6^2``).
+    ``sb``/``se`` are interpolated in ``s`` at the first crossings of ``vb``/``ve`` after onset.
+``peak_decel_ms2``
+    ``max(-a)`` over the braking phase.
+``onset_jerk_ms3``
+    Rate at which deceleration builds up at the onset: minus the least-squares slope of ``a``
+    over ``t_onset +/- jerk_window_s / 2`` (positive = braking harder), m/s^3. (The onset is
+    the half-rise of the deceleration, so the window spans its steepest part.)
+``developed_decel_ms2``
+    Median of ``-a`` while the speed is between 80 % and 20 % of the highest speed before the
+    stop (the level the onset threshold is a fraction of); ``onset_threshold_ms2`` is the
+    threshold used.
+``braking_distance_m``
+    ``s(t_stop) - s(t_onset)``.
+``heading_change_deg``
+    Twice the angle between the chords of the first and second half (by distance) of the
+    braking path, cut where ``v < heading_min_speed_ms``; for a constant-curvature turn this
+    is the total heading change, and unlike sample headings it is insensitive to position
+    noise of a nearly stopped vehicle.
+
+Rejection reasons (``reason`` column of ``events.rejected.csv``; the first failing check wins,
+``detail`` lists every failing check)
+----------------------------------------------------------------------------------------------
+``no_onset``        the speed fell without any deceleration reaching the threshold
+``late_start``      braking was already under way when the track started, or the track starts
+                    less than ``settle_s`` before onset (the study let the tracker settle 1 s)
+``outside_region``  onset or stop position is outside the measurement region
+``gap``             a segment change (time gap in the track) during the braking phase
+``occlusion``       a run of unmatched (Kalman-only / occluded) samples longer than
+                    ``max_unmatched_s`` during the braking phase
+``turning``         heading change above ``max_heading_change_deg``
+``too_short``       braking phase shorter than ``min_duration_s``
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+import pandas as pd
+
+from . import paths, provenance
+
+#: Columns of ``events.csv`` (in order).
+EVENT_COLUMNS = [
+    "event_id", "clip", "track_id", "t_onset_s", "t_stop_s", "duration_s", "frame_onset",
+    "frame_stop", "v0_ms", "v0_kmh", "v_stop_ms", "braking_distance_m", "mean_decel_ms2",
+    "mfdd_decel_ms2", "peak_decel_ms2", "developed_decel_ms2", "onset_threshold_ms2",
+    "onset_jerk_ms3", "heading_change_deg",
+    "tracked_before_onset_s", "x_onset_m", "y_onset_m", "x_stop_m", "y_stop_m",
+    "mfdd_vb_ms", "mfdd_ve_ms", "mfdd_sb_m", "mfdd_se_m",
+]
+#: Columns of ``events.rejected.csv``.
+REJECTED_COLUMNS = ["clip", "track_id", "t_onset_s", "t_stop_s", "v_max_ms", "reason", "detail"]
+
+REASONS = ("no_onset", "late_start", "outside_region", "gap", "occlusion", "turning", "too_short")
+
+DEFAULTS = {
+    "region": None, "v_min_ms": 5.0, "v_stop_ms": 0.5, "settle_s": 1.0,
+    "onset_threshold_ms2": 0.5, "onset_hold_s": 0.2, "max_unmatched_s": 0.2,
+    "max_heading_change_deg": 20.0, "heading_min_speed_ms": 1.0, "min_duration_s": 0.5,
+    "jerk_window_s": 0.5, "onset_fraction": 0.5,
+}
+
+REQUIRED_KINEMATICS = ["track_id", "t", "segment", "x", "y", "s", "v", "a", "heading"]
+
+
+class EventsError(ValueError):
+    """Bad input to the events stage; the message names the file and the params key."""
+
+
+# --------------------------------------------------------------------------------------------
+# measurement region
+# --------------------------------------------------------------------------------------------
+
+def polygon_area(poly: np.ndarray) -> float:
+    """Signed area (m^2) of a polygon given as (N, 2) vertices (shoelace formula)."""
+    x, y = poly[:, 0], poly[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+
+
+def validate_region(region: Any, source: str = "params") -> np.ndarray:
+    """Check a measurement-region polygon and return it as an (N, 2) float array (m).
+
+    Raises
+    ------
+    EventsError
+        When the polygon is empty, has fewer than 3 vertices, non-finite vertices or zero area.
+    """
+    key = f"{source}: events.region"
+    if region is None:
+        raise EventsError(f"{key}: no measurement region given")
+    arr = np.asarray(region, dtype=float) if len(region) else np.zeros((0, 2))
+    if arr.size == 0:
+        raise EventsError(f"{key}: the measurement region is empty; give a polygon of at least "
+                          "3 [x, y] vertices in world metres (or null for the calibration hull)")
+    if arr.ndim != 2 or arr.shape[1] != 2:
+        raise EventsError(f"{key}: expected a list of [x, y] vertices (world metres), got shape "
+                          f"{arr.shape}")
+    if len(arr) < 3:
+        raise EventsError(f"{key}: the measurement region needs at least 3 vertices, got "
+                          f"{len(arr)}")
+    if not np.all(np.isfinite(arr)):
+        raise EventsError(f"{key}: vertices must be finite numbers")
+    if abs(polygon_area(arr)) < 1e-6:
+        raise EventsError(f"{key}: the measurement region has zero area (collinear or repeated "
+                          "vertices)")
+    return arr
+
+
+def points_in_polygon(xy: np.ndarray, poly: np.ndarray | None) -> np.ndarray:
+    """Boolean mask of points (N, 2) inside ``poly`` (M, 2) (even-odd rule; ``None`` = all)."""
+    xy = np.atleast_2d(np.asarray(xy, dtype=float))
+    if poly is None:
+        return np.ones(len(xy), dtype=bool)
+    x, y = xy[:, 0][:, None], xy[:, 1][:, None]
+    x1, y1 = poly[:, 0][None, :], poly[:, 1][None, :]
+    x2, y2 = np.roll(poly[:, 0], -1)[None, :], np.roll(poly[:, 1], -1)[None, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cond = (y1 > y) != (y2 > y)
+        xint = x1 + (y - y1) * (x2 - x1) / (y2 - y1)
+        cross = cond & (x < xint)
+    return (np.count_nonzero(cross, axis=1) % 2 == 1) & np.all(np.isfinite(xy), axis=1)
+
+
+def calibration_hull_world(calibration_json: str | Path) -> np.ndarray | None:
+    """The control-point convex hull (``hull_uv``) of ``calibration.json`` mapped to the world
+    frame with ``H_image_to_world``: (N, 2) m, or ``None`` when unavailable."""
+    p = Path(calibration_json)
+    if not p.is_file():
+        return None
+    with open(p, encoding="utf-8") as f:
+        cal = json.load(f)
+    hull = cal.get("hull_uv")
+    H = cal.get("H_image_to_world")
+    if not hull or H is None:
+        return None
+    uv = np.asarray(hull, dtype=float)
+    h = np.c_[uv, np.ones(len(uv))] @ np.asarray(H, dtype=float).T
+    xy = h[:, :2] / h[:, 2:3]
+    return xy if len(xy) >= 3 and abs(polygon_area(xy)) > 1e-6 else None
+
+
+def resolve_region(events_params: Mapping, calibration_json: str | Path | None = None,
+                   source: str = "params") -> tuple[np.ndarray | None, str]:
+    """The measurement region to use and a sentence saying where it comes from.
+
+    ``events.region`` given -> validated polygon (an empty list is an error, see
+    :func:`validate_region`); ``null`` -> the calibration control-point hull in world
+    coordinates when ``calibration.json`` has one, else no restriction (``None``).
+    """
+    region = events_params.get("region")
+    if region is not None:
+        return validate_region(region, source), "events.region from params"
+    if calibration_json is not None:
+        hull = calibration_hull_world(calibration_json)
+        if hull is not None:
+            return hull, "control-point hull of calibration.json (events.region is null)"
+    return None, "no restriction (events.region is null and no calibration hull available)"
+
+
+# --------------------------------------------------------------------------------------------
+# helpers
+# --------------------------------------------------------------------------------------------
+
+def _cross_time(t0, t1, y0, y1, level):
+    """Time at which the segment (t0, y0)-(t1, y1) crosses ``level`` (linear)."""
+    if not (np.isfinite(y0) and np.isfinite(y1)) or y1 == y0:
+        return float(t1)
+    f = (level - y0) / (y1 - y0)
+    return float(t0 + min(max(f, 0.0), 1.0) * (t1 - t0))
+
+
+def _interp(tq, t, y):
+    ok = np.isfinite(y)
+    if ok.sum() < 2:
+        return float("nan")
+    return float(np.interp(tq, t[ok], y[ok]))
+
+
+def _first_down_crossing(t, v, level, i0, i1):
+    """Interpolated time of the first fall of ``v`` below ``level`` in samples i0..i1."""
+    for i in range(max(i0, 1), i1 + 1):
+        if v[i] < level <= v[i - 1]:
+            return _cross_time(t[i - 1], t[i], v[i - 1], v[i], level)
+    return float("nan")
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """(start, stop_exclusive) index pairs of True runs."""
+    m = np.r_[False, mask, False].astype(np.int8)
+    d = np.diff(m)
+    return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1)))
+
+
+def find_candidates(v: np.ndarray, v_min: float, v_stop: float) -> list[tuple[int, int]]:
+    """Stops of one track: ``(i_high, i_stop)`` with ``v[i_high] > v_min`` the last sample
+    above ``v_min`` before ``v[i_stop] < v_stop`` (first such sample)."""
+    out = []
+    armed = False
+    i_high = -1
+    for i, vi in enumerate(v):
+        if not np.isfinite(vi):
+            continue
+        if vi > v_min:
+            armed, i_high = True, i
+        elif armed and vi < v_stop:
+            out.append((i_high, i))
+            armed = False
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# per-candidate analysis
+# --------------------------------------------------------------------------------------------
+
+def analyse_candidate(g: Mapping[str, np.ndarray], i_high: int, i_stop: int, w0: int,
+                      prm: Mapping, region: np.ndarray | None) -> tuple[dict, list[tuple[str, str]]]:
+    """Quantities and failed checks of one candidate stop.
+
+    Parameters
+    ----------
+    g : mapping of column name -> array
+        One track's samples sorted by time (``t, v, a, s, x, y, heading, segment, matched``).
+    i_high, i_stop : int
+        From :func:`find_candidates`.
+    w0 : int
+        First sample the onset search may reach (start of track or end of the previous stop).
+    prm : mapping
+        The ``events`` params section.
+    region : (M, 2) array or None
+        Measurement region polygon (m).
+
+    Returns
+    -------
+    (dict, list of (reason, detail))
+        The event row (possibly partial) and the failed checks (empty when accepted).
+    """
+    t, v, a, s = g["t"], g["v"], g["a"], g["s"]
+    thr = float(prm["onset_threshold_ms2"])
+    v_stop = float(prm["v_stop_ms"])
+    fails: list[tuple[str, str]] = []
+    row: dict[str, Any] = {}
+
+    t_stop = _cross_time(t[i_stop - 1], t[i_stop], v[i_stop - 1], v[i_stop], v_stop) \
+        if i_stop > 0 else float(t[i_stop])
+    row["t_stop_s"] = t_stop
+    row["v_max_ms"] = float(np.nanmax(v[w0:i_stop + 1]))
+
+    # braking run containing the strongest deceleration between w0 and the stop
+    aa = np.where(np.isfinite(a), a, 0.0)
+    i_peak = w0 + int(np.argmin(aa[w0:i_stop + 1]))
+    if aa[i_peak] > -thr:
+        fails.append(("no_onset", f"speed fell to {v_stop} m/s but the deceleration never "
+                      f"reached onset_threshold_ms2 = {thr} m/s^2"))
+        return row, fails
+    # adaptive onset level: a fraction of the fully developed deceleration (median of -a
+    # while the speed is between 80 % and 20 % of the highest speed before the stop)
+    thr_on = thr
+    frac = float(prm.get("onset_fraction", 0.0) or 0.0)
+    v_ref = float(np.nanmax(v[w0:i_stop + 1]))
+    core = np.arange(w0, i_stop + 1)
+    core = core[(v[core] <= 0.8 * v_ref) & (v[core] >= 0.2 * v_ref) & np.isfinite(a[core])]
+    if core.size >= 3:
+        a_dev = float(np.median(-a[core]))
+        row["developed_decel_ms2"] = a_dev
+        if frac > 0:
+            thr_on = max(thr, frac * a_dev)
+        if aa[core].min() <= -thr:
+            i_peak = int(core[np.argmin(aa[core])])
+    row["onset_threshold_ms2"] = thr_on
+    # the braking run: a <= -thr (the permissive level, robust to noise inside the phase),
+    # holes shorter than onset_hold_s bridged, walked back from the peak
+    brake = aa <= -thr
+    k = i_peak
+    hold = float(prm["onset_hold_s"])
+    while k > w0:
+        if brake[k - 1]:
+            k -= 1
+            continue
+        # look back across a short non-braking hole
+        j = k - 1
+        while j >= w0 and not brake[j]:
+            j -= 1
+        if j >= w0 and (t[k] - t[j]) <= hold + 1e-12:
+            k = j
+            continue
+        break
+    # onset: first down-crossing of -thr_on inside the run (a noise excursion attached to
+    # the start of the run that stays above -thr_on does not move the onset)
+    if thr_on > thr:
+        kk = k + int(np.argmax(aa[k:i_peak + 1] <= -thr_on))
+        if aa[kk] <= -thr_on:
+            k = kk
+    if k == w0 and (brake[w0] if thr_on <= thr else aa[w0] <= -thr_on):
+        t_onset = float(t[w0])
+        late_reason = "braking already under way at the first sample of the search window " \
+                      f"(t = {t[w0]:.2f} s)"
+        fails.append(("late_start", late_reason))
+    else:
+        t_onset = _cross_time(t[k - 1], t[k], aa[k - 1], aa[k], -thr_on)
+    row["t_onset_s"] = t_onset
+    i_on = max(k - 1, 0)  # last sample before (or at) onset
+
+    # quantities
+    duration = t_stop - t_onset
+    v0 = _interp(t_onset, t, v)
+    v_end = _interp(t_stop, t, v)
+    s_on, s_end = _interp(t_onset, t, s), _interp(t_stop, t, s)
+    row.update({
+        "duration_s": duration, "v0_ms": v0, "v0_kmh": v0 * 3.6, "v_stop_ms": v_end,
+        "braking_distance_m": s_end - s_on,
+        "mean_decel_ms2": (v0 - v_end) / duration if duration > 0 else float("nan"),
+        "frame_onset": int(g["frame"][min(k, len(t) - 1)]) if "frame" in g else -1,
+        "frame_stop": int(g["frame"][i_stop]) if "frame" in g else -1,
+        "x_onset_m": _interp(t_onset, t, g["x"]), "y_onset_m": _interp(t_onset, t, g["y"]),
+        "x_stop_m": _interp(t_stop, t, g["x"]), "y_stop_m": _interp(t_stop, t, g["y"]),
+        "tracked_before_onset_s": t_onset - float(t[0]),
+    })
+    ph = slice(i_on, i_stop + 1)
+    inside = (t[ph] >= t_onset - 1e-9) & (t[ph] <= t_stop + 1e-9)
+    a_ph = a[ph][inside]
+    row["peak_decel_ms2"] = float(-np.nanmin(a_ph)) if a_ph.size and np.isfinite(a_ph).any() \
+        else float("nan")
+    # MFDD (UN ECE R13-H): between vb = 0.8 v0 and ve = 0.1 v0
+    vb, ve = 0.8 * v0, 0.1 * v0
+    i_from = max(k - 1, 0)
+    tb = _first_down_crossing(t, v, vb, i_from, i_stop)
+    te = _first_down_crossing(t, v, ve, i_from, len(t) - 1)
+    sb, se = _interp(tb, t, s), _interp(te, t, s)
+    row.update({"mfdd_vb_ms": vb, "mfdd_ve_ms": ve, "mfdd_sb_m": sb, "mfdd_se_m": se})
+    row["mfdd_decel_ms2"] = mfdd(vb, ve, sb, se)
+    # jerk at onset
+    jw = float(prm["jerk_window_s"])
+    jm = (t >= t_onset - jw / 2) & (t <= t_onset + jw / 2) & np.isfinite(a)
+    if jm.sum() >= 2:
+        row["onset_jerk_ms3"] = float(-np.polyfit(t[jm], a[jm], 1)[0])
+    else:
+        row["onset_jerk_ms3"] = float("nan")
+    # heading change: twice the angle between the chords of the first and the second half of
+    # the braking path (for a constant-curvature turn this equals the total heading change;
+    # unlike the sample headings it is insensitive to position noise near the stop)
+    row["heading_change_deg"] = _chord_heading_change(t, g["x"], g["y"], s, t_onset, t_stop,
+                                                       float(prm["heading_min_speed_ms"]), v)
+    # checks
+    settle = float(prm["settle_s"])
+    if not any(r == "late_start" for r, _ in fails) and row["tracked_before_onset_s"] < settle - 1e-9:
+        fails.append(("late_start", f"track starts {row['tracked_before_onset_s']:.2f} s before "
+                      f"braking onset (< settle_s = {settle} s)"))
+    if region is not None:
+        pts = np.array([[row["x_onset_m"], row["y_onset_m"]], [row["x_stop_m"], row["y_stop_m"]]])
+        ins = points_in_polygon(pts, region)
+        if not ins.all():
+            which = " and ".join(n for n, ok in zip(("onset", "stop"), ins) if not ok)
+            fails.append(("outside_region", f"{which} position outside the measurement region"))
+    seg = g["segment"][i_on:i_stop + 1]
+    if len(np.unique(seg)) > 1:
+        fails.append(("gap", f"track gap during braking: segments {sorted(set(seg.tolist()))} "
+                      f"between t = {t_onset:.2f} and {t_stop:.2f} s"))
+    if "matched" in g:
+        m = np.asarray(g["matched"][i_on:i_stop + 1], dtype=bool)
+        tt = t[i_on:i_stop + 1]
+        worst = 0.0
+        for r0, r1 in _runs(~m):
+            lo = tt[r0 - 1] if r0 > 0 else tt[r0]
+            hi = tt[r1] if r1 < len(tt) else tt[r1 - 1]
+            worst = max(worst, float(hi - lo))
+        if worst > float(prm["max_unmatched_s"]) + 1e-9:
+            fails.append(("occlusion", f"unmatched (occluded / Kalman-only) samples during "
+                          f"braking for {worst:.2f} s (> max_unmatched_s = "
+                          f"{prm['max_unmatched_s']} s)"))
+    if row["heading_change_deg"] > float(prm["max_heading_change_deg"]):
+        fails.append(("turning", f"heading changes by {row['heading_change_deg']:.1f} deg during "
+                      f"braking (> max_heading_change_deg = {prm['max_heading_change_deg']})"))
+    if duration < float(prm["min_duration_s"]):
+        fails.append(("too_short", f"braking phase {duration:.2f} s (< min_duration_s = "
+                      f"{prm['min_duration_s']} s)"))
+    order = {r: i for i, r in enumerate(REASONS)}
+    fails.sort(key=lambda f: order.get(f[0], 99))
+    return row, fails
+
+
+def _chord_heading_change(t, x, y, s, t0, t1, v_min, v) -> float:
+    """Heading change (deg) over [t0, t1] from the chords of the two halves of the path;
+    the end is cut where the speed falls below ``v_min`` (positions of a stopping vehicle
+    carry no direction)."""
+    m = (t >= t0) & (t <= t1) & np.isfinite(x) & np.isfinite(y) & np.isfinite(s)
+    m &= v >= v_min
+    idx = np.flatnonzero(m)
+    if idx.size < 3:
+        return 0.0
+    ss = s[idx]
+    half = 0.5 * (ss[0] + ss[-1])
+    k = int(np.searchsorted(ss, half))
+    k = min(max(k, 1), idx.size - 2)
+    p0 = np.array([x[idx[0]], y[idx[0]]])
+    p1 = np.array([x[idx[k]], y[idx[k]]])
+    p2 = np.array([x[idx[-1]], y[idx[-1]]])
+    c1, c2 = p1 - p0, p2 - p1
+    if np.hypot(*c1) < 1e-6 or np.hypot(*c2) < 1e-6:
+        return 0.0
+    ang = math.atan2(c1[0] * c2[1] - c1[1] * c2[0], float(np.dot(c1, c2)))
+    return float(abs(np.degrees(2.0 * ang)))
+
+
+def mfdd(vb: float, ve: float, sb: float, se: float) -> float:
+    """Mean fully developed deceleration (m/s^2, positive), UN ECE R13-H Annex 4.
+
+    ``MFDD = (vb^2 - ve^2) / (2 (se - sb))`` with speeds in m/s and distances in m; identical
+    to the regulation's ``(vb^2 - ve^2) / (25.92 (se - sb))`` with speeds in km/h.
+    Returns NaN when a distance is missing or ``se <= sb``.
+    """
+    if not (np.isfinite(sb) and np.isfinite(se)) or se <= sb:
+        return float("nan")
+    return float((vb * vb - ve * ve) / (2.0 * (se - sb)))
+
+
+def mfdd_kmh(vb_kmh: float, ve_kmh: float, sb_m: float, se_m: float) -> float:
+    """MFDD in the regulation's own units: speeds in km/h, distances in m -> m/s^2."""
+    return float((vb_kmh ** 2 - ve_kmh ** 2) / (25.92 * (se_m - sb_m)))
+
+
+# --------------------------------------------------------------------------------------------
+# detection over tables
+# --------------------------------------------------------------------------------------------
+
+def _check_kinematics(kin: pd.DataFrame, source: str) -> None:
+    missing = [c for c in REQUIRED_KINEMATICS if c not in kin.columns]
+    if missing:
+        raise EventsError(f"{source}: kinematics table lacks column(s) {missing}")
+
+
+def detect_events(kin: pd.DataFrame, prm: Mapping | None = None, region: np.ndarray | None = None,
+                  clip: str = "cam1", source: str = "kinematics") -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Find braking-to-stop events in one clip's kinematics.
+
+    Parameters
+    ----------
+    kin : DataFrame
+        Kinematics table (contract columns; SI units).
+    prm : mapping, optional
+        ``events`` params section (missing keys take :data:`DEFAULTS`).
+    region : (M, 2) array or None
+        Measurement region in world metres (``None`` = no restriction).
+    clip : str
+        Clip name written to the output rows.
+    source : str
+        Name of the input (file) used in error messages.
+
+    Returns
+    -------
+    events, rejected : DataFrame
+        Columns :data:`EVENT_COLUMNS` and :data:`REJECTED_COLUMNS`.
+    """
+    p = dict(DEFAULTS)
+    p.update({k: v for k, v in (prm or {}).items() if k in DEFAULTS})
+    _check_kinematics(kin, source)
+    if region is not None:
+        region = validate_region(region, source)
+        xy = kin[["x", "y"]].to_numpy(float)
+        if len(xy) and not points_in_polygon(xy, region).any():
+            raise EventsError(
+                f"{source}: events.region: none of the {len(xy)} trajectory samples lies in the "
+                "measurement region; check that its vertices are world metres of this crossing "
+                f"(samples span x {np.nanmin(xy[:, 0]):.1f}..{np.nanmax(xy[:, 0]):.1f}, "
+                f"y {np.nanmin(xy[:, 1]):.1f}..{np.nanmax(xy[:, 1]):.1f} m)")
+    events, rejected = [], []
+    for tid, df in kin.groupby("track_id", sort=True):
+        df = df.sort_values("t", kind="stable")
+        g = {c: df[c].to_numpy() for c in df.columns if c in
+             ("t", "v", "a", "s", "x", "y", "heading", "segment", "matched", "frame")}
+        for c in ("t", "v", "a", "s", "x", "y", "heading"):
+            g[c] = g[c].astype(float)
+        if len(g["t"]) < 3:
+            continue
+        w0 = 0
+        n_stop = 0
+        for i_high, i_stop in find_candidates(g["v"], float(p["v_min_ms"]), float(p["v_stop_ms"])):
+            row, fails = analyse_candidate(g, i_high, i_stop, w0, p, region)
+            w0 = i_stop
+            if fails:
+                rejected.append({"clip": clip, "track_id": int(tid),
+                                 "t_onset_s": row.get("t_onset_s", np.nan),
+                                 "t_stop_s": row["t_stop_s"], "v_max_ms": row["v_max_ms"],
+                                 "reason": fails[0][0],
+                                 "detail": "; ".join(f"{r}: {d}" for r, d in fails)})
+            else:
+                n_stop += 1
+                row.update({"event_id": f"{clip}-{int(tid)}-{n_stop}", "clip": clip,
+                            "track_id": int(tid)})
+                events.append(row)
+    ev = pd.DataFrame(events, columns=EVENT_COLUMNS) if events else pd.DataFrame(
+        {c: pd.Series(dtype="float64") for c in EVENT_COLUMNS})
+    if len(ev):
+        ev = ev[EVENT_COLUMNS]
+    ev = ev.astype({"event_id": "object", "clip": "object"})
+    rj = pd.DataFrame(rejected, columns=REJECTED_COLUMNS)
+    return ev.reset_index(drop=True), rj.reset_index(drop=True)
+
+
+def detect_crossing(crossing: str, P: Mapping, clips: Sequence[str] | None = None
+                    ) -> tuple[pd.DataFrame, pd.DataFrame, dict]:
+    """Run :func:`detect_events` on every clip of a crossing.
+
+    Returns ``(events, rejected, info)``; ``info`` holds the region used, its origin and the
+    input files. Raises :class:`EventsError` when a kinematics file is missing.
+    """
+    prm = P.get("events", {})
+    src = f"params/{crossing}.yaml"
+    cal = paths.calibration_file(crossing)
+    region, region_note = resolve_region(prm, cal, src)
+    clips = list(clips if clips is not None else P.get("clips", ["cam1"]))
+    evs, rjs, inputs = [], [], []
+    for clip in clips:
+        f = paths.kinematics_file(crossing, clip)
+        if not f.is_file():
+            raise EventsError(f"{f}: kinematics file not found (run the trajectories stage for "
+                              f"clip {clip!r} first)")
+        kin = pd.read_parquet(f)
+        try:
+            e, r = detect_events(kin, prm, region, clip=clip, source=str(f))
+        except EventsError as exc:
+            if prm.get("region") is None and "none of the" in str(exc):
+                raise EventsError(f"{exc} (region taken from the {region_note})") from exc
+            raise
+        evs.append(e)
+        rjs.append(r)
+        inputs.append(f)
+    if cal.is_file():
+        inputs.append(cal)
+    ev = pd.concat(evs, ignore_index=True) if evs else detect_events(
+        pd.DataFrame(columns=REQUIRED_KINEMATICS), prm)[0]
+    rj = pd.concat(rjs, ignore_index=True) if rjs else pd.DataFrame(columns=REJECTED_COLUMNS)
+    info = {"region": None if region is None else region.tolist(), "region_source": region_note,
+            "inputs": [str(i) for i in inputs], "clips": clips}
+    return ev, rj, info
+
+
+def write_events(crossing: str, events: pd.DataFrame, rejected: pd.DataFrame,
+                 prov: Mapping) -> dict[str, Path]:
+    """Write ``events.csv``, ``events.xlsx`` (sheets events, rejected, provenance) and
+    ``events.rejected.csv`` atomically; the provenance record goes to
+    ``events.provenance.json`` and into the workbook."""
+    out = {
+        "events_csv": paths.processed_file(crossing, "events.csv"),
+        "rejected_csv": paths.processed_file(crossing, "events.rejected.csv"),
+        "xlsx": paths.processed_file(crossing, "events.xlsx"),
+        "provenance": paths.processed_file(crossing, "events.provenance.json"),
+    }
+    provenance.write_csv(out["events_csv"], events, float_format="%.6g")
+    provenance.write_csv(out["rejected_csv"], rejected, float_format="%.6g")
+    prov_rows = pd.DataFrame(
+        [("stage", prov.get("stage"))]
+        + [(f"input {k}", v) for k, v in (prov.get("inputs") or {}).items()]
+        + [(f"version {k}", v) for k, v in (prov.get("versions") or {}).items()]
+        + [("git commit", (prov.get("git") or {}).get("commit")),
+           ("git dirty", (prov.get("git") or {}).get("dirty")),
+           ("params (JSON)", json.dumps(prov.get("params"), sort_keys=True, default=str))],
+        columns=["key", "value"])
+    units = pd.DataFrame({"column": EVENT_COLUMNS, "unit": [_unit(c) for c in EVENT_COLUMNS]})
+    with provenance.atomic_path(out["xlsx"]) as tmp:
+        with pd.ExcelWriter(tmp, engine="openpyxl") as xw:
+            events.to_excel(xw, sheet_name="events", index=False)
+            rejected.to_excel(xw, sheet_name="rejected", index=False)
+            units.to_excel(xw, sheet_name="units", index=False)
+            prov_rows.to_excel(xw, sheet_name="provenance", index=False)
+    provenance.write_json(out["provenance"], dict(prov))
+    return out
+
+
+def _unit(col: str) -> str:
+    for suf, u in (("_ms2", "m/s^2 (deceleration, positive)"), ("_ms3", "m/s^3"), ("_ms", "m/s"),
+                   ("_kmh", "km/h"), ("_s", "s"), ("_m", "m"), ("_deg", "deg")):
+        if col.endswith(suf):
+            return u
+    return ""
+
+
+def read_events(crossing: str) -> pd.DataFrame:
+    """``events.csv`` of a crossing (raises :class:`EventsError` naming the file if absent)."""
+    f = paths.processed_file(crossing, "events.csv")
+    if not f.is_file():
+        raise EventsError(f"{f}: events table not found (run notebooks/70-braking-events first)")
+    return pd.read_csv(f)
+
+
+# --------------------------------------------------------------------------------------------
+# figure
+# --------------------------------------------------------------------------------------------
+
+def plot_small_multiples(events: pd.DataFrame, kin_by_clip: Mapping[str, pd.DataFrame],
+                         ncols: int = 6, pad_s: float = 2.0):
+    """Small multiples: one panel per event with speed (km/h, left axis) and deceleration
+    (m/s^2, right axis, positive = braking) against time from onset; the braking phase shaded.
+
+    Returns the matplotlib Figure (``None`` when there are no events).
+    """
+    import matplotlib.pyplot as plt
+
+    n = len(events)
+    if n == 0:
+        return None
+    ncols = max(1, min(ncols, n))
+    nrows = math.ceil(n / ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(2.6 * ncols, 2.0 * nrows), squeeze=False,
+                             sharex=True)
+    for ax in axes.flat[n:]:
+        ax.set_visible(False)
+    for ax, (_, e) in zip(axes.flat, events.iterrows()):
+        kin = kin_by_clip.get(e["clip"])
+        ax.axvspan(0, e["duration_s"], color="0.9")
+        if kin is not None:
+            d = kin[(kin["track_id"] == e["track_id"]) & (kin["t"] >= e["t_onset_s"] - pad_s)
+                    & (kin["t"] <= e["t_stop_s"] + pad_s)].sort_values("t")
+            tt = d["t"].to_numpy() - e["t_onset_s"]
+            ax.plot(tt, d["v"] * 3.6, color="C0", lw=1)
+            ax2 = ax.twinx()
+            ax2.plot(tt, -d["a"], color="C3", lw=1)
+            ax2.axhline(e["mean_decel_ms2"], color="C3", ls=":", lw=0.8)
+            ax2.set_ylim(-1.5, 6)
+            ax2.tick_params(labelsize=6, colors="C3")
+        ax.set_ylim(0, max(70, float(e["v0_kmh"]) * 1.15 if np.isfinite(e["v0_kmh"]) else 70))
+        ax.tick_params(labelsize=6)
+        ax.set_title(f"{e['event_id']}: {e['mean_decel_ms2']:.2f} m/s²", fontsize=7)
+    fig.supxlabel("time from braking onset [s]  (grey: braking phase)", fontsize=8)
+    fig.supylabel("speed [km/h] (blue) / deceleration [m/s²] (red, dotted = mean)", fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+# --------------------------------------------------------------------------------------------
+# comparison with simulator truth (evaluation only)
+# --------------------------------------------------------------------------------------------
+
+def truth_stops(truth: pd.DataFrame, v_min: float = 0.0) -> pd.DataFrame:
+    """True braking-to-stop manoeuvres in a simulator truth table (``truth/<clip>.csv``).
+
+    A stop is a vehicle's run of ``phase == "brake"`` rows followed by a ``stopped`` row.
+    Columns: vehicle_id, t_onset_s (first brake row), t_stop_s (first stopped row, or first
+    ``v == 0`` row), x_stop_m, y_stop_m, v0_ms, true_decel_ms2 (mean ``-a`` over the brake rows),
+    first_seen_s.
+    """
+    rows = []
+    for vid, d in truth.groupby("vehicle_id", sort=True):
+        d = d.sort_values("t")
+        ph = d["phase"].astype(str).to_numpy()
+        t = d["t"].to_numpy(float)
+        i = 0
+        while i < len(ph):
+            if ph[i] != "brake":
+                i += 1
+                continue
+            j = i
+            while j < len(ph) and ph[j] == "brake":
+                j += 1
+            if j < len(ph) and ph[j] == "stopped":
+                b = d.iloc[i:j]
+                v0 = float(b["v"].iloc[0])
+                if v0 > v_min:
+                    rows.append({"vehicle_id": vid, "t_onset_s": float(t[i]),
+                                 "t_stop_s": float(t[j]), "x_stop_m": float(d["x"].iloc[j]),
+                                 "y_stop_m": float(d["y"].iloc[j]), "v0_ms": v0,
+                                 "true_decel_ms2": float(-b["a"].mean()),
+                                 "first_seen_s": float(t[0])})
+            i = j
+    return pd.DataFrame(rows, columns=["vehicle_id", "t_onset_s", "t_stop_s", "x_stop_m",
+                                       "y_stop_m", "v0_ms", "true_decel_ms2", "first_seen_s"])
+
+
+def match_events_to_truth(events: pd.DataFrame, truth: pd.DataFrame, clip: str | None = None,
+                          max_dt_s: float = 1.5, max_dist_m: float = 6.0) -> dict:
+    """Match detected events to the true stops of one clip (one-to-one, Hungarian on
+    distance between stop positions, gated by stop-time difference and distance).
+
+    Parameters
+    ----------
+    events : DataFrame
+        ``events.csv`` rows (only those of ``clip`` when given).
+    truth : DataFrame
+        ``truth/<clip>.csv``.
+    max_dt_s, max_dist_m : float
+        Gates on ``|t_stop_event - t_stop_true|`` (s) and on the distance between the event's
+        stop position and the truth vehicle's position at the event's stop time (m); the
+        tracked reference point (box centre) may sit a few metres from the footprint centre.
+
+    Returns
+    -------
+    dict
+        ``n_true, n_events, n_matched, recall, false_events`` (count of unmatched events),
+        ``pairs`` (DataFrame: event_id, vehicle_id, true/estimated mean decel and MFDD,
+        dt_onset_s, dt_stop_s), ``missed`` (true stops without event),
+        ``unmatched_events``.
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    ev = events if clip is None else events[events["clip"] == clip]
+    ev = ev.reset_index(drop=True)
+    ts = truth_stops(truth)
+    n_e, n_t = len(ev), len(ts)
+    big = 1e9
+    cost = np.full((n_e, n_t), big)
+    tr_by_vid = {vid: d.sort_values("t") for vid, d in truth.groupby("vehicle_id")}
+    for i, e in ev.iterrows():
+        for j, s in ts.iterrows():
+            if abs(e["t_stop_s"] - s["t_stop_s"]) > max_dt_s:
+                continue
+            d = tr_by_vid[s["vehicle_id"]]
+            k = int(np.argmin(np.abs(d["t"].to_numpy() - e["t_stop_s"])))
+            dist = math.hypot(e["x_stop_m"] - d["x"].iloc[k], e["y_stop_m"] - d["y"].iloc[k])
+            if dist <= max_dist_m:
+                cost[i, j] = dist + abs(e["t_stop_s"] - s["t_stop_s"])
+    pairs = []
+    mi, mj = set(), set()
+    if n_e and n_t:
+        r, c = linear_sum_assignment(cost)
+        for i, j in zip(r, c):
+            if cost[i, j] >= big:
+                continue
+            e, s = ev.iloc[i], ts.iloc[j]
+            mi.add(i)
+            mj.add(j)
+            pairs.append({"event_id": e["event_id"], "vehicle_id": s["vehicle_id"],
+                          "true_decel_ms2": s["true_decel_ms2"],
+                          "mean_decel_ms2": e["mean_decel_ms2"],
+                          "mfdd_decel_ms2": e["mfdd_decel_ms2"],
+                          "dt_onset_s": e["t_onset_s"] - s["t_onset_s"],
+                          "dt_stop_s": e["t_stop_s"] - s["t_stop_s"]})
+    pairs_df = pd.DataFrame(pairs, columns=["event_id", "vehicle_id", "true_decel_ms2",
+                                            "mean_decel_ms2", "mfdd_decel_ms2", "dt_onset_s",
+                                            "dt_stop_s"])
+    return {
+        "n_true": n_t, "n_events": n_e, "n_matched": len(pairs),
+        "recall": len(pairs) / n_t if n_t else float("nan"),
+        "false_events": n_e - len(mi),
+        "pairs": pairs_df,
+        "missed": ts.drop(index=list(mj)).reset_index(drop=True),
+        "unmatched_events": ev.drop(index=list(mi)).reset_index(drop=True),
+    }
+
+
+def generated_braking_table(scene: Mapping) -> pd.DataFrame:
+    """The braking-study stops the simulator generated, from a ``scene.yaml`` mapping:
+    vehicles with ``source: braking_study`` (columns vehicle_id, decel_ms2, v0_ms, t_on,
+    t_stop); empty when the scene has no braking study."""
+    rows = [{"vehicle_id": v.get("id"), "decel_ms2": v.get("decel_ms2"), "v0_ms": v.get("v0_ms"),
+             "t_on": v.get("t_on"), "t_stop": v.get("t_stop")}
+            for v in (scene.get("vehicles") or [])
+            if isinstance(v, Mapping) and v.get("source") == "braking_study"
+            and v.get("decel_ms2") is not None]
+    return pd.DataFrame(rows, columns=["vehicle_id", "decel_ms2", "v0_ms", "t_on", "t_stop"])
+
+
+def generated_braking_sample(scene: Mapping) -> np.ndarray:
+    """Decelerations (m/s^2, positive) the simulator drew for the braking study, read from a
+    ``scene.yaml`` mapping: the vehicles with ``source: braking_study`` (the simulator's
+    layout, see :func:`generated_braking_table`); else draws stored under ``braking_study``
+    (keys ``draws``, ``decel_ms2``, ``decelerations_ms2`` or ``samples``); else every vehicle
+    with ``profile: brake`` and a ``decel_ms2``."""
+    tab = generated_braking_table(scene)
+    if len(tab):
+        return tab["decel_ms2"].to_numpy(float)
+    spec = scene.get("spec", scene) if isinstance(scene, Mapping) else {}
+    bs = spec.get("braking_study") or scene.get("braking_study") or {}
+    if isinstance(bs, Mapping):
+        for key in ("draws", "decel_ms2", "decelerations_ms2", "samples", "decels_ms2"):
+            val = bs.get(key)
+            if isinstance(val, (list, tuple)) and val:
+                vals = [v.get("decel_ms2") if isinstance(v, Mapping) else v for v in val]
+                return np.asarray(vals, dtype=float)
+    vehicles: Iterable = spec.get("vehicles") or scene.get("vehicles") or []
+    brakes = [v for v in vehicles if isinstance(v, Mapping) and v.get("profile") == "brake"
+              and v.get("decel_ms2") is not None]
+    return np.asarray([v["decel_ms2"] for v in brakes], dtype=float)

@@ -1,0 +1,295 @@
+"""Helpers of the reviewer's report (``notebooks/90-report.ipynb``): gather a crossing's
+artefacts, summarise each stage's quality figures, and build the provenance table.
+
+Every function tolerates missing artefacts: it returns ``None`` (or an empty table) and the
+notebook says that the artefact is absent, so a report can be rendered at any stage of a
+crossing's processing.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+import pandas as pd
+
+from . import paths, provenance
+
+#: Stage notebooks rendered per crossing (``notebooks/<NN-stage>[.<clip>].html``).
+STAGES = [
+    ("05", "simulate-scene", False), ("10", "calibrate-camera", False),
+    ("20", "detect-vehicles", True), ("30", "track-vehicles", True),
+    ("40", "trajectories", True), ("45", "smoothing-sweep", False), ("50", "align-gnss", False),
+    ("60", "validate-simulation", False), ("70", "braking-events", False),
+    ("80", "braking-statistics", False),
+]
+
+
+def load_json(path: str | Path) -> dict | None:
+    """Parsed JSON file, or ``None`` when it does not exist."""
+    p = Path(path)
+    if not p.is_file():
+        return None
+    with open(p, encoding="utf-8") as f:
+        return json.load(f)
+
+
+def rel(path: str | Path) -> str:
+    """Path relative to the project root when possible (for display)."""
+    p = Path(path)
+    try:
+        return str(p.resolve().relative_to(paths.ROOT))
+    except ValueError:
+        return str(p)
+
+
+def artefacts(crossing: str, clips: Sequence[str]) -> dict[str, Path]:
+    """Every artefact the report may use, by name (existing or not)."""
+    a: dict[str, Path] = {
+        "params": paths.params_file(crossing),
+        "scene": paths.scene_file(crossing),
+        "calibration": paths.calibration_file(crossing),
+        "smoothing_sweep": paths.processed_file(crossing, "smoothing_sweep.csv"),
+        "smoothing_recommended": paths.processed_file(crossing, "smoothing.recommended.yaml"),
+        "gnss_alignment": paths.processed_file(crossing, "gnss_alignment.json"),
+        "validation": paths.processed_file(crossing, "validation.json"),
+        "events": paths.processed_file(crossing, "events.csv"),
+        "events_xlsx": paths.processed_file(crossing, "events.xlsx"),
+        "events_rejected": paths.processed_file(crossing, "events.rejected.csv"),
+        "summary": paths.processed_file(crossing, "summary.json"),
+    }
+    for c in clips:
+        a[f"video:{c}"] = paths.video_file(crossing, c)
+        a[f"truth:{c}"] = paths.truth_file(crossing, c)
+        a[f"detections:{c}"] = paths.detections_file(crossing, c)
+        a[f"tracks:{c}"] = paths.tracks_file(crossing, c)
+        a[f"kinematics:{c}"] = paths.kinematics_file(crossing, c)
+    return a
+
+
+def inventory(crossing: str, clips: Sequence[str]) -> pd.DataFrame:
+    """Table of the artefacts: name, path, present, size (kB)."""
+    rows = []
+    for name, p in artefacts(crossing, clips).items():
+        rows.append({"artefact": name, "path": rel(p), "present": p.is_file(),
+                     "size_kB": round(p.stat().st_size / 1024, 1) if p.is_file() else None})
+    return pd.DataFrame(rows)
+
+
+def missing_note(what: str, path: str | Path, stage: str = "") -> str:
+    """Markdown sentence for an absent artefact."""
+    s = f"*{what} not available: `{rel(path)}` does not exist"
+    return s + (f" (stage {stage} has not run or does not apply to this crossing).*" if stage
+                else ".*")
+
+
+# --------------------------------------------------------------------------------------------
+# calibration
+# --------------------------------------------------------------------------------------------
+
+def calibration_summary(crossing: str) -> dict | None:
+    """Key calibration-quality figures of ``calibration.json`` (``None`` if absent).
+
+    Returns ``{"headline": DataFrame, "methods": DataFrame, "residuals": DataFrame}``.
+    """
+    cal = load_json(paths.calibration_file(crossing))
+    if cal is None:
+        return None
+    wf = cal.get("world_frame") or {}
+    unc = cal.get("uncertainty") or {}
+    head = pd.DataFrame([
+        ("method", cal.get("method")),
+        ("control points", len(cal.get("residuals") or [])),
+        ("RMS residual [m]", cal.get("rms_m")),
+        ("RMS residual [px]", cal.get("rms_px")),
+        ("leave-one-out RMS [m]", cal.get("loo_rms_m")),
+        ("world frame", f"{wf.get('kind')} {wf.get('crs') or ''}".strip()),
+        ("lens model", "K + distortion" if cal.get("camera") else "none (pinhole homography)"),
+        ("image size [px]", cal.get("image_size")),
+        ("click sigma [px]", unc.get("click_sigma_px")),
+        ("survey sigma [m]", unc.get("survey_sigma_m")),
+    ], columns=["quantity", "value"])
+    head["value"] = head["value"].map(_fmt)
+    methods = pd.DataFrame([{"method": k, **{kk: vv for kk, vv in v.items()
+                                              if not isinstance(vv, (list, dict))}}
+                            for k, v in (cal.get("methods") or {}).items()])
+    res = pd.DataFrame(cal.get("residuals") or [])
+    return {"headline": head, "methods": methods, "residuals": res}
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, float):
+        return f"{v:.4g}" if math.isfinite(v) else str(v)
+    return str(v)
+
+
+# --------------------------------------------------------------------------------------------
+# tracking
+# --------------------------------------------------------------------------------------------
+
+def tracking_summary(crossing: str, clips: Sequence[str]) -> pd.DataFrame | None:
+    """Per clip: detections, tracks, median track duration, share of matched (detector-backed)
+    track samples, frames with at least one track; ``None`` when no tracks file exists."""
+    rows = []
+    for c in clips:
+        tf = paths.tracks_file(crossing, c)
+        if not tf.is_file():
+            continue
+        tr = pd.read_parquet(tf)
+        df = paths.detections_file(crossing, c)
+        n_det = len(pd.read_parquet(df, columns=["frame"])) if df.is_file() else None
+        dur = tr.groupby("track_id")["t"].agg(lambda t: t.max() - t.min()) if len(tr) else \
+            pd.Series(dtype=float)
+        rows.append({
+            "clip": c, "detections": n_det, "tracks": int(tr["track_id"].nunique()),
+            "track samples": len(tr),
+            "median track duration [s]": float(dur.median()) if len(dur) else None,
+            "tracks >= 1 s": int((dur >= 1.0).sum()),
+            "matched share [%]": 100 * float(tr["matched"].mean()) if len(tr) else None,
+            "frames with a track": int(tr["frame"].nunique()),
+        })
+    return pd.DataFrame(rows) if rows else None
+
+
+def mot_metrics_files(crossing: str, clips: Sequence[str]) -> list[Path]:
+    """MOT-metrics files written by the tracking stage, if any (``*mot*.json|csv`` in the
+    crossing's interim/processed folders)."""
+    out: list[Path] = []
+    for d in (paths.processed_dir(crossing), paths.interim_dir(crossing)):
+        if d.is_dir():
+            out += sorted(p for p in d.glob("*mot*") if p.suffix in (".json", ".csv"))
+    return out
+
+
+def table_from_file(path: Path) -> list[tuple[str, pd.DataFrame]]:
+    """Tables in a CSV or JSON file (JSON: see :func:`json_tables`)."""
+    if path.suffix == ".csv":
+        return [(path.name, pd.read_csv(path))]
+    return json_tables(load_json(path) or {}, path.name)
+
+
+def json_tables(obj: Any, title: str = "", max_depth: int = 3) -> list[tuple[str, pd.DataFrame]]:
+    """Readable tables of a JSON document of unknown layout: the scalar fields of each object
+    become a (field, value) table, lists of objects become one table each (recursively);
+    the ``provenance`` key is skipped (it has its own section)."""
+    out: list[tuple[str, pd.DataFrame]] = []
+
+    def walk(o: Any, name: str, depth: int) -> None:
+        if depth > max_depth:
+            return
+        if isinstance(o, Mapping):
+            scal = {k: v for k, v in o.items() if not isinstance(v, (Mapping, list))
+                    and k != "provenance"}
+            if scal:
+                out.append((name or "values", pd.DataFrame(
+                    [(k, _fmt(v)) for k, v in scal.items()], columns=["field", "value"])))
+            for k, v in o.items():
+                if k == "provenance" or not isinstance(v, (Mapping, list)):
+                    continue
+                walk(v, f"{name}.{k}" if name else k, depth + 1)
+        elif isinstance(o, list) and o and all(isinstance(x, Mapping) for x in o):
+            flat = pd.json_normalize(o, max_level=1)
+            flat = flat[[c for c in flat.columns
+                         if not flat[c].map(lambda v: isinstance(v, (list, dict))).any()]]
+            out.append((name, flat))
+
+    walk(obj, title, 0)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# provenance
+# --------------------------------------------------------------------------------------------
+
+def _artefact_provenance(p: Path) -> dict | None:
+    try:
+        if p.suffix == ".parquet":
+            return provenance.read_parquet_provenance(p)
+        if p.suffix == ".json":
+            d = load_json(p)
+            return d.get("provenance") if isinstance(d, Mapping) else None
+        side = p.with_name(p.stem.split(".")[0] + ".provenance.json")
+        if p.name.startswith("events") and side.is_file():
+            return load_json(side)
+    except Exception:  # unreadable provenance is reported as absent, never fatal
+        return None
+    return None
+
+
+def provenance_tables(crossing: str, clips: Sequence[str], hash_raw: bool = True) -> dict:
+    """Provenance of the report.
+
+    Returns
+    -------
+    dict
+        ``artefacts``: DataFrame (artefact, SHA-256, producing stage, git commit of the run);
+        ``raw_inputs``: DataFrame (every file under ``data/raw/<crossing>`` with SHA-256, when
+        ``hash_raw``); ``versions``: DataFrame of package versions; ``git``: dict.
+    """
+    rows = []
+    for name, p in artefacts(crossing, clips).items():
+        if not p.is_file() or name.startswith(("video:", "truth:")) or name == "scene":
+            continue
+        pr = _artefact_provenance(p) or {}
+        rows.append({"artefact": rel(p), "sha256": provenance.sha256(p)[:16] + "…",
+                     "stage": pr.get("stage", "—"),
+                     "git commit": ((pr.get("git") or {}).get("commit") or "—")[:10],
+                     "inputs hashed": len(pr.get("inputs") or {})})
+    raw = []
+    rd = paths.raw_dir(crossing)
+    if hash_raw and rd.is_dir():
+        for f in sorted(rd.rglob("*")):
+            if f.is_file():
+                raw.append({"file": rel(f), "size_kB": round(f.stat().st_size / 1024, 1),
+                            "sha256": provenance.sha256(f)})
+    vers = provenance.package_versions()
+    return {
+        "artefacts": pd.DataFrame(rows),
+        "raw_inputs": pd.DataFrame(raw, columns=["file", "size_kB", "sha256"]),
+        "versions": pd.DataFrame(sorted(vers.items()), columns=["package", "version"]),
+        "git": provenance.git_commit(),
+    }
+
+
+def stage_notebooks(crossing: str, clips: Sequence[str]) -> pd.DataFrame:
+    """The executed stage notebooks of the crossing (``.ipynb`` / ``.html``) that exist."""
+    d = paths.notebooks_out_dir(crossing)
+    rows = []
+    for nn, name, per_clip in STAGES:
+        stems = [f"{nn}-{name}.{c}" for c in clips] if per_clip else [f"{nn}-{name}"]
+        for s in stems:
+            for ext in (".html", ".ipynb"):
+                p = d / f"{s}{ext}"
+                if p.is_file():
+                    rows.append({"stage": s, "file": rel(p)})
+    return pd.DataFrame(rows, columns=["stage", "file"])
+
+
+def format_interval(iv: Any, digits: int = 2, negate: bool = False) -> str:
+    """``"low .. high"`` of an interval dict (or its 'not computed' string)."""
+    if not isinstance(iv, Mapping):
+        return str(iv)
+    lo, hi = iv["low"], iv["high"]
+    if negate:
+        lo, hi = -hi, -lo
+    return f"{lo:.{digits}f} .. {hi:.{digits}f}"
+
+
+def md_table(df: pd.DataFrame, floatfmt: str = ".3g") -> str:
+    """DataFrame as a Markdown table (no extra dependency: ``tabulate`` is not required)."""
+    if df is None or len(df) == 0:
+        return "*(empty)*"
+
+    def cell(v):
+        if isinstance(v, (float, np.floating)):
+            return "—" if not np.isfinite(v) else format(float(v), floatfmt)
+        return "—" if v is None else str(v).replace("|", "\\|")
+
+    head = "| " + " | ".join(map(str, df.columns)) + " |"
+    sep = "|" + "---|" * len(df.columns)
+    body = ["| " + " | ".join(cell(v) for v in r) + " |" for r in df.itertuples(index=False)]
+    return "\n".join([head, sep] + body)

@@ -1,0 +1,442 @@
+"""Synthetic crossing generator: scene spec -> rendered video + exact truth + GNSS + control
+points (the raw-data contract of every later stage).
+
+Usage::
+
+    python -m lib.simulate SPEC.yaml --out data/raw/<name> [--force]
+
+``SPEC.yaml`` is a bare spec (top-level ``name, seed, duration_s, ...``) or a params file with
+the spec under ``scene``. Output folder (written atomically as a whole: built in a temporary
+folder beside it, then renamed; an existing folder is refused unless ``--force``)::
+
+    videos/cam1.mp4               H.264 (libx264, yuv420p), PTS = true frame times (1/90000 s)
+    videos/cam1.timestamps.csv    frame,t  (frame = index of the decoded frame in the file)
+    truth/cam1.csv                frame,t,vehicle_id,cls,x,y,antenna_x,antenna_y,heading,s,v,a,
+                                  x1,y1,x2,y2,visibility,phase
+    calibration/points.csv        point_id,u,v,x,y,lat,lon,h  (u,v with click noise)
+    gnss/<vehicle_id>.nmea        20 Hz GGA + RMC of the roof antenna (vehicles with gnss: true)
+    scene.yaml                    filled spec + true camera {K, R, t, dist, image_size} + markers
+                                  + vehicles (evaluation only)
+
+World frame: the local ENU frame at ``geodetic_origin`` (x = east = main-road axis, y = north,
+z up, metres); see :mod:`lib.simulate.scene` for lanes and :mod:`lib.simulate.camera` for the
+camera placement.
+
+Submodules: ``spec`` (schema, validation, :class:`SpecError`), ``camera`` (true pinhole camera,
+projection, road-plane homography), ``kinematics`` (analytic profiles), ``scene`` (road, lanes,
+vehicles, braking-study scheduling, markers), ``render`` (OpenCV renderer), ``nmea`` (GGA/RMC
+writer), ``preview`` (figures for notebook 05), ``shipped`` (writes the shipped params files).
+"""
+from __future__ import annotations
+
+import datetime as dt
+import math
+import os
+import shutil
+import sys
+import tempfile
+import time
+from fractions import Fraction
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import yaml
+
+from .. import paths
+from ..geodesy import LocalFrame
+from . import kinematics, nmea
+from .camera import Camera
+from .render import Renderer
+from .scene import DIMS, Road, Vehicle, build_vehicles, choose_markers
+from .spec import SCENE_SCHEMA, SpecError, load_spec, validate_spec
+
+__all__ = ["SpecError", "SCENE_SCHEMA", "Scene", "build_scene", "load_spec", "validate_spec",
+           "simulate", "frame_times", "Camera", "kinematics", "TRUTH_COLUMNS", "CLIP",
+           "VideoWriter", "params_for", "gnss_section"]
+
+CLIP = "cam1"
+TRUTH_COLUMNS = ["frame", "t", "vehicle_id", "cls", "x", "y", "antenna_x", "antenna_y",
+                 "heading", "s", "v", "a", "x1", "y1", "x2", "y2", "visibility", "phase"]
+GNSS_RATE_HZ = 20
+
+
+def frame_times(spec: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Nominal frame times ``k / fps`` (s) over ``duration_s`` and the keep mask (frames not
+    dropped; frame 0 is never dropped so that t is measured from the first frame)."""
+    fps = float(spec["fps"])
+    n = int(math.floor(spec["duration_s"] * fps + 1e-9))
+    n = max(n, 1)
+    t = np.arange(n) / fps
+    keep = np.ones(n, bool)
+    p = spec["frame_drop_prob"]
+    if p > 0:
+        keep = np.random.default_rng([spec["seed"], 2]).random(n) >= p
+        keep[0] = True
+    return t, keep
+
+
+class Scene:
+    """A built scene: camera, road, vehicles, markers and (lazily) the renderer."""
+
+    def __init__(self, spec: dict, source: str = "<spec>", prefix: str = ""):
+        self.spec = spec
+        self.source = source
+        self.camera = Camera.from_spec(spec["camera"], spec["resolution"])
+        self.road = Road(spec["road"])
+        self.vehicles: list[Vehicle] = build_vehicles(spec, self.road, source, prefix)
+        o = spec["geodetic_origin"]
+        self.frame = LocalFrame.enu(o["lat"], o["lon"], o["h"])
+        self._renderer: Renderer | None = None
+        # markers avoid trees: build a static occluder test from a marker-less renderer
+        probe = Renderer(spec, self.camera, self.road, np.zeros((0, 2)))
+        smask = probe.static_mask()
+        w, h = self.camera.image_size
+
+        def blocked(uv):
+            iu = np.clip(uv[:, 0].astype(int), 0, w - 1)
+            iv = np.clip(uv[:, 1].astype(int), 0, h - 1)
+            r = max(3, int(0.01 * w))
+            out = np.zeros(len(uv), bool)
+            for du in (-r, 0, r):
+                for dv in (-r, 0, r):
+                    out |= smask[np.clip(iv + dv, 0, h - 1), np.clip(iu + du, 0, w - 1)]
+            return out
+
+        avoid = []
+        zx = spec["road"]["zebra_x_m"]
+        if zx is not None:
+            avoid.append((zx - 2.5, zx + 2.5))
+        sx = spec["road"]["stop_line_x_m"]
+        if sx is not None:
+            avoid.append((sx - 1.0, sx + 1.0))
+        try:
+            self.markers = choose_markers(self.road, self.camera, spec["road"]["n_markers"],
+                                          blocked, avoid)
+        except SpecError as exc:
+            raise SpecError(f"{source}: {prefix + '.' if prefix else ''}{exc}") from None
+        self.marker_uv = self.camera.project(self.markers)
+
+    @property
+    def renderer(self) -> Renderer:
+        if self._renderer is None:
+            self._renderer = Renderer(self.spec, self.camera, self.road, self.markers)
+        return self._renderer
+
+    def states(self, t: np.ndarray) -> dict[str, dict]:
+        """``{vehicle_id: state arrays}`` at times ``t`` (see :meth:`Vehicle.state`)."""
+        return {v.vid: v.state(t) for v in self.vehicles}
+
+    def frames(self, t: np.ndarray):
+        """Yield ``(k, t_k, frame BGR uint8, truth rows)`` for the given times."""
+        st = self.states(t)
+        R = self.renderer
+        for k, tk in enumerate(t):
+            present = [(v, st[v.vid]) for v in self.vehicles if st[v.vid]["present"][k]]
+            states = [(v, s["x"][k], s["y"][k], s["heading"][k]) for v, s in present]
+            img, boxes = R.render(states)
+            rows = []
+            for (v, s), b in zip(present, boxes):
+                if b is None:
+                    continue
+                rows.append({"t": float(tk), "vehicle_id": v.vid, "cls": v.cls,
+                             "x": s["x"][k], "y": s["y"][k], "antenna_x": s["antenna_x"][k],
+                             "antenna_y": s["antenna_y"][k], "heading": s["heading"][k],
+                             "s": s["s"][k], "v": s["v"][k], "a": s["a"][k],
+                             "x1": b["x1"], "y1": b["y1"], "x2": b["x2"], "y2": b["y2"],
+                             "visibility": b["visibility"], "phase": s["phase"][k]})
+            yield k, float(tk), img, rows
+
+    def points_table(self, rng: np.random.Generator | None = None) -> pd.DataFrame:
+        """Control points: ``point_id,u,v,x,y,lat,lon,h`` (u, v with click noise)."""
+        if rng is None:
+            rng = np.random.default_rng([self.spec["seed"], 6])
+        sig = self.spec["noise"]["click_sigma_px"]
+        uv = self.marker_uv + rng.normal(0, sig, self.marker_uv.shape)
+        lat, lon, h = self.frame.to_wgs84(self.markers[:, 0], self.markers[:, 1],
+                                          np.zeros(len(self.markers)))
+        return pd.DataFrame({"point_id": [f"P{i + 1:02d}" for i in range(len(self.markers))],
+                             "u": uv[:, 0], "v": uv[:, 1], "x": self.markers[:, 0],
+                             "y": self.markers[:, 1], "lat": lat, "lon": lon, "h": h})
+
+    def start_utc(self) -> dt.datetime:
+        s = self.spec["start_utc"].replace("Z", "+00:00")
+        t = dt.datetime.fromisoformat(s)
+        if t.tzinfo is None:
+            t = t.replace(tzinfo=dt.timezone.utc)
+        return t.astimezone(dt.timezone.utc)
+
+    def gnss_lines(self, veh: Vehicle, rng: np.random.Generator) -> list[str]:
+        """NMEA sentences (GGA + RMC at 20 Hz) of a vehicle's roof antenna over its time on
+        the road (clipped to [-30 s, duration + 30 s] of video time)."""
+        off = self.spec["noise"]["gnss_clock_offset_s"]
+        sig = self.spec["noise"]["gnss_sigma_m"]
+        dur = self.spec["duration_s"]
+        t0 = max(veh.motion.t_enter, -30.0)
+        t1 = min(veh.t_exit(), dur + 30.0)
+        k0 = math.ceil((t0 + off) * GNSS_RATE_HZ - 1e-9)
+        k1 = math.floor((t1 + off) * GNSS_RATE_HZ + 1e-9)
+        ks = np.arange(k0, k1 + 1)
+        u = ks / GNSS_RATE_HZ              # GNSS (UTC) seconds since start_utc
+        tv = u - off                        # video time of each epoch
+        st = veh.state(tv)
+        n = len(tv)
+        ex, ey, ez = (rng.normal(0, sig, n) for _ in range(3))
+        z = np.full(n, veh.dims[2]) + ez
+        lat, lon, h = self.frame.to_wgs84(st["antenna_x"] + ex, st["antenna_y"] + ey, z)
+        start = self.start_utc()
+        lines = []
+        for i in range(n):
+            T = start + dt.timedelta(microseconds=int(ks[i]) * (1_000_000 // GNSS_RATE_HZ))
+            lines.append(nmea.gga(T, lat[i], lon[i], h[i]))
+            lines.append(nmea.rmc(T, lat[i], lon[i], st["v"][i],
+                                  nmea.course_from_heading(st["heading"][i])))
+        return lines
+
+    def scene_dict(self, n_frames: int, n_kept: int) -> dict:
+        """Content of scene.yaml (evaluation only)."""
+        vs = []
+        for v in self.vehicles:
+            m = v.motion
+            vs.append({"id": v.vid, "cls": v.cls, "dims_m": list(v.dims), "road": v.lane.road,
+                       "lane": int(v.lane.index), "source": v.source, "gnss": bool(v.gnss),
+                       "antenna_m": list(v.antenna), "antenna_height_m": float(v.dims[2]),
+                       "color_bgr": list(v.color), "t_enter": float(m.t_enter),
+                       "segments": [{"t0": float(a), "s0": float(b), "v0": float(c),
+                                     "a0": float(d), "jerk": float(e), "phase": f}
+                                    for a, b, c, d, e, f in zip(m.t0, m.s0, m.v0, m.a0, m.j,
+                                                                m.phase)],
+                       "lane_p0": v.lane.p0.tolist(), "lane_dir": v.lane.d.tolist(),
+                       "lane_length_m": float(v.lane.length),
+                       **{k: (float(x) if isinstance(x, (float, np.floating)) else x)
+                          for k, x in v.meta.items()}})
+        return {
+            "note": "simulator truth for evaluation only; no stage may read it to do its job",
+            "spec": self.spec,
+            "camera": self.camera.to_dict(),
+            "world_frame": self.frame.to_dict(),
+            "markers": [{"point_id": f"P{i + 1:02d}", "x": float(p[0]), "y": float(p[1]),
+                         "u": float(q[0]), "v": float(q[1])}
+                        for i, (p, q) in enumerate(zip(self.markers, self.marker_uv))],
+            "homography_world_to_image": self.camera.homography().tolist(),
+            "vehicles": vs,
+            "frames": {"nominal": int(n_frames), "kept": int(n_kept),
+                       "fps": float(self.spec["fps"])},
+            "gnss": {"rate_hz": GNSS_RATE_HZ, "start_utc": self.spec["start_utc"],
+                     "clock_offset_s": float(self.spec["noise"]["gnss_clock_offset_s"]),
+                     "clock_offset_meaning": "NMEA UTC = start_utc + video t + clock_offset_s",
+                     "geoid_separation_m": 0.0},
+        }
+
+
+def build_scene(spec: dict | str | os.PathLike, source: str | None = None) -> Scene:
+    """Build a :class:`Scene` from a spec dict (validated here) or a spec/params file."""
+    if isinstance(spec, (str, os.PathLike)):
+        s, params = load_spec(spec)
+        return Scene(s, str(spec), "scene" if params else "")
+    s = validate_spec(spec, source or "<spec>")
+    return Scene(s, source or "<spec>")
+
+
+class VideoWriter:
+    """H.264 writer (PyAV, libx264, yuv420p) with PTS = true frame times (time base 1/90000).
+
+    x264 runs single-threaded by default: its threaded modes (sliced/frame threads with
+    lookahead threads) were observed to give run-to-run different bitstreams, which breaks the
+    "same spec + seed -> identical frames" guarantee; on 2 busy cores it is no slower.
+    """
+
+    def __init__(self, path: Path, size, fps: float, crf: int = 20, preset: str = "veryfast",
+                 threads: int = 1, x264_params: str | None = None):
+        import av
+        import cv2
+
+        self._cv2 = cv2
+        self.path = path
+        self.c = av.open(str(path), "w", format="mp4")
+        rate = Fraction(fps).limit_denominator(1001)
+        self.s = self.c.add_stream("libx264", rate=rate)
+        self.s.width, self.s.height = int(size[0]), int(size[1])
+        self.s.pix_fmt = "yuv420p"
+        self.tb = Fraction(1, 90000)
+        self.s.codec_context.time_base = self.tb
+        self.s.time_base = self.tb
+        opts = {"crf": str(crf), "preset": preset}
+        if x264_params is None:
+            x264_params = os.environ.get("SIM_X264_PARAMS", "")
+        if x264_params:
+            opts["x264-params"] = x264_params
+        self.s.options = opts
+        self.s.codec_context.thread_count = threads
+        self._av = av
+
+    def write(self, img: np.ndarray, t: float) -> None:
+        yuv = self._cv2.cvtColor(img, self._cv2.COLOR_BGR2YUV_I420)
+        f = self._av.VideoFrame.from_ndarray(yuv, format="yuv420p")
+        f.pts = int(round(t * 90000))
+        f.time_base = self.tb
+        for p in self.s.encode(f):
+            self.c.mux(p)
+
+    def close(self) -> None:
+        for p in self.s.encode():
+            self.c.mux(p)
+        self.c.close()
+
+
+def _yaml_dump(obj: Any) -> str:
+    def conv(o):
+        if isinstance(o, dict):
+            return {str(k): conv(v) for k, v in o.items()}
+        if isinstance(o, (list, tuple)):
+            return [conv(v) for v in o]
+        if isinstance(o, np.generic):
+            return o.item()
+        if isinstance(o, np.ndarray):
+            return conv(o.tolist())
+        return o
+    return yaml.safe_dump(conv(obj), sort_keys=False, default_flow_style=None, width=100)
+
+
+def params_for(spec_raw: dict, name: str, scene: "Scene | None" = None) -> dict:
+    """A ready-to-run params mapping for a simulated crossing: ``crossing, clips, scene,
+    calibration`` and, when ``lib/schemas/gnss.json`` exists and the scene has GNSS cars,
+    ``gnss: {files, video_start_utc, lever_arm}``."""
+    p: dict[str, Any] = {"crossing": name, "clips": [CLIP],
+                         "description": f"synthetic scene {name} (lib.simulate)",
+                         "scene": spec_raw,
+                         "calibration": {"points_file": "calibration/points.csv", "world": "xy"}}
+    p.update(gnss_section(scene.spec if scene else validate_spec(dict(spec_raw)),
+                          scene.vehicles if scene else None))
+    return p
+
+
+def gnss_section(spec: dict, vehicles: list | None = None) -> dict:
+    """``{"gnss": {...}}`` for a spec with GNSS cars (empty when none or no gnss schema)."""
+    gn = Path(__file__).resolve().parents[1] / "schemas" / "gnss.json"
+    if not gn.is_file():
+        return {}
+    import json
+
+    props = json.loads(gn.read_text()).get("properties", {})
+    if vehicles is None:
+        vehicles = build_vehicles(spec, Road(spec["road"]))
+    cars = [v for v in vehicles if v.gnss]
+    if not cars:
+        return {}
+    g: dict[str, Any] = {}
+    if "files" in props:
+        g["files"] = [f"gnss/{v.vid}.nmea" for v in cars]
+    if "video_start_utc" in props:
+        g["video_start_utc"] = spec["start_utc"]
+    if "lever_arm" in props:
+        g["lever_arm"] = {"along_m": float(cars[0].antenna[0]),
+                          "across_m": float(cars[0].antenna[1])}
+    return {"gnss": g}
+
+
+def simulate(spec: dict | str | os.PathLike, out: str | os.PathLike | None = None,
+             force: bool = False, write_params: bool | str | os.PathLike = True,
+             verbose: bool = False) -> Path:
+    """Render a scene and write its raw folder.
+
+    Parameters
+    ----------
+    spec : dict or path
+        Spec mapping (bare) or a bare-spec / params YAML file.
+    out : path, optional
+        Raw folder to create (default ``data/raw/<name>``).
+    force : bool
+        Replace an existing raw folder.
+    write_params : bool or path
+        For a bare spec, write ``params/<name>.yaml`` (or the given path) when absent.
+    verbose : bool
+        Print progress and timing to stderr.
+
+    Returns
+    -------
+    Path
+        The raw folder.
+    """
+    t_start = time.perf_counter()
+    raw_spec, params = None, None
+    if isinstance(spec, (str, os.PathLike)):
+        src = str(spec)
+        with open(spec, encoding="utf-8") as f:
+            raw = yaml.safe_load(f) or {}
+        s, params = load_spec(spec)
+        raw_spec = dict(raw["scene"]) if params else dict(raw)
+        sc = Scene(s, src, "scene" if params else "")
+    else:
+        raw_spec = dict(spec)
+        sc = build_scene(spec)
+    name = sc.spec["name"]
+    raw_spec["name"] = name
+    out = Path(out) if out is not None else paths.raw_dir(name)
+    if out.is_dir() and not any(out.iterdir()):
+        out.rmdir()  # an empty folder (e.g. pre-created by a workflow) holds no raw data
+    if out.exists() and not force:
+        raise FileExistsError(f"{out}: raw folder exists; raw data is immutable (use --force "
+                              "to replace it)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    try:
+        _write_raw(sc, tmp, verbose)
+        if out.exists():
+            old = out.parent / f".{out.name}.old-{os.getpid()}"
+            os.rename(out, old)
+            os.rename(tmp, out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.rename(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if params is None and write_params:
+        pf = paths.params_file(name) if write_params is True else Path(write_params)
+        if not pf.exists():
+            from ..provenance import write_text
+
+            write_text(pf, "# written by lib.simulate from a bare spec; edit freely\n"
+                       + _yaml_dump(params_for(raw_spec, name, sc)))
+    if verbose:
+        print(f"lib.simulate: {name}: wrote {out} in {time.perf_counter() - t_start:.1f} s",
+              file=sys.stderr)
+    return out
+
+
+def _write_raw(sc: Scene, d: Path, verbose: bool = False) -> None:
+    spec = sc.spec
+    for sub in ("videos", "truth", "calibration", "gnss"):
+        (d / sub).mkdir(parents=True, exist_ok=True)
+    t_all, keep = frame_times(spec)
+    t = t_all[keep]
+    vw = VideoWriter(d / "videos" / f"{CLIP}.mp4", spec["resolution"], spec["fps"],
+                     spec["noise"]["crf"])
+    rows: list[dict] = []
+    t0 = time.perf_counter()
+    try:
+        for k, tk, img, fr in sc.frames(t):
+            vw.write(img, tk)
+            for r in fr:
+                r["frame"] = k
+            rows.extend(fr)
+            if verbose and k % 250 == 0:
+                print(f"  frame {k}/{len(t)} ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+    finally:
+        vw.close()
+    pd.DataFrame({"frame": np.arange(len(t)), "t": t}).to_csv(
+        d / "videos" / f"{CLIP}.timestamps.csv", index=False)
+    truth = pd.DataFrame(rows, columns=TRUTH_COLUMNS)
+    truth = truth.astype({"frame": "int64"})
+    truth.to_csv(d / "truth" / f"{CLIP}.csv", index=False)
+    sc.points_table().to_csv(d / "calibration" / "points.csv", index=False)
+    grng = np.random.default_rng([spec["seed"], 7])
+    for v in sc.vehicles:
+        if v.gnss:
+            lines = sc.gnss_lines(v, grng)
+            with open(d / "gnss" / f"{v.vid}.nmea", "w", encoding="ascii", newline="") as f:
+                f.write("\r\n".join(lines) + "\r\n")
+    with open(d / "scene.yaml", "w", encoding="utf-8") as f:
+        f.write(_yaml_dump(sc.scene_dict(len(t_all), len(t))))

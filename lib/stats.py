@@ -1,0 +1,496 @@
+"""Descriptive statistics, intervals, normality tests and threshold comparisons of a braking
+sample (decelerations as positive numbers, m/s^2).
+
+The reference study reports decelerations as negative accelerations (mean -2.89 m/s^2); this
+module works with positive decelerations (``*_decel_ms2`` columns) and reports show the study's
+sign where they compare with it.
+
+Intervals
+---------
+central interval
+    ``mean +/- z sd`` with ``z = 1.96`` (the study's "95 % of drivers" statement; it treats the
+    sample mean and sd as the population's).
+empirical quantiles
+    ``numpy.quantile`` (linear interpolation, type 7) at 2.5 % and 97.5 %.
+bootstrap CI of the mean
+    ``scipy.stats.bootstrap`` (BCa, 9999 resamples, seeded ``numpy.random.Generator``).
+normal tolerance interval
+    ``mean +/- k sd`` with ``k`` such that the interval covers at least ``coverage`` (95 %) of
+    the population with confidence ``confidence`` (95 %); the defensible "covers 95 % of
+    drivers" statement for small n. ``method="howe"`` (default) is Howe's (1969)
+    approximation ``k = sqrt((n - 1)(1 + 1/n) z_{(1+p)/2}^2 / chi2_{1-gamma, n-1})``, which
+    reproduces the usual published tables to the third decimal (n = 30, 95/95: 2.549);
+    ``method="exact"`` solves the exact two-sided condition (Odeh 1978) by numerical
+    integration and is slightly larger (n = 30: 2.555).
+
+Normality
+---------
+Shapiro-Wilk (``scipy.stats.shapiro``), Anderson-Darling (``statsmodels...normal_ad``, mean and
+sd estimated) and Lilliefors (``statsmodels...lilliefors``), at ``alpha`` (0.05). With fewer than
+3 values no test is computed and the verdict says so.
+"""
+from __future__ import annotations
+
+import math
+import warnings
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+#: Thresholds experts compare ordinary braking with (m/s^2, positive decelerations).
+DEFAULT_THRESHOLDS = [
+    {"name": "half of the UN ECE R13-H minimum MFDD (5.8 / 2)", "value": 2.9},
+    {"name": "half of a car's braking capability (about 8 / 2)", "value": 4.0},
+    {"name": "perceived-safe band", "low": 3.8, "high": 4.8},
+]
+
+NOT_COMPUTED_N3 = "not computed (n < 3)"
+
+#: The reference study's Table 6 (signed accelerations, m/s^2).
+STUDY_TABLE6 = {"n": 30, "mean": -2.89, "sd": 0.22, "central_low": -3.33, "central_high": -2.46,
+                "shapiro_W": 0.9561, "shapiro_p": 0.2451}
+
+
+class StatsError(ValueError):
+    """Bad input to the statistics stage."""
+
+
+def _clean(x: Iterable[float]) -> np.ndarray:
+    a = np.asarray(list(x) if not isinstance(x, np.ndarray) else x, dtype=float).ravel()
+    return a[np.isfinite(a)]
+
+
+# --------------------------------------------------------------------------------------------
+# tolerance factor
+# --------------------------------------------------------------------------------------------
+
+def tolerance_factor(n: int, coverage: float = 0.95, confidence: float = 0.95,
+                     method: str = "howe") -> float:
+    """Two-sided normal tolerance factor ``k`` (interval ``mean +/- k sd``).
+
+    Parameters
+    ----------
+    n : int
+        Sample size (>= 2).
+    coverage : float
+        Population proportion ``p`` to cover (0..1).
+    confidence : float
+        Confidence level ``gamma`` (0..1).
+    method : {"howe", "exact"}
+        Howe's approximation (matches published tables, e.g. 2.549 for n = 30, 95/95) or the
+        exact factor from numerical integration.
+
+    Returns
+    -------
+    float
+    """
+    from scipy import integrate, optimize, stats
+
+    if n < 2:
+        raise StatsError(f"tolerance factor needs n >= 2, got n = {n}")
+    if not (0 < coverage < 1 and 0 < confidence < 1):
+        raise StatsError("coverage and confidence must lie strictly between 0 and 1")
+    nu = n - 1
+    z = stats.norm.ppf((1 + coverage) / 2)
+    if method == "howe":
+        chi = stats.chi2.ppf(1 - confidence, nu)
+        return float(math.sqrt(nu * (1 + 1 / n) * z * z / chi))
+    if method != "exact":
+        raise StatsError(f"stats.tolerance_method: unknown method {method!r} (howe | exact)")
+
+    def r_of(x: float) -> float:  # half-width (in sigma) covering `coverage` around x
+        return optimize.brentq(lambda r: stats.norm.cdf(x + r) - stats.norm.cdf(x - r) - coverage,
+                               0.0, x + 20.0)
+
+    sd_mean = 1 / math.sqrt(n)
+
+    def conf(k: float) -> float:
+        f = lambda x: stats.chi2.sf(nu * r_of(x) ** 2 / k ** 2, nu) * 2 * stats.norm.pdf(x, 0, sd_mean)
+        return integrate.quad(f, 0, 12 * sd_mean, limit=200, epsabs=1e-12)[0]
+
+    k0 = tolerance_factor(n, coverage, confidence, "howe")
+    return float(optimize.brentq(lambda k: conf(k) - confidence, 0.5 * k0, 2.0 * k0, xtol=1e-10))
+
+
+# --------------------------------------------------------------------------------------------
+# normality
+# --------------------------------------------------------------------------------------------
+
+def normality(x: Sequence[float], alpha: float = 0.05) -> dict:
+    """Shapiro-Wilk, Anderson-Darling and Lilliefors tests and a plain-language verdict.
+
+    Returns
+    -------
+    dict
+        ``{"n", "alpha", "shapiro": {"W", "p"}, "anderson_darling": {"A2", "p"},
+        "lilliefors": {"D", "p"}, "rejected_by": [...], "verdict": str, "computed": bool}``;
+        with n < 3 every test entry is the string ``"not computed (n < 3)"``.
+    """
+    from scipy import stats as sst
+    from statsmodels.stats.diagnostic import lilliefors, normal_ad
+
+    a = _clean(x)
+    n = len(a)
+    out: dict[str, Any] = {"n": n, "alpha": alpha}
+    if n < 3:
+        for k in ("shapiro", "anderson_darling", "lilliefors"):
+            out[k] = NOT_COMPUTED_N3
+        out.update(rejected_by=[], computed=False,
+                   verdict=f"Normality {NOT_COMPUTED_N3}: with {n} value(s) no normality test "
+                           "is possible; collect more braking events.")
+        return out
+    if np.ptp(a) == 0:
+        for k in ("shapiro", "anderson_darling", "lilliefors"):
+            out[k] = "not computed (all values equal)"
+        out.update(rejected_by=[], computed=False,
+                   verdict="Normality not computed: all values are equal.")
+        return out
+    sw = sst.shapiro(a)
+    out["shapiro"] = {"W": float(sw.statistic), "p": float(sw.pvalue)}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        A2, p_ad = normal_ad(a)
+        if n >= 4:
+            D, p_l = lilliefors(a, dist="norm", pvalmethod="table")
+            out["lilliefors"] = {"D": float(D), "p": float(p_l)}
+        else:
+            out["lilliefors"] = "not computed (n < 4)"
+    out["anderson_darling"] = {"A2": float(A2), "p": float(p_ad)}
+    names = {"shapiro": "Shapiro-Wilk", "anderson_darling": "Anderson-Darling",
+             "lilliefors": "Lilliefors"}
+    rej = [names[k] for k in names if isinstance(out[k], dict) and out[k]["p"] < alpha]
+    out["rejected_by"] = rej
+    out["computed"] = True
+    sw_txt = f"Shapiro-Wilk W = {sw.statistic:.4f}, p = {sw.pvalue:.4f}"
+    if not rej:
+        out["verdict"] = (f"Consistent with a normal distribution: no test rejects normality at "
+                          f"alpha = {alpha} ({sw_txt}). A normal model of the sample is "
+                          "defensible (absence of evidence, not proof)." +
+                          (" With n < 20 the tests have little power." if n < 20 else ""))
+    elif len(rej) == len([k for k in names if isinstance(out[k], dict)]):
+        out["verdict"] = (f"Not normal: every test rejects normality at alpha = {alpha} "
+                          f"({sw_txt}); prefer the empirical quantiles to mean +/- 1.96 sd.")
+    else:
+        out["verdict"] = (f"Doubtful normality: rejected by {', '.join(rej)} at alpha = {alpha} "
+                          f"({sw_txt}); report the empirical quantiles beside the normal-model "
+                          "intervals.")
+    out["shapiro_verdict"] = "normal" if sw.pvalue >= alpha else "not normal"
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# descriptive statistics and intervals
+# --------------------------------------------------------------------------------------------
+
+def describe(x: Sequence[float], z: float = 1.96, coverage: float = 0.95,
+             confidence: float = 0.95, tolerance_method: str = "howe",
+             n_bootstrap: int = 9999, seed: int = 12345, alpha: float = 0.05) -> dict:
+    """All summary statistics of one quantity.
+
+    Parameters
+    ----------
+    x : sequence of float
+        Decelerations, m/s^2 (positive); NaNs are dropped.
+    z : float
+        Multiplier of the central interval ``mean +/- z sd``.
+    coverage, confidence : float
+        Of the tolerance interval and the bootstrap CI (``confidence``).
+    tolerance_method : {"howe", "exact"}
+    n_bootstrap : int
+        Bootstrap resamples.
+    seed : int
+        Seed of the ``numpy.random.Generator`` used by the bootstrap.
+    alpha : float
+        Significance level of the normality tests.
+
+    Returns
+    -------
+    dict
+        Keys ``n, mean, sd, se, min, median, max, central_interval, empirical_quantiles,
+        bootstrap_ci_mean, tolerance_interval, normality``; entries that need more values are
+        the string ``"not computed (n < k)"``.
+    """
+    from scipy import stats as sst
+
+    a = _clean(x)
+    n = len(a)
+    out: dict[str, Any] = {"n": n}
+    if n == 0:
+        for k in ("mean", "sd", "se", "min", "median", "max"):
+            out[k] = None
+        for k in ("central_interval", "empirical_quantiles", "bootstrap_ci_mean",
+                  "tolerance_interval"):
+            out[k] = "not computed (n = 0)"
+        out["normality"] = normality(a, alpha)
+        return out
+    mean = float(a.mean())
+    sd = float(a.std(ddof=1)) if n >= 2 else float("nan")
+    out.update(mean=mean, sd=sd if n >= 2 else None,
+               se=sd / math.sqrt(n) if n >= 2 else None, min=float(a.min()),
+               median=float(np.median(a)), max=float(a.max()))
+    if n >= 2:
+        out["central_interval"] = {"low": mean - z * sd, "high": mean + z * sd, "z": z}
+        q = np.quantile(a, [0.025, 0.975])
+        out["empirical_quantiles"] = {"q025": float(q[0]), "q975": float(q[1]),
+                                      "method": "linear (type 7)"}
+        k = tolerance_factor(n, coverage, confidence, tolerance_method)
+        out["tolerance_interval"] = {"low": mean - k * sd, "high": mean + k * sd, "k": k,
+                                     "coverage": coverage, "confidence": confidence,
+                                     "method": tolerance_method}
+        if np.ptp(a) > 0:
+            rng = np.random.default_rng(seed)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                res = sst.bootstrap((a,), np.mean, confidence_level=confidence,
+                                    n_resamples=n_bootstrap, method="BCa", rng=rng)
+            lo, hi = float(res.confidence_interval.low), float(res.confidence_interval.high)
+            if not (np.isfinite(lo) and np.isfinite(hi)):  # BCa degenerate -> percentile
+                rng = np.random.default_rng(seed)
+                res = sst.bootstrap((a,), np.mean, confidence_level=confidence,
+                                    n_resamples=n_bootstrap, method="percentile", rng=rng)
+                lo, hi = float(res.confidence_interval.low), float(res.confidence_interval.high)
+            out["bootstrap_ci_mean"] = {"low": lo, "high": hi, "confidence": confidence,
+                                        "n_resamples": n_bootstrap, "seed": seed,
+                                        "method": "BCa"}
+        else:
+            out["bootstrap_ci_mean"] = {"low": mean, "high": mean, "confidence": confidence,
+                                        "n_resamples": 0, "seed": seed,
+                                        "method": "degenerate (all values equal)"}
+    else:
+        for k in ("central_interval", "empirical_quantiles", "bootstrap_ci_mean",
+                  "tolerance_interval"):
+            out[k] = "not computed (n < 2)"
+    out["normality"] = normality(a, alpha)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# thresholds
+# --------------------------------------------------------------------------------------------
+
+def thresholds_table(x: Sequence[float], thresholds: Sequence[Mapping] = DEFAULT_THRESHOLDS,
+                     alpha: float = 0.05) -> list[dict]:
+    """Compare a sample with expert thresholds.
+
+    For a single value ``value``: share of drivers above it (with a Wilson 95 % interval),
+    a one-sample t test of ``H0: mean = value`` (two-sided p, and one-sided p for
+    ``mean < value``) and a Wilcoxon signed-rank test of the median against it.
+    For a band ``low``-``high``: share below, inside and above, and t tests against both ends.
+
+    Returns a list of dicts (one per threshold); tests need n >= 2 (t) / n >= 1 non-zero
+    difference (Wilcoxon) and are the string ``"not computed (n < 2)"`` otherwise.
+    """
+    from scipy import stats as sst
+    from statsmodels.stats.proportion import proportion_confint
+
+    a = _clean(x)
+    n = len(a)
+    rows = []
+
+    def ttest(val: float) -> dict | str:
+        if n < 2 or np.ptp(a) == 0:
+            return "not computed (n < 2)" if n < 2 else "not computed (all values equal)"
+        r2 = sst.ttest_1samp(a, val)
+        rl = sst.ttest_1samp(a, val, alternative="less")
+        return {"t": float(r2.statistic), "p_two_sided": float(r2.pvalue),
+                "p_mean_below": float(rl.pvalue), "df": n - 1,
+                "mean_below": bool(rl.pvalue < alpha), "differs": bool(r2.pvalue < alpha)}
+
+    def wilcoxon(val: float) -> dict | str:
+        d = a - val
+        if n < 2 or np.all(d == 0):
+            return "not computed (n < 2)"
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            r = sst.wilcoxon(d)
+        return {"statistic": float(r.statistic), "p_two_sided": float(r.pvalue)}
+
+    def share(k: int) -> dict:
+        if n == 0:
+            return {"count": 0, "share": None, "ci95": None}
+        lo, hi = proportion_confint(k, n, alpha=0.05, method="wilson")
+        return {"count": int(k), "share": k / n, "ci95": [float(lo), float(hi)]}
+
+    for th in thresholds:
+        if "value" in th:
+            v = float(th["value"])
+            rows.append({"name": th["name"], "kind": "value", "value": v, "n": n,
+                         "above": share(int(np.sum(a > v))), "t_test": ttest(v),
+                         "wilcoxon": wilcoxon(v)})
+        else:
+            lo, hi = float(th["low"]), float(th["high"])
+            rows.append({"name": th["name"], "kind": "band", "low": lo, "high": hi, "n": n,
+                         "below": share(int(np.sum(a < lo))),
+                         "inside": share(int(np.sum((a >= lo) & (a <= hi)))),
+                         "above": share(int(np.sum(a > hi))),
+                         "t_test_low": ttest(lo), "t_test_high": ttest(hi)})
+    return rows
+
+
+def thresholds_frame(rows: Sequence[Mapping], quantity: str = ""):
+    """Flat, readable DataFrame of :func:`thresholds_table` rows (shares in %, p values)."""
+    import pandas as pd
+
+    def pct(s):
+        return None if not isinstance(s, Mapping) or s.get("share") is None else 100 * s["share"]
+
+    def p(t, key="p_two_sided"):
+        return t.get(key) if isinstance(t, Mapping) else None
+
+    out = []
+    for r in rows:
+        if r["kind"] == "value":
+            out.append({"quantity": quantity, "threshold": r["name"],
+                        "m/s^2": f"{r['value']:.2f}", "share above [%]": pct(r["above"]),
+                        "share inside [%]": None,
+                        "t test p (mean = thr)": p(r["t_test"]),
+                        "t test p (mean < thr)": p(r["t_test"], "p_mean_below"),
+                        "Wilcoxon p": p(r["wilcoxon"])})
+        else:
+            out.append({"quantity": quantity, "threshold": r["name"],
+                        "m/s^2": f"{r['low']:.2f}-{r['high']:.2f}",
+                        "share above [%]": pct(r["above"]), "share inside [%]": pct(r["inside"]),
+                        "t test p (mean = thr)": p(r["t_test_low"]),
+                        "t test p (mean < thr)": p(r["t_test_low"], "p_mean_below"),
+                        "Wilcoxon p": None})
+    return pd.DataFrame(out)
+
+
+# --------------------------------------------------------------------------------------------
+# the stage
+# --------------------------------------------------------------------------------------------
+
+QUANTITIES = {"mean_decel_ms2": "mean deceleration over the braking phase",
+              "mfdd_decel_ms2": "MFDD (UN ECE R13-H, 0.8 v0 -> 0.1 v0)"}
+
+
+def summarise(events, prm: Mapping | None = None) -> dict:
+    """Statistics of every quantity of an events table (``events.csv`` as a DataFrame).
+
+    ``prm`` is the ``stats`` params section (keys ``z, coverage, confidence,
+    tolerance_method, n_bootstrap, seed, alpha, thresholds, quantities``).
+    """
+    prm = dict(prm or {})
+    qs = prm.get("quantities") or list(QUANTITIES)
+    th = prm.get("thresholds") or DEFAULT_THRESHOLDS
+    out: dict[str, Any] = {"n_events": int(len(events)), "quantities": {},
+                           "sign_convention": "decelerations positive (m/s^2); the reference "
+                           "study reports them as negative accelerations"}
+    for q in qs:
+        if q not in events.columns:
+            raise StatsError(f"events.csv: column {q!r} (stats.quantities) not found; available: "
+                             f"{[c for c in events.columns if c.endswith('_decel_ms2')]}")
+        x = events[q].to_numpy(float)
+        d = describe(x, z=prm.get("z", 1.96), coverage=prm.get("coverage", 0.95),
+                     confidence=prm.get("confidence", 0.95),
+                     tolerance_method=prm.get("tolerance_method", "howe"),
+                     n_bootstrap=prm.get("n_bootstrap", 9999), seed=prm.get("seed", 12345),
+                     alpha=prm.get("alpha", 0.05))
+        d["label"] = QUANTITIES.get(q, q)
+        d["n_missing"] = int(np.sum(~np.isfinite(x)))
+        d["thresholds"] = thresholds_table(x, th, prm.get("alpha", 0.05))
+        out["quantities"][q] = d
+    return out
+
+
+def table6(summary: Mapping, quantity: str = "mean_decel_ms2"):
+    """The study's Table 6 layout: study values (signed) beside ours (shown with the study's
+    sign, i.e. as negative accelerations)."""
+    import pandas as pd
+
+    d = summary["quantities"][quantity]
+
+    def neg(v):
+        return None if v is None or isinstance(v, str) else -float(v)
+
+    ci = d.get("central_interval")
+    nm = d.get("normality", {})
+    sw = nm.get("shapiro") if isinstance(nm, Mapping) else None
+    rows = [
+        ("number of stops n", STUDY_TABLE6["n"], d["n"]),
+        ("mean acceleration [m/s^2]", STUDY_TABLE6["mean"], neg(d.get("mean"))),
+        ("standard deviation [m/s^2]", STUDY_TABLE6["sd"], d.get("sd")),
+        ("95 % interval low (mean - 1.96 sd) [m/s^2]", STUDY_TABLE6["central_low"],
+         neg(ci["high"]) if isinstance(ci, Mapping) else ci),
+        ("95 % interval high (mean + 1.96 sd) [m/s^2]", STUDY_TABLE6["central_high"],
+         neg(ci["low"]) if isinstance(ci, Mapping) else ci),
+        ("Shapiro-Wilk W", STUDY_TABLE6["shapiro_W"], sw["W"] if isinstance(sw, Mapping) else sw),
+        ("Shapiro-Wilk p", STUDY_TABLE6["shapiro_p"], sw["p"] if isinstance(sw, Mapping) else sw),
+    ]
+    return pd.DataFrame(rows, columns=["quantity", "study", "this crossing"])
+
+
+def summary_frame(summary: Mapping):
+    """Compact table (one row per quantity) for printing: n, mean, sd, intervals, SW p."""
+    import pandas as pd
+
+    def fmt_iv(iv):
+        return f"{iv['low']:.2f} .. {iv['high']:.2f}" if isinstance(iv, Mapping) else str(iv)
+
+    rows = []
+    for q, d in summary["quantities"].items():
+        nm = d["normality"]
+        sw = nm.get("shapiro")
+        eq = d.get("empirical_quantiles")
+        rows.append({
+            "quantity": q, "n": d["n"],
+            "mean": None if d.get("mean") is None else round(d["mean"], 3),
+            "sd": None if d.get("sd") is None else round(d["sd"], 3),
+            "mean±1.96sd": fmt_iv(d.get("central_interval")),
+            "2.5–97.5 %": (f"{eq['q025']:.2f} .. {eq['q975']:.2f}" if isinstance(eq, Mapping)
+                           else str(eq)),
+            "bootstrap CI mean": fmt_iv(d.get("bootstrap_ci_mean")),
+            "95/95 tolerance": fmt_iv(d.get("tolerance_interval")),
+            "Shapiro-Wilk": (f"W={sw['W']:.4f} p={sw['p']:.4f}" if isinstance(sw, Mapping)
+                             else str(sw)),
+        })
+    return pd.DataFrame(rows)
+
+
+# --------------------------------------------------------------------------------------------
+# figures
+# --------------------------------------------------------------------------------------------
+
+def plot_histogram_normal(x: Sequence[float], ax=None, label: str = "deceleration [m/s²]",
+                          thresholds: Sequence[Mapping] = DEFAULT_THRESHOLDS):
+    """Histogram (density) with the fitted normal N(mean, sd) and the threshold lines."""
+    import matplotlib.pyplot as plt
+    from scipy import stats as sst
+
+    a = _clean(x)
+    if ax is None:
+        _, ax = plt.subplots(figsize=(6, 3.5))
+    if len(a):
+        ax.hist(a, bins=max(5, int(np.sqrt(len(a))) + 2), density=True, color="C0", alpha=0.6,
+                edgecolor="white", label=f"events (n = {len(a)})")
+    if len(a) >= 2 and np.ptp(a) > 0:
+        m, s = a.mean(), a.std(ddof=1)
+        xx = np.linspace(min(a.min(), m - 4 * s), max(a.max(), m + 4 * s), 300)
+        ax.plot(xx, sst.norm.pdf(xx, m, s), color="C1", label=f"N({m:.2f}, {s:.2f})")
+    for th in thresholds:
+        if "value" in th:
+            ax.axvline(th["value"], color="0.3", ls="--", lw=0.8)
+            ax.text(th["value"], ax.get_ylim()[1] * 0.95, f" {th['value']}", fontsize=7)
+        else:
+            ax.axvspan(th["low"], th["high"], color="C2", alpha=0.15, label=th["name"])
+    ax.set_xlabel(label)
+    ax.set_ylabel("density")
+    ax.legend(fontsize=7)
+    return ax
+
+
+def plot_qq(x: Sequence[float], ax=None):
+    """Normal Q-Q plot (statsmodels ``qqplot``, standardised, 45-degree line)."""
+    import matplotlib.pyplot as plt
+    import statsmodels.api as sm
+
+    a = _clean(x)
+    if ax is None:
+        _, ax = plt.subplots(figsize=(3.5, 3.5))
+    if len(a) >= 3 and np.ptp(a) > 0:
+        sm.qqplot(a, line="45", fit=True, ax=ax, markersize=4)
+        ax.set_title("normal Q-Q plot", fontsize=9)
+    else:
+        ax.text(0.5, 0.5, NOT_COMPUTED_N3, ha="center", va="center", transform=ax.transAxes)
+        ax.set_axis_off()
+    return ax

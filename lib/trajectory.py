@@ -1,0 +1,830 @@
+"""From tracks (image boxes) to metric kinematics on the road plane.
+
+Order of operations (the reference study's best order): **reference point -> projection to the
+road plane -> smoothing of positions per gap-free segment -> differentiation -> second
+smoothing pass on speed and acceleration**.
+
+Reference point of a box (params ``trajectory.ref_point``)
+----------------------------------------------------------
+``center``
+    Box centre ``((x1+x2)/2, (y1+y2)/2)`` projected with the road-plane homography (the
+    study's choice). The box centre is a point *above* the road, so its ground projection lies
+    behind the vehicle as seen from the camera, by an amount that grows with distance.
+``bottom_center``
+    Middle of the bottom edge ``((x1+x2)/2, y2)`` projected: on the ground, but at the vehicle's
+    edge nearest to the camera rather than its centre.
+``footprint``
+    Centre of the ground footprint, estimated by fitting a cuboid of the class's nominal
+    dimensions (length, width, height; ``trajectory.vehicle_dims``) to the box: the camera
+    (intrinsics and pose) is recovered from the calibrated homography (:meth:`PinholeCamera.
+    from_homography`: square pixels, principal point at the image centre, focal length from
+    the orthogonality of the road-plane axes, or ``calibration.camera.K`` when given); the
+    heading is that of the raw trajectory (bottom-centre path, then the fitted path); per box,
+    Gauss-Newton on the footprint centre ``(X, Y)`` minimises the pixel differences between
+    the cuboid's projected bounding box and the detected box on ``x1``, ``x2``, ``y2`` (and
+    ``y1`` with weight ``footprint_top_weight``, 0 by default, because real cabins are
+    narrower than the cuboid). Two passes (heading from the first fit). Falls back to
+    ``bottom_center`` with a warning when the camera cannot be recovered. Boxes whose width or
+    height differs from the fitted nominal vehicle's by more than ``box_gate`` (relative) are
+    not measured (blob merged with another vehicle, cut by an occluder, or a stopped vehicle
+    fading into a background model), with a warning naming the tracks.
+
+Segments and kinematics
+-----------------------
+A track is split where ``dt > gap_alpha * median(dt)`` (:func:`lib.smoothing.split_segments`);
+each segment is smoothed alone (never bridged). ``s`` is the cumulative path length of the
+smoothed positions (across a gap it continues by the straight-line distance between the
+segment ends: a lower bound, flagged by the ``segment`` column); ``v = |dx/dt|`` (= ds/dt of
+the smoothed path), then the second pass smooths ``v`` again with the same smoother and takes
+``a = dv/dt`` of it (signed along travel; negative while braking). For ``rts`` (the default)
+speed and acceleration are states of one joint estimate, so there is no second pass: ``a`` is
+the acceleration state projected on the direction of travel. The RTS measurement noise grows
+with distance: ``sqrt(meas_sigma_m^2 + (pixel_sigma_px * metres-per-pixel)^2)`` per sample,
+from the homography's Jacobian at the box reference point. ``heading`` is
+``atan2(vy, vx)`` of the smoothed velocity, held while the vehicle is (nearly) stopped.
+"""
+from __future__ import annotations
+
+import json
+import warnings
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+import pandas as pd
+
+from . import smoothing
+
+REF_POINTS = ("center", "bottom_center", "footprint")
+
+#: Nominal vehicle dimensions per class: length, width, height [m].
+DEFAULT_DIMS: dict[str, list[float]] = {
+    "car": [4.6, 1.8, 1.45],
+    "van": [5.2, 2.0, 2.2],
+    "truck": [8.0, 2.5, 3.2],
+    "bus": [12.0, 2.55, 3.2],
+    "motorcycle": [2.1, 0.8, 1.4],
+    "bicycle": [1.8, 0.6, 1.6],
+    "person": [0.5, 0.5, 1.7],
+    "vehicle": [4.6, 1.8, 1.45],
+    "default": [4.6, 1.8, 1.45],
+}
+
+#: Columns of ``<clip>.kinematics.parquet`` (contract).
+KINEMATICS_COLUMNS = ["track_id", "t", "frame", "segment", "x_raw", "y_raw", "x", "y", "s", "v",
+                      "a", "heading", "matched", "smoother", "smoother_params", "ref_point"]
+
+#: Default ``trajectory`` params (mirrors ``lib/schemas/trajectory.json``).
+DEFAULTS: dict[str, Any] = {
+    "ref_point": "footprint",
+    "smoother": "rts",
+    "savgol": dict(smoothing.DEFAULTS["savgol"]),
+    "spline": dict(smoothing.DEFAULTS["spline"]),
+    "butterworth": dict(smoothing.DEFAULTS["butterworth"]),
+    # vehicle prior: piecewise-constant acceleration with sparse steps (robust RTS) and no
+    # reversing (zero-velocity updates); tuned on the validation matrix (see the sweep)
+    "rts": {**smoothing.DEFAULTS["rts"], "jerk_ms3": 0.1, "meas_sigma_m": 0.02,
+            "robust_jerk": 1.0, "robust_iter": 25, "zupt_speed_ms": 0.3},
+    "second_pass": "same",
+    "gap_alpha": 5.0,
+    "use_unmatched": False,
+    "min_track_s": 1.0,
+    "stop_speed_ms": 0.3,
+    "vehicle_dims": {},
+    "footprint_top_weight": 0.0,
+    "footprint_model": "sedan",
+    "border_margin_px": 2.0,
+    "box_gate": 0.2,
+    "footprint_iterations": 2,
+    "heading_window_s": 1.0,
+    "pixel_sigma_px": 1.0,
+}
+
+
+class TrajectoryError(ValueError):
+    """Bad tracks / params for the trajectory stage (message names the track or key)."""
+
+
+class TrajectoryWarning(UserWarning):
+    """A track or segment was skipped or a fallback was used (message names the track)."""
+
+
+def section(params: Mapping | None) -> dict:
+    """The ``trajectory`` section with defaults filled (accepts full params or the section)."""
+    p = dict(params or {})
+    if "trajectory" in p and isinstance(p["trajectory"], Mapping):
+        p = dict(p["trajectory"])
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in DEFAULTS.items()}
+    for k, v in p.items():
+        if k in ("savgol", "spline", "butterworth", "rts") and isinstance(v, Mapping):
+            out[k] = {**out[k], **v}
+        else:
+            out[k] = v
+    if out["ref_point"] not in REF_POINTS:
+        raise TrajectoryError(f"trajectory.ref_point: {out['ref_point']!r} is not one of "
+                              f"{', '.join(REF_POINTS)}")
+    smoothing.check_params(out["smoother"], out[out["smoother"]])
+    if out["second_pass"] not in ("same", "none"):
+        raise TrajectoryError(f"trajectory.second_pass: {out['second_pass']!r} must be same or none")
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# camera from the homography, cuboid boxes, footprint fit
+# ----------------------------------------------------------------------------------------------
+
+@dataclass
+class PinholeCamera:
+    """Pinhole camera ``u ~ K (R X + t)`` (no distortion), world z up, road plane z = 0."""
+
+    K: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+
+    @property
+    def center(self) -> np.ndarray:
+        """Camera centre in world metres (3,)."""
+        return -self.R.T @ self.t
+
+    def project(self, X: np.ndarray) -> np.ndarray:
+        """World points ``(..., 3)`` [m] -> pixels ``(..., 2)``."""
+        Xc = X @ self.R.T + self.t
+        p = Xc @ self.K.T
+        return p[..., :2] / p[..., 2:3]
+
+    @classmethod
+    def from_homography(cls, H_image_to_world: np.ndarray, image_size=None, K=None,
+                        principal_point=None) -> "PinholeCamera":
+        """Recover ``K, R, t`` from the road-plane homography.
+
+        Parameters
+        ----------
+        H_image_to_world : ndarray (3, 3)
+            Image (undistorted px) -> road plane (m).
+        image_size : (w, h), optional
+            Gives the principal point ``(w/2, h/2)`` when ``K`` is not known.
+        K : ndarray (3, 3), optional
+            Known camera matrix (then only the pose is recovered).
+        principal_point : (cx, cy), optional
+            Overrides ``image_size``.
+
+        Raises
+        ------
+        TrajectoryError
+            When neither ``K`` nor a principal point is known, or the focal length is not
+            recoverable (degenerate geometry).
+        """
+        G = np.linalg.inv(np.asarray(H_image_to_world, float))      # world -> image
+        G = G / np.linalg.norm(G[:, :2])
+        if K is None:
+            if principal_point is None:
+                if image_size is None:
+                    raise TrajectoryError("footprint: calibration has neither camera.K nor "
+                                          "image_size; cannot recover the camera")
+                principal_point = (image_size[0] / 2.0, image_size[1] / 2.0)
+            cx, cy = map(float, principal_point)
+            A = np.array([[1, 0, -cx], [0, 1, -cy], [0, 0, 1.0]]) @ G
+            a1, a2 = A[:, 0], A[:, 1]
+            # unknown w = 1/f^2: w*c + d = 0 for orthogonality and equal norms
+            c1, d1 = a1[0] * a2[0] + a1[1] * a2[1], a1[2] * a2[2]
+            c2, d2 = (a1[0] ** 2 + a1[1] ** 2) - (a2[0] ** 2 + a2[1] ** 2), a1[2] ** 2 - a2[2] ** 2
+            # equations: w*c1 + d1 = 0 ; w*c2 + d2 = 0  (least squares)
+            den = c1 * c1 + c2 * c2
+            w = -(c1 * d1 + c2 * d2) / den if den > 0 else np.nan
+            if not np.isfinite(w) or w <= 0:
+                raise TrajectoryError("footprint: focal length not recoverable from the "
+                                      "homography (degenerate view); give calibration camera.K")
+            f = 1.0 / np.sqrt(w)
+            K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
+        K = np.asarray(K, float)
+        B = np.linalg.inv(K) @ G
+        lam = (np.linalg.norm(B[:, 0]) + np.linalg.norm(B[:, 1])) / 2
+        best = None
+        for sgn in (1.0, -1.0):
+            r1, r2, tt = sgn * B[:, 0] / lam, sgn * B[:, 1] / lam, sgn * B[:, 2] / lam
+            M = np.column_stack([r1, r2, np.cross(r1, r2)])
+            U, _, Vt = np.linalg.svd(M)
+            R = U @ Vt
+            if np.linalg.det(R) < 0:
+                continue
+            C = -R.T @ tt
+            if best is None or C[2] > 0:
+                best = (R, tt)
+                if C[2] > 0:
+                    break
+        R, tt = best
+        return cls(K, R, tt)
+
+
+def model_points(dims: np.ndarray, shape: str = "sedan") -> np.ndarray:
+    """Local points ``(N, P, 3)`` (x forward, y left, z up; m) of a vehicle silhouette.
+
+    ``shape='cuboid'``: the 8 corners of ``L x W x H``. ``shape='sedan'`` (default): a generic
+    passenger-car silhouette scaled by the dimensions: lower body over the full length and
+    width between the ground clearance (0.19 H) and the belt line (0.59 H); a cabin over
+    ``-0.36 L .. 0.16 L`` (half-width 0.46 W at the belt, 0.40 W at the roof; roof ``-0.28 L ..
+    0.02 L``); wheels (radius 0.22 H) centred at ``+-0.31 L`` touching the ground. The lowest
+    image point of a real vehicle is usually a wheel's ground contact or the bumper's lower
+    edge above the ground, not a ground corner of the bounding cuboid, which is why the
+    ``sedan`` model removes most of the footprint bias of the cuboid.
+    """
+    dims = np.asarray(dims, float)
+    L, W, H = dims[:, 0:1], dims[:, 1:2], dims[:, 2:3]
+    if shape == "cuboid":
+        sl = np.array([1, 1, -1, -1, 1, 1, -1, -1], float) / 2
+        sw = np.array([1, -1, -1, 1, 1, -1, -1, 1], float) / 2
+        sz = np.array([0, 0, 0, 0, 1, 1, 1, 1], float)
+        return np.stack([L * sl, W * sw, H * sz], axis=-1)
+    pts_l, pts_w, pts_h = [], [], []
+
+    def add(fl, fw, fh):
+        pts_l.append(fl), pts_w.append(fw), pts_h.append(fh)
+
+    for xs in (0.5, -0.5):
+        for ys in (0.5, -0.5):
+            add(xs, ys, 0.19)
+            add(xs, ys, 0.59)
+    for xs, ys, zs in ((0.16, 0.46, 0.59), (-0.36, 0.46, 0.59), (0.02, 0.40, 1.0),
+                       (-0.28, 0.40, 1.0)):
+        add(xs, ys, zs)
+        add(xs, -ys, zs)
+    ang = np.linspace(0, 2 * np.pi, 9)[:-1]
+    P = np.stack([np.array(pts_l)[None] * L, np.array(pts_w)[None] * W,
+                  np.array(pts_h)[None] * H], axis=-1)
+    r = 0.22 * H
+    wl, ww, wh = [], [], []
+    for cx in (0.31, -0.31):
+        for side in (0.5, -0.5):
+            wl.append(cx * L + r * np.cos(ang)[None])
+            ww.append(np.broadcast_to(side * W, (len(W), 8)))
+            wh.append(r + r * np.sin(ang)[None])
+    Wp = np.stack([np.concatenate(wl, 1), np.concatenate(ww, 1), np.concatenate(wh, 1)], -1)
+    return np.concatenate([P, Wp], axis=1)
+
+
+def vehicle_world_points(xy: np.ndarray, heading: np.ndarray, dims: np.ndarray,
+                         shape: str = "sedan") -> np.ndarray:
+    """Silhouette points ``(N, P, 3)`` [m] in the world for footprint centres ``xy (N, 2)``,
+    headings ``(N,)`` [rad] and dimensions ``(N, 3)`` (see :func:`model_points`)."""
+    loc = model_points(dims, shape)
+    c, s = np.cos(heading)[:, None], np.sin(heading)[:, None]
+    X = xy[:, 0:1] + c * loc[..., 0] - s * loc[..., 1]
+    Y = xy[:, 1:2] + s * loc[..., 0] + c * loc[..., 1]
+    return np.stack([X, Y, loc[..., 2]], axis=-1)
+
+
+def cuboid_corners(xy: np.ndarray, heading: np.ndarray, dims: np.ndarray) -> np.ndarray:
+    """Eight corners ``(N, 8, 3)`` [m] of cuboids with footprint centre ``xy (N, 2)``,
+    heading ``(N,)`` [rad] and dimensions ``dims (N, 3)`` = length, width, height [m]."""
+    return vehicle_world_points(np.asarray(xy, float), np.asarray(heading, float),
+                                np.asarray(dims, float), "cuboid")
+
+
+def cuboid_boxes(camera: PinholeCamera, xy, heading, dims, shape: str = "cuboid") -> np.ndarray:
+    """Image bounding boxes ``(N, 4)`` = x1, y1, x2, y2 [px] of vehicle models
+    (``shape='cuboid'`` or ``'sedan'``, see :func:`model_points`)."""
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    heading = np.broadcast_to(np.asarray(heading, float), (len(xy),))
+    dims = np.broadcast_to(np.asarray(dims, float), (len(xy), 3))
+    uv = camera.project(vehicle_world_points(xy, heading, dims, shape))
+    return np.column_stack([uv[..., 0].min(1), uv[..., 1].min(1), uv[..., 0].max(1),
+                            uv[..., 1].max(1)])
+
+
+def fit_footprint(camera: PinholeCamera, boxes, heading, dims, init_xy, top_weight: float = 0.0,
+                  iterations: int = 10, shape: str = "sedan") -> np.ndarray:
+    """Footprint centres ``(N, 2)`` [m] whose projected cuboid boxes best match ``boxes``.
+
+    Vectorised Gauss-Newton (2 unknowns per box, numerical Jacobian, step-halving) on the pixel
+    residuals of ``x1, y1, x2, y2`` with weights ``(1, top_weight, 1, 1)``.
+    """
+    boxes = np.asarray(boxes, float).reshape(-1, 4)
+    N = len(boxes)
+    heading = np.broadcast_to(np.asarray(heading, float), (N,))
+    dims = np.broadcast_to(np.asarray(dims, float), (N, 3))
+    wts = np.array([1.0, float(top_weight), 1.0, 1.0])
+    xy = np.asarray(init_xy, float).reshape(-1, 2).copy()
+
+    def resid(p):
+        return (cuboid_boxes(camera, p, heading, dims, shape) - boxes) * wts
+
+    r = resid(xy)
+    cost = np.nansum(r * r, axis=1)
+    eps = 1e-3
+    for _ in range(iterations):
+        J = np.empty((N, 4, 2))
+        for k in range(2):
+            d = np.zeros(2)
+            d[k] = eps
+            J[:, :, k] = (resid(xy + d) - r) / eps
+        JtJ = np.einsum("nik,nil->nkl", J, J) + 1e-9 * np.eye(2)
+        Jtr = np.einsum("nik,ni->nk", J, r)
+        step = -np.linalg.solve(JtJ, Jtr[..., None])[..., 0]
+        step = np.where(np.isfinite(step), step, 0.0)
+        alpha = np.ones(N)
+        for _h in range(6):
+            cand = xy + alpha[:, None] * step
+            rc = resid(cand)
+            cc = np.nansum(rc * rc, axis=1)
+            ok = cc <= cost
+            if ok.all():
+                break
+            alpha = np.where(ok, alpha, alpha / 2)
+        cand = xy + alpha[:, None] * step
+        rc = resid(cand)
+        cc = np.nansum(rc * rc, axis=1)
+        better = cc <= cost
+        xy = np.where(better[:, None], cand, xy)
+        r = np.where(better[:, None], rc, r)
+        cost = np.where(better, cc, cost)
+        if np.all(np.abs(alpha[:, None] * step) < 1e-4):
+            break
+    return xy
+
+
+def dims_for(classes, overrides: Mapping | None = None) -> np.ndarray:
+    """Nominal dimensions ``(N, 3)`` for an array of class names (unknown -> ``default``)."""
+    table = {**DEFAULT_DIMS, **{k: list(v) for k, v in (overrides or {}).items()}}
+    classes = np.asarray(classes, dtype=object)
+    out = np.empty((len(classes), 3))
+    for name in pd.unique(classes):
+        out[classes == name] = table.get(str(name), table["default"])
+    return out
+
+
+def heading_from_path(t: np.ndarray, xy: np.ndarray, window_s: float = 1.0,
+                      min_disp_m: float = 0.5) -> np.ndarray:
+    """Direction of travel ``(n,)`` [rad] of a raw path: displacement of the moving average
+    (over ``window_s``) across ``window_s`` centred on each sample; held (forward/backward filled) where the displacement is below
+    ``min_disp_m`` (stopped vehicle or noise); 0 when the vehicle never moves that far."""
+    n = len(t)
+    if n < 2:
+        return np.zeros(n)
+    # moving average over +-window/2 first (raw positions of far vehicles are noisy)
+    a0 = np.searchsorted(t, t - window_s / 2, side="left")
+    a1 = np.searchsorted(t, t + window_s / 2, side="right")
+    c = np.concatenate([np.zeros((1, 2)), np.cumsum(xy, axis=0)])
+    xy = (c[a1] - c[a0]) / (a1 - a0)[:, None]
+    lo = np.searchsorted(t, t - window_s / 2, side="left")
+    hi = np.clip(np.searchsorted(t, t + window_s / 2, side="right") - 1, 0, n - 1)
+    d = xy[hi] - xy[lo]
+    ok = np.hypot(d[:, 0], d[:, 1]) >= min_disp_m
+    if not ok.any():
+        d = xy[-1] - xy[0]
+        return np.full(n, float(np.arctan2(d[1], d[0])) if np.hypot(*d) > 0 else 0.0)
+    h = pd.Series(np.where(ok, np.arctan2(d[:, 1], d[:, 0]), np.nan)).ffill().bfill()
+    return h.to_numpy()
+
+
+# ----------------------------------------------------------------------------------------------
+# projection of tracks
+# ----------------------------------------------------------------------------------------------
+
+def _h_image_to_world(calibration) -> np.ndarray:
+    H = getattr(calibration, "H_image_to_world", None)
+    if H is None:
+        H = getattr(calibration, "H")
+    return np.asarray(H, float)
+
+
+class HomographyCalibration:
+    """Minimal stand-in for :class:`lib.calibration.Calibration`: a plain homography.
+
+    Parameters
+    ----------
+    H_image_to_world : ndarray (3, 3)
+    image_size : (w, h), optional
+    camera : dict, optional
+        ``{"K": 3x3}``.
+    """
+
+    def __init__(self, H_image_to_world, image_size=None, camera=None):
+        self.H_image_to_world = np.asarray(H_image_to_world, float)
+        self.image_size = image_size
+        self.camera = camera
+
+    def image_to_world(self, uv, warn: bool = True) -> np.ndarray:
+        uv = np.asarray(uv, float).reshape(-1, 2)
+        p = np.column_stack([uv, np.ones(len(uv))]) @ self.H_image_to_world.T
+        return p[:, :2] / p[:, 2:3]
+
+
+def camera_of(calibration) -> PinholeCamera:
+    """Pinhole camera of a calibration (``camera.K`` when known, else from ``H``)."""
+    cam = getattr(calibration, "camera", None) or {}
+    K = cam.get("K") if isinstance(cam, Mapping) else None
+    return PinholeCamera.from_homography(_h_image_to_world(calibration),
+                                         image_size=getattr(calibration, "image_size", None),
+                                         K=None if K is None else np.asarray(K, float))
+
+
+def _undistort(calibration, uv: np.ndarray) -> np.ndarray:
+    cam = getattr(calibration, "camera", None)
+    if not cam or not any(cam.get("dist") or []):
+        return uv
+    try:
+        from .calibration import undistort_px
+    except ImportError:  # pragma: no cover
+        return uv
+    return undistort_px(uv, cam)
+
+
+def reference_uv(boxes: np.ndarray, ref_point: str) -> np.ndarray:
+    """Image reference point ``(N, 2)`` of boxes ``(N, 4)`` for ``center``/``bottom_center``."""
+    boxes = np.asarray(boxes, float)
+    uc = (boxes[:, 0] + boxes[:, 2]) / 2
+    if ref_point == "center":
+        return np.column_stack([uc, (boxes[:, 1] + boxes[:, 3]) / 2])
+    if ref_point in ("bottom_center", "footprint"):
+        return np.column_stack([uc, boxes[:, 3]])
+    raise TrajectoryError(f"trajectory.ref_point: {ref_point!r} is not one of {', '.join(REF_POINTS)}")
+
+
+def project_tracks(tracks: pd.DataFrame, calibration, params: Mapping | None = None,
+                   ref_point: str | None = None) -> pd.DataFrame:
+    """Road-plane positions of every track row.
+
+    Parameters
+    ----------
+    tracks : DataFrame
+        ``frame, t, track_id, class, score, x1, y1, x2, y2, matched`` (tracks contract).
+    calibration : Calibration-like
+        ``image_to_world(uv)`` and ``H_image_to_world`` (or ``H``), optional ``image_size``,
+        ``camera``.
+    params : dict
+        ``trajectory`` section (or full params).
+    ref_point : str, optional
+        Overrides ``params['ref_point']``.
+
+    Returns
+    -------
+    DataFrame
+        ``track_id, frame, t, class, matched, x_raw, y_raw, ref_point`` sorted by track and time;
+        rows dropped: unmatched (unless ``use_unmatched``), non-finite boxes (warning naming
+        the track).
+    """
+    P = section(params)
+    ref = ref_point or P["ref_point"]
+    need = ["frame", "t", "track_id", "x1", "y1", "x2", "y2"]
+    miss = [c for c in need if c not in tracks.columns]
+    if miss:
+        raise TrajectoryError(f"tracks table: missing column(s) {', '.join(miss)}")
+    df = tracks.copy()
+    if "matched" not in df:
+        df["matched"] = True
+    if "class" not in df:
+        df["class"] = "car"
+    if not P["use_unmatched"]:
+        df = df[df["matched"].astype(bool)]
+    bad = ~np.isfinite(df[["t", "x1", "y1", "x2", "y2"]].to_numpy(float)).all(axis=1)
+    if bad.any():
+        ids = sorted(df.loc[bad, "track_id"].unique().tolist())
+        warnings.warn(f"tracks: {int(bad.sum())} row(s) with NaN box/time dropped (tracks "
+                      f"{ids[:10]})", TrajectoryWarning, stacklevel=2)
+        df = df[~bad]
+    size = getattr(calibration, "image_size", None)
+    mg = float(P["border_margin_px"])
+    if size and mg >= 0 and len(df):
+        w_img, h_img = float(size[0]), float(size[1])
+        cut = ((df["x1"] <= mg) | (df["y1"] <= mg) | (df["x2"] >= w_img - mg)
+               | (df["y2"] >= h_img - mg)).to_numpy()
+        df = df[~cut]
+    df = df.sort_values(["track_id", "t"], kind="stable").reset_index(drop=True)
+    boxes = df[["x1", "y1", "x2", "y2"]].to_numpy(float)
+    uv = reference_uv(boxes, ref)
+    xy = calibration.image_to_world(uv, warn=False) if _accepts_warn(calibration) \
+        else calibration.image_to_world(uv)
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    used = ref
+    if ref == "footprint" and len(df):
+        try:
+            cam = camera_of(calibration)
+        except TrajectoryError as exc:
+            warnings.warn(f"{exc}; using bottom_center for every track", TrajectoryWarning,
+                          stacklevel=2)
+            cam = None
+            used = "bottom_center"
+        if cam is not None:
+            xy, ratio = _footprints(df, boxes, xy, cam, P, calibration)
+            g = float(P["box_gate"])
+            if g > 0:
+                bad = ~((ratio > 1.0 / (1.0 + g)) & (ratio < 1.0 + g)).all(axis=1)
+                if bad.any():
+                    ids = sorted(df.loc[bad, "track_id"].unique().tolist())
+                    warnings.warn(f"{int(bad.sum())} box(es) whose width or height differs from "
+                                  f"the class's nominal vehicle at the fitted position by more "
+                                  f"than box_gate={g:g} (merged, truncated or fading blobs) not "
+                                  f"measured; tracks {ids[:10]}", TrajectoryWarning, stacklevel=2)
+                    keep = ~bad
+                    df, boxes, xy, uv = df[keep].reset_index(drop=True), boxes[keep], xy[keep], uv[keep]
+    mpp = metres_per_pixel(_h_image_to_world(calibration), uv)
+    out = pd.DataFrame({
+        "track_id": df["track_id"].to_numpy(np.int64),
+        "frame": df["frame"].to_numpy(np.int64),
+        "t": df["t"].to_numpy(float),
+        "class": df["class"].astype(str).to_numpy(),
+        "matched": df["matched"].astype(bool).to_numpy(),
+        "x_raw": xy[:, 0], "y_raw": xy[:, 1],
+        "mpp_x": mpp[:, 0], "mpp_y": mpp[:, 1],
+    })
+    out["ref_point"] = used
+    return out
+
+
+def metres_per_pixel(H_image_to_world: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Road-plane standard deviation ``(N, 2)`` [m] along x and y caused by 1 px of isotropic
+    image noise at ``uv (N, 2)``: ``sqrt(diag(J J^T))`` of the homography's Jacobian."""
+    H = np.asarray(H_image_to_world, float)
+    uv = np.asarray(uv, float).reshape(-1, 2)
+    p = np.column_stack([uv, np.ones(len(uv))]) @ H.T
+    w = p[:, 2:3]
+    xy = p[:, :2] / w
+    # d(xy)/d(uv) = (H[:2, :2] - xy * H[2, :2]) / w
+    J = (H[None, :2, :2] - xy[:, :, None] * H[None, 2:3, :2]) / w[:, :, None]
+    return np.sqrt(np.einsum("nij,nij->ni", J, J))
+
+
+def _accepts_warn(cal) -> bool:
+    import inspect
+
+    try:
+        return "warn" in inspect.signature(cal.image_to_world).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def _footprints(df, boxes, xy0, cam, P, calibration) -> np.ndarray:
+    boxes_u = boxes.copy()
+    cam_d = getattr(calibration, "camera", None)
+    if cam_d and any((cam_d.get("dist") or [])):
+        c1 = _undistort(calibration, boxes[:, :2])
+        c2 = _undistort(calibration, boxes[:, 2:])
+        boxes_u = np.column_stack([c1, c2])
+    dims = dims_for(df["class"].to_numpy(), P.get("vehicle_dims"))
+    t = df["t"].to_numpy(float)
+    tid = df["track_id"].to_numpy()
+    starts = np.flatnonzero(np.r_[True, tid[1:] != tid[:-1]])
+    ends = np.r_[starts[1:], len(tid)]
+    xy = xy0.copy()
+    for _ in range(max(1, int(P["footprint_iterations"]))):
+        heading = np.empty(len(t))
+        for a, b in zip(starts, ends):
+            heading[a:b] = heading_from_path(t[a:b], xy[a:b], P["heading_window_s"])
+        xy = fit_footprint(cam, boxes_u, heading, dims, xy0, P["footprint_top_weight"],
+                           shape=P["footprint_model"])
+    mb = cuboid_boxes(cam, xy, heading, dims, P["footprint_model"])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.column_stack([(boxes_u[:, 2] - boxes_u[:, 0]) / (mb[:, 2] - mb[:, 0]),
+                                 (boxes_u[:, 3] - boxes_u[:, 1]) / (mb[:, 3] - mb[:, 1])])
+    return xy, np.nan_to_num(ratio, nan=0.0)
+
+
+# ----------------------------------------------------------------------------------------------
+# kinematics
+# ----------------------------------------------------------------------------------------------
+
+def smoother_params(P: Mapping) -> dict:
+    """The parameters of the selected smoother (defaults filled)."""
+    return smoothing.check_params(P["smoother"], P[P["smoother"]])
+
+
+def kinematics(positions: pd.DataFrame, params: Mapping | None = None) -> pd.DataFrame:
+    """Smooth projected positions per track and segment; derive s, v, a, heading.
+
+    Parameters
+    ----------
+    positions : DataFrame
+        Output of :func:`project_tracks` (``track_id, frame, t, matched, x_raw, y_raw,
+        ref_point``).
+    params : dict
+        ``trajectory`` section (or full params).
+
+    Returns
+    -------
+    DataFrame
+        Columns :data:`KINEMATICS_COLUMNS`. Tracks shorter than ``min_track_s`` and segments
+        too short for the smoother are skipped with a :class:`TrajectoryWarning` naming the
+        track; a track with duplicated timestamps raises :class:`TrajectoryError`.
+    """
+    P = section(params)
+    method = P["smoother"]
+    sp = smoother_params(P)
+    sp_json = json.dumps(sp, sort_keys=True)
+    frames = []
+    if len(positions) == 0:
+        return _empty_kinematics()
+    pos = positions.sort_values(["track_id", "t"], kind="stable")
+    for tid, g in pos.groupby("track_id", sort=True):
+        t = g["t"].to_numpy(float)
+        xy = g[["x_raw", "y_raw"]].to_numpy(float)
+        fin = np.isfinite(xy).all(axis=1)
+        if not fin.all():
+            warnings.warn(f"track {tid}: {int((~fin).sum())} non-finite projected position(s) "
+                          f"dropped (beyond the horizon?)", TrajectoryWarning, stacklevel=2)
+            g, t, xy = g[fin], t[fin], xy[fin]
+        if len(t) >= 2 and np.any(np.diff(t) <= 0):
+            k = int(np.flatnonzero(np.diff(t) <= 0)[0])
+            raise TrajectoryError(f"track {tid}: duplicated or non-monotonic timestamps at "
+                                  f"t={t[k]:.6g} s (frames {g['frame'].iloc[k]}, "
+                                  f"{g['frame'].iloc[k + 1]})")
+        if len(t) < smoothing.MIN_SAMPLES or t[-1] - t[0] < P["min_track_s"]:
+            warnings.warn(f"track {tid} skipped: {len(t)} sample(s) over "
+                          f"{(t[-1] - t[0]) if len(t) else 0:.3g} s (< min_track_s="
+                          f"{P['min_track_s']} s or < {smoothing.MIN_SAMPLES} samples)",
+                          TrajectoryWarning, stacklevel=2)
+            continue
+        seg = smoothing.split_segments(t, P["gap_alpha"])
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", smoothing.SegmentSkipped)
+            spt = sp
+            if method == "rts" and P["pixel_sigma_px"] > 0 and {"mpp_x", "mpp_y"} <= set(g.columns):
+                pix = P["pixel_sigma_px"] * g[["mpp_x", "mpp_y"]].to_numpy(float)
+                spt = {**sp, "meas_sigma_m": np.sqrt(float(sp["meas_sigma_m"]) ** 2 + pix ** 2)}
+            xs, vv, aa, seg = smooth_track_sigma(t, xy, method, spt, tid, seg)
+        for w in caught:
+            warnings.warn(str(w.message), TrajectoryWarning, stacklevel=2)
+        keep = np.isfinite(xs).all(axis=1)
+        if not keep.any():
+            continue
+        t, xs, vv, aa, seg, g = t[keep], xs[keep], vv[keep], aa[keep], seg[keep], g[keep]
+        xy = xy[keep]
+        speed = np.hypot(vv[:, 0], vv[:, 1])
+        v = speed.copy()
+        a = np.full(len(t), np.nan)
+        s = np.zeros(len(t))
+        for sid in np.unique(seg):
+            idx = np.flatnonzero(seg == sid)
+            ts = t[idx]
+            if P["second_pass"] == "same" and method != "rts":
+                v2, a2, _ = smoothing.SMOOTHERS[method](ts, speed[idx], track=f"{tid} segment "
+                                                        f"{sid} (speed)", **sp)
+            else:
+                v2 = speed[idx]
+                # along-track acceleration from the first pass (RTS: joint state estimate)
+                acc = aa[idx]
+                ux, uy = vv[idx, 0] / np.maximum(speed[idx], 1e-9), vv[idx, 1] / np.maximum(speed[idx], 1e-9)
+                a2 = acc[:, 0] * ux + acc[:, 1] * uy
+            v[idx] = v2
+            a[idx] = a2
+            d = np.hypot(np.diff(xs[idx, 0]), np.diff(xs[idx, 1]))
+            base = 0.0
+            if idx[0] > 0:
+                j = idx[0] - 1
+                base = s[j] + float(np.hypot(*(xs[idx[0]] - xs[j])))
+            s[idx] = base + np.concatenate([[0.0], np.cumsum(d)])
+        heading = np.arctan2(vv[:, 1], vv[:, 0])
+        heading = pd.Series(np.where(speed >= P["stop_speed_ms"], heading, np.nan)).ffill().bfill()
+        heading = heading.fillna(0.0).to_numpy()
+        frames.append(pd.DataFrame({
+            "track_id": np.int64(tid), "t": t, "frame": g["frame"].to_numpy(np.int64),
+            "segment": seg.astype(np.int64), "x_raw": xy[:, 0], "y_raw": xy[:, 1],
+            "x": xs[:, 0], "y": xs[:, 1], "s": s, "v": v, "a": a, "heading": heading,
+            "matched": g["matched"].astype(bool).to_numpy(), "smoother": method,
+            "smoother_params": sp_json,
+            "ref_point": g["ref_point"].to_numpy() if "ref_point" in g else P["ref_point"],
+        }))
+    if not frames:
+        return _empty_kinematics()
+    return pd.concat(frames, ignore_index=True)[KINEMATICS_COLUMNS]
+
+
+def smooth_track_sigma(t, xy, method, sp, tid, seg):
+    """:func:`lib.smoothing.smooth_track`, slicing a per-sample ``meas_sigma_m`` array per
+    segment (RTS with distance-dependent measurement noise)."""
+    ms = sp.get("meas_sigma_m") if method == "rts" else None
+    if ms is None or np.ndim(ms) == 0:
+        return smoothing.smooth_track(t, xy, method, sp, track=tid, segments=seg)
+    xs = np.full(xy.shape, np.nan)
+    vv, aa = xs.copy(), xs.copy()
+    for sid in np.unique(seg):
+        idx = np.flatnonzero(seg == sid)
+        r = smoothing.smooth_track(t[idx], xy[idx], method, {**sp, "meas_sigma_m": ms[idx]},
+                                   track=tid, segments=np.full(idx.size, sid))
+        xs[idx], vv[idx], aa[idx] = r[0], r[1], r[2]
+    return xs, vv, aa, seg
+
+
+def _empty_kinematics() -> pd.DataFrame:
+    return pd.DataFrame({
+        "track_id": pd.Series(dtype="int64"), "t": pd.Series(dtype="float64"),
+        "frame": pd.Series(dtype="int64"), "segment": pd.Series(dtype="int64"),
+        **{c: pd.Series(dtype="float64") for c in ("x_raw", "y_raw", "x", "y", "s", "v", "a",
+                                                     "heading")},
+        "matched": pd.Series(dtype="bool"), "smoother": pd.Series(dtype="object"),
+        "smoother_params": pd.Series(dtype="object"), "ref_point": pd.Series(dtype="object"),
+    })[KINEMATICS_COLUMNS]
+
+
+def build_kinematics(tracks: pd.DataFrame, calibration, params: Mapping | None = None
+                     ) -> pd.DataFrame:
+    """Tracks -> kinematics table (:func:`project_tracks` then :func:`kinematics`).
+
+    Parameters
+    ----------
+    tracks : DataFrame
+        Tracks contract table of one clip.
+    calibration : Calibration-like
+        See :func:`project_tracks`.
+    params : dict
+        ``trajectory`` section or the full validated params.
+
+    Returns
+    -------
+    DataFrame
+        Kinematics contract table (:data:`KINEMATICS_COLUMNS`), SI units.
+    """
+    P = section(params)
+    return kinematics(project_tracks(tracks, calibration, P), P)
+
+
+def with_smoother(params: Mapping | None, method: str, values: Mapping | None = None) -> dict:
+    """Copy of the trajectory section with ``smoother = method`` and its params updated."""
+    P = section(params)
+    P["smoother"] = method
+    P[method] = {**P[method], **dict(values or {})}
+    return P
+
+
+# ----------------------------------------------------------------------------------------------
+# stage entry points (notebook 40)
+# ----------------------------------------------------------------------------------------------
+
+STAGE = "40-trajectories"
+
+
+def load_calibration(crossing: str):
+    """:class:`lib.calibration.Calibration` of a crossing (``data/interim/<c>/calibration.json``)."""
+    from . import paths
+    from .calibration import Calibration
+
+    path = paths.calibration_file(crossing)
+    if not path.is_file():
+        raise TrajectoryError(f"{path}: calibration file not found (run 10-calibrate-camera)")
+    return Calibration.load(path)
+
+
+def load_tracks(crossing: str, clip: str) -> pd.DataFrame:
+    """Tracks table of a clip; the error names the file when missing."""
+    from . import paths
+
+    path = paths.tracks_file(crossing, clip)
+    if not path.is_file():
+        raise TrajectoryError(f"{path}: tracks file not found (run 30-track-vehicles)")
+    return pd.read_parquet(path)
+
+
+def run_clip(crossing: str, clip: str, params: Mapping, params_file=None
+             ) -> tuple[pd.DataFrame, list[str]]:
+    """Stage 40 for one clip: tracks + calibration -> ``<clip>.kinematics.parquet``.
+
+    Returns the kinematics table and the warning messages raised on the way (skipped tracks
+    and segments, dropped rows). The parquet carries a provenance record (params, input hashes).
+    """
+    from . import paths, provenance
+
+    P = section(params)
+    cal = load_calibration(crossing)
+    tracks = load_tracks(crossing, clip)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        kin = build_kinematics(tracks, cal, P)
+    msgs = [str(w.message) for w in caught if issubclass(w.category, (TrajectoryWarning,
+                                                                        smoothing.SegmentSkipped))]
+    inputs = [paths.calibration_file(crossing), paths.tracks_file(crossing, clip)]
+    if params_file:
+        inputs.append(paths.resolve(params_file))
+    rec = provenance.record(STAGE, {"crossing": crossing, "clip": clip, "trajectory": P}, inputs)
+    rec["warnings"] = msgs
+    provenance.write_parquet(paths.kinematics_file(crossing, clip), kin, provenance=rec)
+    return kin, msgs
+
+
+def track_summary(kin: pd.DataFrame) -> pd.DataFrame:
+    """Per track: samples, duration [s], segments, path length [m], mean/max speed [m/s],
+    min/max acceleration [m/s^2]."""
+    if not len(kin):
+        return pd.DataFrame(columns=["track_id", "n", "duration_s", "segments", "length_m",
+                                     "v_mean", "v_max", "a_min", "a_max"])
+    g = kin.groupby("track_id")
+    return pd.DataFrame({
+        "n": g.size(), "duration_s": g["t"].max() - g["t"].min(),
+        "segments": g["segment"].nunique(), "length_m": g["s"].max(),
+        "v_mean": g["v"].mean(), "v_max": g["v"].max(), "a_min": g["a"].min(),
+        "a_max": g["a"].max()}).reset_index()
+
+
+def positions_from_kinematics(kin: pd.DataFrame, calibration=None) -> pd.DataFrame:
+    """Projected (raw) positions kept in a kinematics table, in the form of
+    :func:`project_tracks` (so the sweep can re-smooth without re-projecting). With a
+    calibration the metres-per-pixel columns for the RTS noise model are recomputed."""
+    cols = ["track_id", "frame", "t", "matched", "x_raw", "y_raw", "ref_point"]
+    pos = kin[cols].copy()
+    pos["class"] = "car"
+    if calibration is not None and len(pos):
+        H = _h_image_to_world(calibration)
+        xy = pos[["x_raw", "y_raw"]].to_numpy(float)
+        p = np.column_stack([xy, np.ones(len(xy))]) @ np.linalg.inv(H).T
+        uv = p[:, :2] / p[:, 2:3]
+        mpp = metres_per_pixel(H, uv)
+        pos["mpp_x"], pos["mpp_y"] = mpp[:, 0], mpp[:, 1]
+    return pos

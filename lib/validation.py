@@ -1,0 +1,642 @@
+"""Accuracy of kinematics against ground truth (synthetic scenes) and the smoothing sweep.
+
+Truth is ``data/raw/<c>/truth/<clip>.csv`` (simulator contract: ``frame, t, vehicle_id, cls, x,
+y, ..., heading, s, v, a, x1, y1, x2, y2, visibility, phase``).
+
+Association
+    Each track is associated to the truth vehicle with the highest mean box IoU over their
+    common frames (``min_iou``, default 0.3; tracks table needed) or, without boxes, the
+    smallest median road-plane distance (``max_dist_m``, default 3 m). Every associated track
+    is evaluated on its own (fragments of one vehicle included).
+Evaluation window
+    As in the study: from ``settle_s`` (1 s) after the track's first detection, and excluding
+    ``settle_s`` after each profile change (truth ``phase`` change: cruise -> brake ->
+    stopped ...). Kinematics and truth rows are joined on ``frame``.
+Quantities
+    ``s``: travelled distance, both made relative to the first evaluated sample (so a constant
+    offset of the reference point cancels, a distance-dependent one does not); ``v`` [m/s],
+    ``a`` [m/s^2] (signed along travel); ``pos``: road-plane position error [m] of the
+    smoothed reference point against the truth footprint centre. RMSE and NRMSE = RMSE /
+    (max - min of the truth over the evaluated samples), pooled over the scene's tracks.
+Braking
+    Per braking vehicle: onset lag by cross-correlation of estimated and true acceleration
+    within ``onset_window_s`` of the true onset (positive = estimate late), sub-sample by
+    parabolic refinement; and the 50 %-crossing lag; mean deceleration over the true braking
+    phase (truth phase ``brake``), estimated vs true, as speed lost / time between the first
+    and last braking frame (``mean_decel_*_ms2``; the mean of ``a`` over the phase), and as the
+    frame average of ``-a`` (``mean_decel_*_frames_ms2``, sensitive to which frame the steps of
+    ``a`` fall in) and over the evaluation window only (``*_eval_ms2``).
+"""
+from __future__ import annotations
+
+import itertools
+import json
+import warnings
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+import pandas as pd
+
+from . import smoothing
+from . import trajectory as traj
+
+#: The reference study's simulation table: (yaw_deg, profile) -> {quantity: (RMSE, NRMSE|None)}.
+STUDY_TABLE: dict[tuple[int, str], dict[str, tuple[float, float | None]]] = {
+    (0, "const50"): {"s": (0.45, 0.04), "v": (1.21, None), "a": (2.66, None)},
+    (0, "brake4"): {"s": (0.51, 0.05), "v": (1.57, 0.09), "a": (1.88, 0.12)},
+    (0, "brake7"): {"s": (3.12, 0.08), "v": (2.80, 0.11), "a": (4.41, 0.14)},
+    (30, "const50"): {"s": (0.52, 0.03), "v": (0.80, None), "a": (0.14, None)},
+    (30, "brake4"): {"s": (1.25, 0.05), "v": (0.33, 0.07), "a": (0.65, 0.08)},
+    (30, "brake7"): {"s": (2.11, 0.06), "v": (0.79, 0.06), "a": (0.34, 0.09)},
+    (60, "const50"): {"s": (0.85, 0.03), "v": (0.41, None), "a": (1.00, None)},
+    (60, "brake4"): {"s": (0.58, 0.04), "v": (0.62, 0.06), "a": (2.27, 0.07)},
+    (60, "brake7"): {"s": (1.10, 0.06), "v": (0.45, 0.08), "a": (0.87, 0.10)},
+    (90, "const50"): {"s": (0.31, None), "v": (0.43, None), "a": (0.59, 0.09)},
+    (90, "brake4"): {"s": (0.47, 0.04), "v": (0.52, 0.07), "a": (0.72, 0.11)},
+    (90, "brake7"): {"s": (1.89, 0.07), "v": (0.44, 0.09), "a": (0.73, 0.08)},
+}
+
+PROFILE_LABELS = {"const50": "const 50", "brake4": "50, -4", "brake7": "80, -7.649"}
+
+#: Default ``validation`` params (mirrors ``lib/schemas/validation.json``).
+DEFAULTS: dict[str, Any] = {
+    "settle_s": 1.0,
+    "min_iou": 0.3,
+    "max_dist_m": 3.0,
+    "min_common_frames": 10,
+    "onset_window_s": 2.0,
+    "max_lag_s": 1.5,
+    "study_case": None,
+    "ref_points": ["center", "bottom_center", "footprint"],
+    "measured_vehicles": None,
+}
+
+
+class ValidationError(ValueError):
+    """Bad truth / kinematics input (message names the file or field)."""
+
+
+def section(params: Mapping | None, name: str = "validation", defaults=None) -> dict:
+    """A params section with defaults (accepts the full params or the section itself)."""
+    p = dict(params or {})
+    if name in p and isinstance(p[name], Mapping):
+        p = dict(p[name])
+    out = dict(DEFAULTS if defaults is None else defaults)
+    out.update({k: v for k, v in p.items() if k in out})
+    return out
+
+
+TRUTH_COLUMNS = ["frame", "t", "vehicle_id", "x", "y", "s", "v", "a", "phase"]
+
+
+def read_truth(path) -> pd.DataFrame:
+    """Read a truth CSV and check its columns (error names the file and the column)."""
+    df = pd.read_csv(path)
+    miss = [c for c in TRUTH_COLUMNS if c not in df.columns]
+    if miss:
+        raise ValidationError(f"{path}: missing truth column(s) {', '.join(miss)}")
+    return df
+
+
+# ----------------------------------------------------------------------------------------------
+# association
+# ----------------------------------------------------------------------------------------------
+
+def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise IoU of boxes ``(N, 4)`` x1, y1, x2, y2."""
+    ix = np.clip(np.minimum(a[:, 2], b[:, 2]) - np.maximum(a[:, 0], b[:, 0]), 0, None)
+    iy = np.clip(np.minimum(a[:, 3], b[:, 3]) - np.maximum(a[:, 1], b[:, 1]), 0, None)
+    inter = ix * iy
+    ua = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1]) + (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]) - inter
+    return np.where(ua > 0, inter / np.maximum(ua, 1e-12), 0.0)
+
+
+def associate(truth: pd.DataFrame, kinematics: pd.DataFrame | None = None,
+              tracks: pd.DataFrame | None = None, params: Mapping | None = None) -> pd.DataFrame:
+    """Associate tracks to truth vehicles.
+
+    Parameters
+    ----------
+    truth : DataFrame
+        Truth table (boxes ``x1..y2`` needed for IoU association).
+    kinematics : DataFrame, optional
+        Kinematics table (``track_id, frame, x, y``) for distance association.
+    tracks : DataFrame, optional
+        Tracks table (``track_id, frame, x1..y2``); preferred when given.
+    params : dict
+        ``validation`` section.
+
+    Returns
+    -------
+    DataFrame
+        ``track_id, vehicle_id, score, n_common, method`` (one row per associated track).
+    """
+    P = section(params)
+    rows = []
+    use_iou = tracks is not None and {"x1", "y1", "x2", "y2"} <= set(truth.columns)
+    src = tracks if use_iou else kinematics
+    if src is None or len(src) == 0:
+        return pd.DataFrame(columns=["track_id", "vehicle_id", "score", "n_common", "method"])
+    if use_iou:
+        j = src[["track_id", "frame", "x1", "y1", "x2", "y2"]].merge(
+            truth[["frame", "vehicle_id", "x1", "y1", "x2", "y2"]], on="frame", suffixes=("", "_t"))
+        j["score"] = box_iou(j[["x1", "y1", "x2", "y2"]].to_numpy(float),
+                             j[["x1_t", "y1_t", "x2_t", "y2_t"]].to_numpy(float))
+        agg = j.groupby(["track_id", "vehicle_id"])["score"].agg(["mean", "size"]).reset_index()
+        for tid, g in agg.groupby("track_id"):
+            g = g[g["size"] >= min(P["min_common_frames"], g["size"].max())]
+            best = g.loc[g["mean"].idxmax()]
+            if best["mean"] >= P["min_iou"]:
+                rows.append((tid, best["vehicle_id"], float(best["mean"]), int(best["size"]), "iou"))
+    else:
+        j = src[["track_id", "frame", "x", "y"]].merge(truth[["frame", "vehicle_id", "x", "y"]],
+                                                       on="frame", suffixes=("", "_t"))
+        j["score"] = np.hypot(j["x"] - j["x_t"], j["y"] - j["y_t"])
+        agg = j.groupby(["track_id", "vehicle_id"])["score"].agg(["median", "size"]).reset_index()
+        for tid, g in agg.groupby("track_id"):
+            g = g[g["size"] >= min(P["min_common_frames"], g["size"].max())]
+            best = g.loc[g["median"].idxmin()]
+            if best["median"] <= P["max_dist_m"]:
+                rows.append((tid, best["vehicle_id"], float(best["median"]), int(best["size"]),
+                             "distance"))
+    return pd.DataFrame(rows, columns=["track_id", "vehicle_id", "score", "n_common", "method"])
+
+
+# ----------------------------------------------------------------------------------------------
+# joining and metrics
+# ----------------------------------------------------------------------------------------------
+
+def phase_changes(truth_vehicle: pd.DataFrame) -> np.ndarray:
+    """Times [s] at which the truth ``phase`` of one vehicle changes."""
+    g = truth_vehicle.sort_values("t")
+    ph = g["phase"].astype(str).to_numpy()
+    ch = np.flatnonzero(ph[1:] != ph[:-1]) + 1
+    return g["t"].to_numpy(float)[ch]
+
+
+def join(kinematics: pd.DataFrame, truth: pd.DataFrame, assoc: pd.DataFrame,
+         params: Mapping | None = None) -> pd.DataFrame:
+    """Kinematics rows of associated tracks joined with their vehicle's truth on ``frame``,
+    with the evaluation flag ``eval`` (see module docstring) and relative distances
+    ``s_rel``/``s_true_rel``."""
+    P = section(params)
+    out = []
+    for r in assoc.itertuples(index=False):
+        k = kinematics[kinematics["track_id"] == r.track_id]
+        tv = truth[truth["vehicle_id"] == r.vehicle_id]
+        if not len(k) or not len(tv):
+            continue
+        j = k.merge(tv[["frame", "x", "y", "s", "v", "a", "phase"]], on="frame",
+                    suffixes=("", "_true")).sort_values("t")
+        if not len(j):
+            continue
+        t = j["t"].to_numpy(float)
+        ok = t >= float(k["t"].min()) + P["settle_s"]
+        for tc in phase_changes(tv):
+            ok &= ~((t >= tc) & (t < tc + P["settle_s"]))
+        j["eval"] = ok
+        j["vehicle_id"] = r.vehicle_id
+        if ok.any():
+            i0 = int(np.flatnonzero(ok)[0])
+            j["s_rel"] = j["s"] - j["s"].iloc[i0]
+            j["s_true_rel"] = j["s_true"] - j["s_true"].iloc[i0]
+        else:
+            j["s_rel"] = np.nan
+            j["s_true_rel"] = np.nan
+        out.append(j)
+    if not out:
+        return pd.DataFrame()
+    return pd.concat(out, ignore_index=True)
+
+
+def _rmse(e) -> float:
+    e = np.asarray(e, float)
+    e = e[np.isfinite(e)]
+    return float(np.sqrt(np.mean(e * e))) if e.size else float("nan")
+
+
+def metrics(joined: pd.DataFrame) -> dict:
+    """RMSE and NRMSE of ``s, v, a`` and position RMSE over the evaluated samples."""
+    out: dict[str, Any] = {}
+    if joined is None or not len(joined) or not joined["eval"].any():
+        for q in ("s", "v", "a"):
+            out[q] = {"rmse": None, "nrmse": None, "range": None}
+        out["pos"] = {"rmse": None}
+        out["n_samples"] = 0
+        return out
+    j = joined[joined["eval"]]
+    pairs = {"s": ("s_rel", "s_true_rel"), "v": ("v", "v_true"), "a": ("a", "a_true")}
+    for q, (ce, ct) in pairs.items():
+        e = j[ce].to_numpy(float) - j[ct].to_numpy(float)
+        rm = _rmse(e)
+        # range of the truth per track, pooled by the largest (the study's normalisation)
+        rng = float(j.groupby("track_id")[ct].agg(lambda x: x.max() - x.min()).max())
+        out[q] = {"rmse": rm, "nrmse": (rm / rng) if rng > 1e-9 else None, "range": rng}
+    out["pos"] = {"rmse": _rmse(np.hypot(j["x"] - j["x_true"], j["y"] - j["y_true"]))}
+    out["n_samples"] = int(len(j))
+    return out
+
+
+def _xcorr_lag(t, est, true, t0, window_s, max_lag_s, dt=0.01) -> float | None:
+    lo, hi = t0 - window_s, t0 + window_s
+    m = (t >= lo) & (t <= hi) & np.isfinite(est) & np.isfinite(true)
+    if m.sum() < 5:
+        return None
+    tt = t[m]
+    g = np.arange(tt[0], tt[-1], dt)
+    if g.size < 10:
+        return None
+    e = np.interp(g, tt, est[m])
+    r = np.interp(g, tt, true[m])
+    e = e - e.mean()
+    r = r - r.mean()
+    if np.allclose(r, 0) or np.allclose(e, 0):
+        return None
+    L = int(round(max_lag_s / dt))
+    lags = np.arange(-L, L + 1)
+    cc = np.array([np.dot(e[max(0, k):len(e) + min(0, k)], r[max(0, -k):len(r) - max(0, k)])
+                   / max(1, len(e) - abs(k)) for k in lags])
+    i = int(np.argmax(cc))
+    frac = 0.0
+    if 0 < i < len(cc) - 1:
+        den = cc[i - 1] - 2 * cc[i] + cc[i + 1]
+        if den < 0:
+            frac = 0.5 * (cc[i - 1] - cc[i + 1]) / den
+    return float((lags[i] + frac) * dt)
+
+
+def braking(joined: pd.DataFrame, truth: pd.DataFrame, params: Mapping | None = None) -> list[dict]:
+    """Per (track, braking vehicle): onset lag and mean deceleration, estimated vs true."""
+    P = section(params)
+    res = []
+    if joined is None or not len(joined):
+        return res
+    for (tid, vid), j in joined.groupby(["track_id", "vehicle_id"]):
+        tv = truth[truth["vehicle_id"] == vid].sort_values("t")
+        br = tv[tv["phase"].astype(str) == "brake"]
+        if not len(br):
+            continue
+        t_on = float(br["t"].iloc[0])
+        t_end = float(br["t"].iloc[-1])
+        t = j["t"].to_numpy(float)
+        a, at = j["a"].to_numpy(float), j["a_true"].to_numpy(float)
+        inb = (j["phase"].astype(str) == "brake").to_numpy()
+        covered = inb.any() and t.min() <= t_on + 0.05 and t.max() >= t_end - 0.05
+        decel_true_phase = float(-np.nanmean(br["a"]))
+        lag = _xcorr_lag(t, a, at, t_on, P["onset_window_s"], P["max_lag_s"]) \
+            if t.min() <= t_on - 0.5 and t.max() >= t_on + 0.5 else None
+        # 50 % crossing of the true deceleration step
+        half = None
+        if t.min() <= t_on - 0.5 and t.max() >= t_on + 0.5:
+            thr = -0.5 * decel_true_phase
+            w = (t >= t_on - P["onset_window_s"]) & (t <= t_on + P["onset_window_s"])
+            tw, aw = t[w], a[w]
+            below = np.flatnonzero(aw <= thr)
+            if below.size and below[0] > 0:
+                k = below[0]
+                tc = tw[k - 1] + (thr - aw[k - 1]) * (tw[k] - tw[k - 1]) / (aw[k] - aw[k - 1])
+                half = float(tc - t_on)
+        ev = inb & j["eval"].to_numpy(bool)
+        # mean deceleration over the phase = speed lost / time taken, between the first and
+        # the last braking frame (the integral of a; insensitive to where inside a frame
+        # interval the steps of a fall)
+        dv_est = dv_true = None
+        if inb.sum() >= 2:
+            kb = np.flatnonzero(inb)
+            T_ = t[kb[-1]] - t[kb[0]]
+            vv, vt = j["v"].to_numpy(float), j["v_true"].to_numpy(float)
+            if T_ > 0:
+                dv_est = float((vv[kb[0]] - vv[kb[-1]]) / T_)
+                dv_true = float((vt[kb[0]] - vt[kb[-1]]) / T_)
+        res.append({
+            "track_id": int(tid), "vehicle_id": vid, "onset_t_true": t_on, "stop_t_true": t_end,
+            "phase_covered": bool(covered),
+            "onset_lag_xcorr_s": lag, "onset_lag_half_s": half,
+            "mean_decel_true_ms2": dv_true,
+            "mean_decel_est_ms2": dv_est,
+            "mean_decel_true_frames_ms2": float(-np.nanmean(at[inb])) if inb.any() else decel_true_phase,
+            "mean_decel_est_frames_ms2": float(-np.nanmean(a[inb])) if inb.any() else None,
+            "mean_decel_true_eval_ms2": float(-np.nanmean(at[ev])) if ev.any() else None,
+            "mean_decel_est_eval_ms2": float(-np.nanmean(a[ev])) if ev.any() else None,
+            "n_brake_samples": int(inb.sum()),
+        })
+    for r in res:
+        for k in ("", "_frames", "_eval"):
+            e, tr = r[f"mean_decel_est{k}_ms2"], r[f"mean_decel_true{k}_ms2"]
+            r[f"mean_decel_err{k}_ms2"] = (e - tr) if e is not None and tr is not None else None
+    return res
+
+
+def measured_vehicles(params: Mapping | None, truth: pd.DataFrame) -> list | None:
+    """Vehicle ids the study table is computed for: ``validation.measured_vehicles``; when
+    null, ``['v01']`` for a validation-matrix scene (the study measured one vehicle), else
+    ``None`` (all vehicles)."""
+    P = section(params)
+    if P.get("measured_vehicles"):
+        return list(P["measured_vehicles"])
+    if isinstance(params, Mapping) and study_case(params) is not None:
+        ids = sorted(truth["vehicle_id"].astype(str).unique())
+        return ids[:1]
+    return None
+
+
+def evaluate(kinematics: pd.DataFrame, truth: pd.DataFrame, tracks: pd.DataFrame | None = None,
+             params: Mapping | None = None, assoc: pd.DataFrame | None = None,
+             vehicles: Sequence | None = None) -> dict:
+    """Associate, join, and compute the table metrics and the braking figures of one clip.
+
+    ``metrics``/``braking`` cover ``vehicles`` (default :func:`measured_vehicles`; all when
+    None); ``metrics_all`` covers every associated vehicle.
+    """
+    P = section(params)
+    if assoc is None:
+        assoc = associate(truth, kinematics, tracks, P)
+    if vehicles is None and isinstance(params, Mapping):
+        vehicles = measured_vehicles(params, truth)
+    j = join(kinematics, truth, assoc, P)
+    jm = j[j["vehicle_id"].astype(str).isin([str(v) for v in vehicles])] \
+        if vehicles is not None and len(j) else j
+    return {"metrics": metrics(jm), "braking": braking(jm, truth, P),
+            "metrics_all": metrics(j), "braking_all": braking(j, truth, P),
+            "vehicles": list(vehicles) if vehicles is not None else None,
+            "association": assoc.to_dict(orient="records"),
+            "n_tracks": int(kinematics["track_id"].nunique()) if len(kinematics) else 0,
+            "n_vehicles": int(truth["vehicle_id"].nunique())}
+
+
+# ----------------------------------------------------------------------------------------------
+# study case and table
+# ----------------------------------------------------------------------------------------------
+
+def study_case(params: Mapping) -> tuple[int, str] | None:
+    """``(yaw_deg, profile)`` of a validation-matrix scene from params ``validation.study_case``
+    (``{yaw_deg, profile}``) or from the scene spec (camera yaw, first vehicle's profile)."""
+    v = section(params)
+    sc = v.get("study_case")
+    if isinstance(sc, Mapping) and sc.get("yaw_deg") is not None:
+        return int(sc["yaw_deg"]), str(sc["profile"])
+    scene = params.get("scene") if isinstance(params, Mapping) else None
+    if not isinstance(scene, Mapping):
+        return None
+    yaw = (scene.get("camera") or {}).get("yaw_deg")
+    veh = scene.get("vehicles") or []
+    if yaw is None or not veh:
+        return None
+    v0 = veh[0]
+    if v0.get("profile") == "constant":
+        prof = "const50"
+    elif v0.get("profile") == "brake":
+        prof = "brake7" if float(v0.get("decel_ms2", 0)) > 6 else "brake4"
+    else:
+        return None
+    key = (int(round(float(yaw))), prof)
+    return key if key in STUDY_TABLE else None
+
+
+def table_row(m: dict, case: tuple[int, str] | None) -> dict:
+    """Our figures beside the study's for one scene."""
+    row: dict[str, Any] = {}
+    if case:
+        row["yaw_deg"], row["profile"] = case[0], PROFILE_LABELS[case[1]]
+    for q in ("s", "v", "a"):
+        row[f"{q}_rmse"] = m[q]["rmse"]
+        row[f"{q}_nrmse"] = m[q]["nrmse"]
+        if case:
+            sr, sn = STUDY_TABLE[case][q]
+            row[f"{q}_rmse_study"], row[f"{q}_nrmse_study"] = sr, sn
+            row[f"{q}_better"] = (m[q]["rmse"] is not None and m[q]["rmse"] < sr
+                                  and (sn is None or m[q]["nrmse"] is None or m[q]["nrmse"] < sn))
+    row["pos_rmse"] = m["pos"]["rmse"]
+    return row
+
+
+# ----------------------------------------------------------------------------------------------
+# smoothing sweep
+# ----------------------------------------------------------------------------------------------
+
+#: Default sweep grid per smoother (mirrors ``lib/schemas/sweep.json``).
+DEFAULT_GRID: dict[str, dict[str, list]] = {
+    "butterworth": {"cutoff_hz": [0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0],
+                    "order": [2, 4]},
+    "savgol": {"window_s": [0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0], "polyorder": [2, 3]},
+    "spline": {"lam": [0.001, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, None]},
+    "rts": {"jerk_ms3": [0.1, 0.3, 1.0, 4.0], "robust_jerk": [0.0, 1.0, 2.0, 4.0]},
+}
+
+SWEEP_DEFAULTS: dict[str, Any] = {
+    "methods": ["butterworth", "savgol", "spline", "rts"],
+    "grid": DEFAULT_GRID,
+    "score_weights": {"s": 0.0, "v": 1.0, "a": 1.0, "lag": 0.0},
+    "ref_point": None,
+}
+
+
+def grid_points(grid: Mapping[str, Sequence]) -> list[dict]:
+    """Cartesian product of a ``{param: [values]}`` grid."""
+    keys = list(grid)
+    return [dict(zip(keys, vals)) for vals in itertools.product(*(grid[k] for k in keys))]
+
+
+def sweep(positions: Mapping[str, pd.DataFrame] | pd.DataFrame, truth: Mapping[str, pd.DataFrame] | pd.DataFrame,
+          assoc: Mapping[str, pd.DataFrame] | pd.DataFrame, base_params: Mapping | None = None,
+          sweep_params: Mapping | None = None, validation_params: Mapping | None = None
+          ) -> pd.DataFrame:
+    """Score every grid point of every smoother against truth.
+
+    Parameters
+    ----------
+    positions, truth, assoc : DataFrame or {clip: DataFrame}
+        Projected positions (:func:`lib.trajectory.project_tracks`), truth table and
+        association per clip (projection is done once, outside).
+    base_params : dict
+        ``trajectory`` section (second pass, gap factor, ...).
+    sweep_params : dict
+        ``sweep`` section (``methods``, ``grid``, ``score_weights``).
+
+    Returns
+    -------
+    DataFrame
+        One row per (smoother, grid point): ``smoother, params (JSON), <param columns>,
+        s_rmse, s_nrmse, v_rmse, v_nrmse, a_rmse, a_nrmse, pos_rmse, onset_lag_s
+        (mean |xcorr lag|), decel_err_ms2 (mean |error|), n_samples, score``.
+    """
+    S = section(sweep_params, "sweep", SWEEP_DEFAULTS)
+    if isinstance(positions, pd.DataFrame):
+        positions, truth, assoc = {"clip": positions}, {"clip": truth}, {"clip": assoc}
+    rows = []
+    for method in S["methods"]:
+        grid = {**DEFAULT_GRID.get(method, {}), **(S["grid"].get(method) or {})}
+        for gp in grid_points(grid):
+            P = traj.with_smoother(base_params, method, gp)
+            js, br = [], []
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                try:
+                    for clip, pos in positions.items():
+                        kin = traj.kinematics(pos, P)
+                        j = join(kin, truth[clip], assoc[clip], validation_params)
+                        if len(j):
+                            js.append(j.assign(track_id=j["track_id"].astype(str) + "@" + clip))
+                            br += braking(j, truth[clip], validation_params)
+                except (smoothing.SmoothingError, traj.TrajectoryError) as exc:
+                    rows.append({"smoother": method, "params": json.dumps(gp), **gp,
+                                 "error": str(exc)})
+                    continue
+            m = metrics(pd.concat(js, ignore_index=True) if js else None)
+            lags = [abs(b["onset_lag_xcorr_s"]) for b in br if b["onset_lag_xcorr_s"] is not None]
+            derr = [abs(b["mean_decel_err_ms2"]) for b in br if b["mean_decel_err_ms2"] is not None]
+            rows.append({"smoother": method, "params": json.dumps(gp, sort_keys=True), **gp,
+                         **{f"{q}_{k}": m[q][k] for q in ("s", "v", "a") for k in ("rmse", "nrmse")},
+                         "pos_rmse": m["pos"]["rmse"],
+                         "onset_lag_s": float(np.mean(lags)) if lags else None,
+                         "decel_err_ms2": float(np.mean(derr)) if derr else None,
+                         "n_samples": m["n_samples"], "error": None})
+    df = pd.DataFrame(rows)
+    w = S["score_weights"]
+    sc = np.zeros(len(df))
+    for q in ("s", "v", "a"):
+        if w.get(q):
+            sc = sc + w[q] * df[f"{q}_nrmse"].astype(float).fillna(np.inf).to_numpy()
+    if w.get("lag"):
+        sc = sc + w["lag"] * df["onset_lag_s"].astype(float).fillna(0).to_numpy()
+    df["score"] = np.where(df["error"].isna(), sc, np.inf)
+    return df
+
+
+def recommend(sweep_df: pd.DataFrame) -> dict:
+    """Best grid point per smoother and overall (lowest ``score``), as a params fragment."""
+    ok = sweep_df[np.isfinite(sweep_df["score"].astype(float))]
+    out: dict[str, Any] = {"per_smoother": {}}
+    for method, g in ok.groupby("smoother"):
+        b = g.loc[g["score"].idxmin()]
+        out["per_smoother"][method] = {"params": json.loads(b["params"]), "score": float(b["score"]),
+                                       **{c: _f(b.get(c)) for c in ("s_rmse", "v_rmse", "a_rmse",
+                                                                    "onset_lag_s", "decel_err_ms2")}}
+    if len(ok):
+        b = ok.loc[ok["score"].idxmin()]
+        out["trajectory"] = {"smoother": b["smoother"], b["smoother"]: json.loads(b["params"])}
+    return out
+
+
+def _f(x):
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        return None
+    return x if np.isfinite(x) else None
+
+
+# ----------------------------------------------------------------------------------------------
+# stage entry points (notebooks 45 and 60)
+# ----------------------------------------------------------------------------------------------
+
+def _clip_inputs(crossing: str, clip: str, need_tracks: bool = False):
+    from . import paths
+
+    kp = paths.kinematics_file(crossing, clip)
+    tp = paths.truth_file(crossing, clip)
+    for p, what in ((kp, "kinematics (run 40-trajectories)"), (tp, "truth (synthetic scenes only)")):
+        if not p.is_file():
+            raise ValidationError(f"{p}: {what} file not found")
+    kin = pd.read_parquet(kp)
+    truth = read_truth(tp)
+    trp = paths.tracks_file(crossing, clip)
+    tracks = pd.read_parquet(trp) if trp.is_file() else None
+    if need_tracks and tracks is None:
+        raise ValidationError(f"{trp}: tracks file not found (run 30-track-vehicles)")
+    return kin, truth, tracks
+
+
+def sweep_crossing(crossing: str, params: Mapping, params_file=None) -> tuple[pd.DataFrame, dict]:
+    """Stage 45: sweep every smoother's grid on the crossing's clips (positions re-smoothed
+    from the kinematics' raw projected positions) and write ``smoothing_sweep.csv`` and
+    ``smoothing.recommended.yaml``. Returns the sweep table and the recommendation."""
+    import yaml
+
+    from . import paths, provenance
+
+    S = section(params, "sweep", SWEEP_DEFAULTS)
+    TP = traj.section(params)
+    try:
+        cal = traj.load_calibration(crossing)
+    except traj.TrajectoryError:
+        cal = None
+    pos, tru, asc, inputs = {}, {}, {}, []
+    for clip in params.get("clips", ["cam1"]):
+        kin, truth, tracks = _clip_inputs(crossing, clip)
+        if S.get("ref_point") and tracks is not None and cal is not None \
+                and S["ref_point"] != kin["ref_point"].iloc[0]:
+            p = traj.project_tracks(tracks, cal, TP, ref_point=S["ref_point"])
+        else:
+            p = traj.positions_from_kinematics(kin, cal)
+        pos[clip], tru[clip] = p, truth
+        asc[clip] = associate(truth, kin, tracks, params)
+        inputs += [paths.kinematics_file(crossing, clip), paths.truth_file(crossing, clip)]
+    sw = sweep(pos, tru, asc, TP, S, params)
+    rec = recommend(sw)
+    prov = provenance.record("45-smoothing-sweep", {"crossing": crossing, "sweep": S,
+                                                    "trajectory": TP}, inputs)
+    provenance.write_csv(paths.processed_file(crossing, "smoothing_sweep.csv"), sw)
+    text = ("# Recommended smoothing for crossing %s (lowest score in smoothing_sweep.csv).\n"
+            "# Copy the 'trajectory' block into params/%s.yaml to use it; params files are\n"
+            "# inputs and are never overwritten.\n" % (crossing, crossing))
+    doc = {**rec, "score_weights": {**SWEEP_DEFAULTS["score_weights"], **S["score_weights"]},
+           "provenance": {k: prov[k] for k in ("stage", "inputs", "git")}}
+    provenance.write_text(paths.processed_file(crossing, "smoothing.recommended.yaml"),
+                          text + yaml.safe_dump(json.loads(provenance.dumps_json(doc)),
+                                                sort_keys=False))
+    return sw, rec
+
+
+def validate_crossing(crossing: str, params: Mapping, params_file=None) -> tuple[dict, dict]:
+    """Stage 60: evaluate the crossing's kinematics against truth, compare reference points,
+    write ``validation.json``. Returns the document and ``{clip: joined DataFrame}`` (for the
+    notebook's plots)."""
+    from . import paths, provenance
+
+    V = section(params)
+    TP = traj.section(params)
+    case = study_case(params)
+    cal = traj.load_calibration(crossing)
+    clips_out, joined, inputs = {}, {}, [paths.calibration_file(crossing)]
+    for clip in params.get("clips", ["cam1"]):
+        kin, truth, tracks = _clip_inputs(crossing, clip, need_tracks=True)
+        ev = evaluate(kin, truth, tracks, params)
+        assoc = pd.DataFrame(ev["association"])
+        refs = {}
+        for ref in V["ref_points"]:
+            if ref == kin["ref_point"].iloc[0] if len(kin) else False:
+                k2 = kin
+            else:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    k2 = traj.build_kinematics(tracks, cal, {**TP, "ref_point": ref})
+            e2 = evaluate(k2, truth, tracks, params, assoc=assoc)
+            refs[ref] = {"metrics": e2["metrics"], "metrics_all": e2["metrics_all"]}
+        ev["ref_points"] = refs
+        ev["table_row"] = table_row(ev["metrics"], case)
+        clips_out[clip] = ev
+        j = join(kin, truth, assoc, params)
+        joined[clip] = j
+        inputs += [paths.kinematics_file(crossing, clip), paths.tracks_file(crossing, clip),
+                   paths.truth_file(crossing, clip)]
+    first = next(iter(clips_out.values())) if clips_out else None
+    doc = {
+        "crossing": crossing,
+        "study_case": {"yaw_deg": case[0], "profile": PROFILE_LABELS[case[1]]} if case else None,
+        "study": ({q: {"rmse": STUDY_TABLE[case][q][0], "nrmse": STUDY_TABLE[case][q][1]}
+                   for q in ("s", "v", "a")} if case else None),
+        "ours": ({q: first["metrics"][q] for q in ("s", "v", "a")} if first else None),
+        "table_row": first["table_row"] if first else None,
+        "ref_point": TP["ref_point"], "smoother": TP["smoother"],
+        "smoother_params": traj.smoother_params(TP),
+        "evaluation": {"settle_s": V["settle_s"], "note": "from settle_s after first detection "
+                       "and after each truth profile change; s relative to the first evaluated "
+                       "sample; NRMSE = RMSE / (max - min) of the truth"},
+        "clips": clips_out,
+        "provenance": provenance.record("60-validate-simulation",
+                                        {"crossing": crossing, "validation": V,
+                                         "trajectory": TP}, inputs),
+    }
+    provenance.write_json(paths.processed_file(crossing, "validation.json"), doc)
+    return doc, joined

@@ -1,0 +1,418 @@
+"""lib.calibration: fitting, validation, uncertainty, IO, picking helpers (issue 2)."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import warnings
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from lib import calibration as C
+from lib import params as P
+from lib import paths
+from lib.geodesy import LocalFrame
+
+# the reference study's simulation case (acceptance 1)
+H_STUDY = np.array([[0.3492052, 1.73713063, -119.63791686],
+                    [-0.04197064, 1.558077, -68.04181827],
+                    [-0.00002131, 0.01338669, 1]])
+W_STUDY = np.array([(95.09, 86.56), (28.39, 13.96), (130.77, 4.19), (173.9, 55.53)])
+FAST = {"n_monte_carlo": 50}
+
+
+def _bench():
+    spec = importlib.util.spec_from_file_location(
+        "calibration_accuracy", paths.ROOT / "benchmarks" / "calibration_accuracy.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _study_points() -> pd.DataFrame:
+    uv, _ = C.apply_h(np.linalg.inv(H_STUDY), W_STUDY)
+    return pd.DataFrame({"point_id": ["A", "B", "C", "D"], "u": uv[:, 0], "v": uv[:, 1],
+                         "x": W_STUDY[:, 0], "y": W_STUDY[:, 1]})
+
+
+def _synthetic(n_noise: float = 0.0, seed: int = 3, dist=None):
+    """8 control points of the benchmark camera (optionally with lens distortion)."""
+    import cv2
+
+    b = _bench()
+    K, R, t = b.camera()
+    rng = np.random.default_rng(seed)
+    xy = b.control_points(rng)
+    if dist is None:
+        uv = b.project(K, R, t, xy)
+    else:
+        X = np.column_stack([xy, np.zeros(len(xy))])
+        rvec, _ = cv2.Rodrigues(R)
+        uv, _ = cv2.projectPoints(X, rvec, t, K, np.asarray(dist, float))
+        uv = uv.reshape(-1, 2)
+    uv = uv + rng.normal(0, n_noise, uv.shape) if n_noise else uv
+    df = pd.DataFrame({"point_id": [f"P{i}" for i in range(len(xy))], "u": uv[:, 0],
+                       "v": uv[:, 1], "x": xy[:, 0], "y": xy[:, 1]})
+    return df, (K, R, t)
+
+
+def _write_crossing(data_root, df_or_text, name="x"):
+    p = data_root / "raw" / name / "calibration" / "points.csv"
+    p.parent.mkdir(parents=True, exist_ok=True)
+    if isinstance(df_or_text, str):
+        p.write_text(df_or_text)
+    else:
+        df_or_text.to_csv(p, index=False)
+    return p
+
+
+# --- acceptance 1 ---------------------------------------------------------------------------
+
+def test_study_case_four_points_reproduced():
+    pts = C.validate_points(_study_points(), {})
+    cal = C.fit(pts, FAST)
+    uv = pts[["u", "v"]].to_numpy()
+    assert np.abs(cal.image_to_world(uv) - W_STUDY).max() < 1e-4
+    for name, m in cal.methods.items():
+        assert m["rms_m"] < 1e-4, name
+        Hm = np.asarray(m["H"])
+        assert np.abs(C.apply_h(Hm, uv)[0] - W_STUDY).max() < 1e-4, name
+    assert np.allclose(cal.H, H_STUDY, rtol=1e-6, atol=1e-9)
+    assert cal.methods["dlt"]["rms_m"] < 1e-8          # own normalised DLT: exact
+    assert np.abs(cal.world_to_image(W_STUDY) - uv).max() < 1e-4
+    # 4 points: leave-one-out is not computable, and says so
+    assert cal.loo_rms_m is None and all(r["err_m"] is None for r in cal.loo)
+
+
+# --- acceptance 2 (fast version; the benchmark averages many seeds) --------------------------
+
+def test_synthetic_camera_accuracy_and_coverage():
+    b = _bench()
+    trials = [b.trial(s, n_mc=150) for s in range(6)]
+    s = b.summarise(trials)
+    assert s["rms_m"] < 0.06                              # benchmark: ~0.03 m, bound 0.05
+    assert 0.5 < s["coverage_per_axis"] < 0.85            # Gaussian: 0.683
+    assert 0.8 < s["coverage_chi2_95"] <= 1.0
+
+
+# --- validation errors (acceptance 4): message names file + problem, nothing written -------
+
+GOOD = """point_id,u,v,x,y
+A,100,400,0,0
+B,900,410,20,0
+C,850,150,20,30
+D,200,140,0,30
+E,500,250,10,15
+"""
+
+BAD_CASES = {
+    "fewer_than_4": ("point_id,u,v,x,y\nA,100,400,0,0\nB,900,410,20,0\nC,850,150,20,30\n",
+                     "at least 4"),
+    "three_collinear_of_4": ("point_id,u,v,x,y\nA,100,400,0,0\nB,500,400,10,0\n"
+                             "C,900,400,20,0\nD,500,100,10,30\n", "collinear"),
+    "all_collinear": ("point_id,u,v,x,y\n" + "".join(
+        f"P{i},{100 + 100 * i},{400 - 30 * i},{2 * i},{3 * i}\n" for i in range(6)),
+        "all 6 control points are collinear"),
+    "duplicate_id": (GOOD.replace("E,500", "D,500"), "duplicate point_id: D"),
+    "duplicate_uv": (GOOD.replace("E,500,250", "E,850,150"), "duplicate image points"),
+    "duplicate_world": (GOOD.replace("E,500,250,10,15", "E,500,250,20,30"),
+                        "duplicate world points"),
+    "empty_cell": (GOOD.replace("C,850,150,20,30", "C,850,,20,30"), "column v: empty"),
+    "nan_cell": (GOOD.replace("C,850,150,20,30", "C,850,150,NaN,30"), "column x: empty"),
+    "text_cell": (GOOD.replace("C,850,150,20,30", "C,850,150,twenty,30"), "not a number"),
+    "missing_v": ("point_id,u,x,y\nA,1,0,0\n", "missing column(s) v"),
+    "missing_world": ("point_id,u,v\nA,1,2\nB,3,4\nC,5,6\nD,7,8\n", "missing world columns"),
+    "missing_y": ("point_id,u,v,x\nA,1,2,0\n", "missing column(s) y"),
+    "empty_file": ("", "not a readable CSV"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_CASES))
+def test_bad_input_raises_and_writes_nothing(data_root, case):
+    text, needle = BAD_CASES[case]
+    src = _write_crossing(data_root, text)
+    with pytest.raises(C.CalibrationError) as ei:
+        C.calibrate("x", {"calibration": FAST})
+    msg = str(ei.value)
+    assert str(src) in msg and needle in msg, msg
+    assert not paths.calibration_file("x").exists()
+    assert not paths.interim_dir("x").exists() or not any(paths.interim_dir("x").iterdir())
+
+
+def test_inconsistent_xy_latlon_names_points(data_root):
+    f = LocalFrame.enu(50.03, 15.77, 220.0)
+    df = pd.read_csv(pd.io.common.StringIO(GOOD))
+    lat, lon, _ = f.to_wgs84(df["x"], df["y"])
+    df["lat"], df["lon"] = lat, lon
+    df.loc[2, "lat"] += 1e-6        # 0.11 m off for point C
+    src = _write_crossing(data_root, df)
+    params = {"calibration": dict(FAST, origin={"lat": 50.03, "lon": 15.77, "h": 220.0})}
+    with pytest.raises(C.CalibrationError, match=r"inconsistent world.*C \(0\.1") as ei:
+        C.calibrate("x", params)
+    assert str(src) in str(ei.value)
+    assert not paths.calibration_file("x").exists()
+    # within tolerance -> fine, and the frame is the params' ENU frame
+    df.loc[2, "lat"] -= 1e-6
+    _write_crossing(data_root, df)
+    cal = C.calibrate("x", params)
+    assert cal.world_frame["kind"] == "enu" and cal.world_frame["origin_source"] == "params"
+    # without an origin in params: the origin is estimated by translation, still consistent
+    cal = C.calibrate("x", {"calibration": FAST})
+    assert cal.world_frame["kind"] == "enu"
+    assert abs(cal.world_frame["origin"]["lat"] - 50.03) < 1e-7
+    assert abs(cal.world_frame["origin"]["lon"] - 15.77) < 1e-7
+
+
+def test_params_key_errors(tmp_path):
+    p = tmp_path / "bad.yaml"
+    p.write_text("clips: [cam1]\ncalibration:\n  click_sigma_px: 0.5\n")
+    with pytest.raises(P.ParamsError, match=r"bad.yaml.*missing required key.*crossing"):
+        P.load(p)
+    p.write_text("crossing: x\ncalibration:\n  click_sigma: 0.5\n")
+    with pytest.raises(P.ParamsError, match=r"bad.yaml: calibration.*click_sigma"):
+        P.load(p)
+    p.write_text("crossing: x\ncalibration:\n  ransac_reproj_threshold_m: -1\n")
+    with pytest.raises(P.ParamsError, match=r"calibration.ransac_reproj_threshold_m"):
+        P.load(p)
+    p.write_text("crossing: x\n")
+    d = P.load(p)["calibration"]
+    assert d["click_sigma_px"] == 0.5 and d["methods"] == list(C.METHODS)
+    assert set(d) == set(C.DEFAULTS)                     # schema and lib defaults agree
+    assert all(d[k] == v for k, v in C.DEFAULTS.items())
+
+
+def test_en_without_crs_names_param(data_root):
+    text = GOOD.replace("x,y", "e,n")
+    src = _write_crossing(data_root, text)
+    with pytest.raises(C.CalibrationError, match="calibration.crs") as ei:
+        C.calibrate("x", {"calibration": FAST})
+    assert str(src) in str(ei.value)
+
+
+# --- world inputs ----------------------------------------------------------------------------
+
+def test_latlon_and_sjtsk_inputs():
+    df, _ = _synthetic()
+    f = LocalFrame.enu(50.0341, 15.7733, 220.0)
+    lat, lon, h = f.to_wgs84(df["x"], df["y"], 0.0)
+    ll = df[["point_id", "u", "v"]].assign(lat=lat, lon=lon, h=h)
+    pts = C.validate_points(ll, {})
+    assert pts.attrs["world_frame"]["kind"] == "enu"
+    assert pts.attrs["world_frame"]["origin_source"] == "centroid"
+    cal = C.fit(pts, FAST)
+    assert cal.rms_m < 1e-5           # noise-free: exact up to the plane's curvature
+    # S-JTSK easting/northing, origin at the centroid
+    from pyproj import Transformer
+
+    e, n = Transformer.from_crs("EPSG:4326", "EPSG:5514", always_xy=True).transform(lon, lat)
+    en = df[["point_id", "u", "v"]].assign(e=e, n=n)
+    pts = C.validate_points(en, {"crs": "EPSG:5514"})
+    wf = pts.attrs["world_frame"]
+    assert wf["kind"] == "projected" and wf["crs"] == "EPSG:5514"
+    assert abs(wf["origin"]["e"] - np.mean(e)) < 0.01
+    cal = C.fit(pts, FAST)
+    assert cal.rms_m < 1e-3           # Krovak scale ~0.9999 is a similarity: still a plane
+
+
+# --- lens distortion -------------------------------------------------------------------------
+
+def test_distortion_path():
+    dist = [-0.25, 0.08, 0.0005, -0.0003, 0.0]
+    df, (K, R, t) = _synthetic(dist=dist)
+    params = dict(FAST, camera_matrix=K.tolist(), dist_coeffs=dist)
+    pts = C.validate_points(df, params)
+    cal = C.fit(pts, params)
+    uv = df[["u", "v"]].to_numpy()
+    xy = df[["x", "y"]].to_numpy()
+    assert cal.rms_m < 1e-6 and cal.rms_px < 1e-5
+    assert np.abs(cal.image_to_world(uv) - xy).max() < 1e-6
+    assert np.abs(cal.world_to_image(xy) - uv).max() < 1e-5
+    # ignoring the lens model leaves large residuals
+    plain = C.fit(pts, FAST)
+    assert plain.rms_m > 100 * cal.rms_m
+    with pytest.raises(C.CalibrationError, match="calibration.dist_coeffs"):
+        C.fit(pts, dict(FAST, dist_coeffs=dist))
+
+
+# --- quality: LOO, covariance, hull ----------------------------------------------------------
+
+def test_loo_hull_and_covariance():
+    df, _ = _synthetic(n_noise=0.5, seed=5)
+    pts = C.validate_points(df, {})
+    cal = C.fit(pts, {"n_monte_carlo": 100, "seed": 1})
+    assert len(cal.loo) == 8 and all(r["err_m"] is not None for r in cal.loo)
+    assert cal.loo_rms_m > cal.rms_m                        # check points err more
+    assert all("loo_rms_m" in m for m in cal.methods.values())
+    uv = df[["u", "v"]].to_numpy()
+    centre = uv.mean(0, keepdims=True)
+    far = np.array([[5.0, 1075.0]])
+    assert cal.inside_hull(centre).all() and not cal.inside_hull(far).any()
+    assert cal.inside_hull(uv).all()                          # hull vertices count as inside
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", C.CalibrationWarning)
+        cal.image_to_world(centre)
+    with pytest.warns(C.CalibrationWarning, match="convex hull"):
+        cal.image_to_world(far)
+    cov = cal.covariance(np.vstack([centre, uv]), warn=False)
+    assert cov.shape == (9, 2, 2)
+    assert np.allclose(cov, cov.transpose(0, 2, 1))
+    assert np.all(np.linalg.eigvalsh(cov) > 0)
+    # more click noise -> larger covariance; point noise adds on top
+    cal2 = C.fit(pts, {"n_monte_carlo": 100, "seed": 1, "click_sigma_px": 1.0}, loo=False)
+    assert np.trace(cal2.covariance(centre, warn=False)[0]) > \
+        2 * np.trace(cal.covariance(centre, warn=False)[0])
+    assert np.trace(cal.covariance(centre, point_sigma_px=2.0, warn=False)[0]) > \
+        np.trace(cal.covariance(centre, warn=False)[0])
+    # deterministic given the seed
+    again = C.fit(pts, {"n_monte_carlo": 100, "seed": 1}, loo=False)
+    assert np.array_equal(again.H_samples, cal.H_samples)
+    # beyond the horizon -> NaN and a warning
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always")
+        out = cal.image_to_world(np.array([[960.0, -3000.0]]))
+    assert np.isnan(out).all()
+    assert any("horizon" in str(w.message) for w in rec)
+
+
+# --- JSON round trip -------------------------------------------------------------------------
+
+def test_json_round_trip(data_root):
+    df, _ = _synthetic(n_noise=0.5)
+    _write_crossing(data_root, df)
+    cal = C.calibrate("x", {"calibration": FAST, "clips": ["cam1"]})
+    f = paths.calibration_file("x")
+    text = f.read_text()
+    d = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}"))
+    for k in ("H_image_to_world", "H_world_to_image", "method", "methods", "residuals", "rms_m",
+              "rms_px", "loo_rms_m", "loo", "world_frame", "camera", "image_size", "hull_uv",
+              "uncertainty", "provenance"):
+        assert k in d, k
+    assert set(d["residuals"][0]) >= {"point_id", "u", "v", "x", "y", "err_x_m", "err_y_m",
+                                      "err_m", "err_px"}
+    assert d["method"] in d["methods"] and d["world_frame"]["kind"] == "local"
+    assert any("points.csv" in k for k in d["provenance"]["inputs"])
+    assert np.allclose(np.asarray(d["H_image_to_world"]) @ np.asarray(d["H_world_to_image"]),
+                       np.eye(3) * (np.asarray(d["H_image_to_world"]) @
+                                    np.asarray(d["H_world_to_image"]))[2, 2])
+    back = C.Calibration.load(f)
+    uv = df[["u", "v"]].to_numpy()
+    assert np.allclose(back.image_to_world(uv), cal.image_to_world(uv), atol=1e-12)
+    assert np.allclose(back.covariance(uv, warn=False), cal.covariance(uv, warn=False),
+                       rtol=1e-9, atol=1e-15)
+    assert back.method == cal.method and np.allclose(back.hull_uv, cal.hull_uv)
+    # byte-identical on re-save
+    back.save(f)
+    assert f.read_text() == text
+    with pytest.raises(C.CalibrationError, match="not found"):
+        C.Calibration.load(data_root / "nope.json")
+
+
+# --- picking helpers --------------------------------------------------------------------------
+
+def test_save_points_and_template(data_root, tmp_path):
+    df, _ = _synthetic(n_noise=0.5)
+    raw_target = paths.points_file("x")
+    with pytest.raises(C.CalibrationError, match="data/raw"):
+        C.save_points(df, raw_target)
+    assert not raw_target.exists()
+    out = C.picked_points_path("x", {})
+    assert out == paths.interim_dir("x") / "points.picked.csv"
+    C.save_points(df, out)
+    back = C.load_points(out)
+    assert np.allclose(back[["u", "v", "x", "y"]].to_numpy(), df[["u", "v", "x", "y"]].to_numpy())
+    with pytest.raises(C.CalibrationError, match="exists"):
+        C.save_points(df, out)
+    bad = df.iloc[:3]
+    with pytest.raises(C.CalibrationError, match="at least 4"):
+        C.save_points(bad, tmp_path / "bad.csv")
+    assert not (tmp_path / "bad.csv").exists()
+    # explicit permission is needed for raw
+    C.save_points(df, raw_target, allow_raw=True)
+    assert raw_target.exists()
+    # template: clicked pixels, empty world cells -> a loadable file that lists what is missing
+    tpl = C.write_points_template(tmp_path / "tpl.csv", uv=df[["u", "v"]].to_numpy())
+    t = pd.read_csv(tpl)
+    assert list(t.columns) == ["point_id", "u", "v", "x", "y"] and t["x"].isna().all()
+    with pytest.raises(C.CalibrationError, match=r"tpl.csv: empty.*P1\) column x"):
+        C.load_points(tpl)
+    rows = [{"point_id": "A", "u": 1.0, "v": 2.0, "lat": 50.0}]
+    assert list(C.points_frame(rows, "latlon").columns) == ["point_id", "u", "v", "lat", "lon", "h"]
+
+
+def test_pick_sheet_and_frame(tmp_path):
+    av = pytest.importorskip("av")
+    frame = np.zeros((48, 64, 3), np.uint8)
+    frame[:, 32:] = 200
+    png = C.export_pick_sheet(frame, tmp_path / "sheet.png", grid_px=16)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # a 3-frame video: read_frame returns the frame shown at t
+    vid = tmp_path / "v.mp4"
+    with av.open(str(vid), "w") as c:
+        s = c.add_stream("libx264", rate=10)
+        s.width, s.height, s.pix_fmt = 64, 48, "yuv420p"
+        for k in range(3):
+            img = np.full((48, 64, 3), 60 * k + 20, np.uint8)
+            for pkt in s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                c.mux(pkt)
+        for pkt in s.encode():
+            c.mux(pkt)
+    assert C.video_size(vid) == [64, 48]
+    assert abs(int(C.read_frame(vid, 0.0).mean()) - 20) < 6
+    assert abs(int(C.read_frame(vid, 0.12).mean()) - 80) < 6
+
+
+def test_latlon_primary_with_xy_and_image_bounds(data_root):
+    df, _ = _synthetic()
+    f = LocalFrame.enu(50.0341, 15.7733, 220.0)
+    lat, lon, h = f.to_wgs84(df["x"], df["y"], 0.0)
+    both = df.assign(lat=lat, lon=lon, h=h)
+    pts = C.validate_points(both, {"world": "latlon"})
+    wf = pts.attrs["world_frame"]
+    assert wf["kind"] == "enu" and wf["origin_source"].startswith("estimated")
+    assert np.abs(pts[["x", "y"]].to_numpy() - df[["x", "y"]].to_numpy()).max() < 1e-3
+    # a clicked point outside the image is an error naming it
+    src = _write_crossing(data_root, df.assign(u=df["u"].where(df.index != 2, 5000.0)))
+    with pytest.raises(C.CalibrationError, match=r"outside the 1920x1080 px image: P2") as ei:
+        C.calibrate("x", {"calibration": dict(FAST, image_size=[1920, 1080])})
+    assert str(src) in str(ei.value) and not paths.calibration_file("x").exists()
+
+
+def test_covariance_many_points_chunked(monkeypatch):
+    df, _ = _synthetic(n_noise=0.5)
+    cal = C.fit(C.validate_points(df, {}), {"n_monte_carlo": 50}, loo=False)
+    uv = np.random.default_rng(0).uniform([400, 300], [1500, 1000], (3_000, 2))
+    full = cal.covariance(uv, warn=False)
+    monkeypatch.setattr(C, "COV_CHUNK", 50 * 700)       # 700 points per block
+    cov = cal.covariance(uv, warn=False)
+    assert cov.shape == (3_000, 2, 2) and np.isfinite(cov).all()
+    assert np.allclose(cov, full, rtol=1e-12, atol=0)
+    # reference: plain sample covariance of the projected samples
+    P = np.stack([C.apply_h(Hk, uv[:3])[0] for Hk in cal.H_samples])      # (K,3,2)
+    ref = np.stack([np.cov(P[:, i].T) for i in range(3)])
+    assert np.allclose(cov[:3], ref, rtol=1e-9)
+
+
+def test_symmetric_refine_and_outlier_flagged_by_loo():
+    df, _ = _synthetic(n_noise=0.5, seed=7)
+    pts = C.validate_points(df, {})
+    sym = C.fit(pts, {"n_monte_carlo": 0, "methods": ["dlt_refined"], "refine_symmetric": True})
+    geo = C.fit(pts, {"n_monte_carlo": 0, "methods": ["dlt_refined"]})
+    assert sym.method == "dlt_refined" and sym.H_samples is None
+    assert geo.rms_m <= sym.rms_m * (1 + 1e-6)          # geometric-only minimises rms_m
+    assert sym.rms_m < 1.5 * geo.rms_m
+    # a mis-clicked point (30 px off): RANSAC (0.25 m) rejects it, LOO flags it
+    bad = df.copy()
+    bad.loc[4, "u"] += 30.0
+    cal = C.fit(C.validate_points(bad, {}), {"n_monte_carlo": 0})
+    assert cal.methods["ransac"]["n_inliers"] == 7
+    loo = pd.DataFrame(cal.loo)
+    assert loo.loc[loo["err_m"].idxmax(), "point_id"] == "P4"
+
+
+def test_semicolon_decimal_comma_and_comments(tmp_path):
+    p = tmp_path / "pts.csv"
+    p.write_text("# surveyed 2026-05-12\npoint_id;u;v;x;y\nA;100,5;400;0;0\nB;900;410;20;0\n"
+                 "C;850;150;20;30,25\nD;200;140;0;30\n")
+    pts = C.load_points(p)
+    assert pts["u"].iloc[0] == 100.5 and pts["y"].iloc[2] == 30.25

@@ -1,0 +1,80 @@
+"""lib.pipeline runs a stage notebook with papermill (params injected like ``-f``), renders
+HTML, and leaves no half-written notebook when a cell fails."""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+
+import nbformat
+import pytest
+import yaml
+
+from lib import paths, pipeline
+
+
+def _stage_notebook(path, body):
+    nb = nbformat.v4.new_notebook()
+    p = nbformat.v4.new_code_cell('params_file: str = "params/x.yaml"\ncrossing: str = "x"\n'
+                                  'calibration: dict = {}')
+    p.metadata["tags"] = ["parameters"]
+    nb.cells = [nbformat.v4.new_markdown_cell("# test stage"), p, nbformat.v4.new_code_cell(body)]
+    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
+    nbformat.write(nb, path)
+
+
+@pytest.fixture
+def fake_root(tmp_path, monkeypatch):
+    (tmp_path / "notebooks").mkdir()
+    (tmp_path / "params").mkdir()
+    (tmp_path / "params" / "x.yaml").write_text(yaml.safe_dump({"crossing": "x",
+                                                                "description": "from file"}))
+    monkeypatch.setattr(paths, "ROOT", tmp_path)
+    monkeypatch.setenv("WORKBENCH_DATA", str(tmp_path / "data"))
+    return tmp_path
+
+
+def test_run_stage_injects_params_and_renders_html(fake_root):
+    _stage_notebook(fake_root / "notebooks" / "00-echo.ipynb",
+                    "import json, pathlib\n"
+                    "pathlib.Path('echo.json').write_text(json.dumps("
+                    "{'crossing': crossing, 'description': description, 'params_file': params_file, 'clip': clip}))")
+    out = pipeline.run_stage("00-echo", "x", clip="cam1")
+    assert out == fake_root / "data" / "processed" / "x" / "notebooks" / "00-echo.cam1.ipynb"
+    assert out.with_suffix(".html").read_text().lstrip().lower().startswith("<!doctype html")
+    echo = json.loads((fake_root / "echo.json").read_text())  # cwd is the project root
+    assert echo == {"crossing": "x", "description": "from file", "params_file": "params/x.yaml",
+                    "clip": "cam1"}
+
+
+def test_failing_cell_leaves_no_output_under_final_name(fake_root):
+    _stage_notebook(fake_root / "notebooks" / "00-fail.ipynb", "raise ValueError('bad input: x')")
+    import papermill as pm
+
+    with pytest.raises(pm.PapermillExecutionError, match="bad input"):
+        pipeline.run_stage("00-fail", "x")
+    out = pipeline.executed_notebook("x", "00-fail")
+    assert not out.exists() and not out.with_suffix(".html").exists()
+    assert out.with_suffix(".failed.ipynb").exists()
+
+
+def test_bad_params_fail_before_running(fake_root):
+    (fake_root / "params" / "x.yaml").write_text("crossing: x\nnot_a_key: 1\n")
+    _stage_notebook(fake_root / "notebooks" / "00-echo.ipynb", "1")
+    from lib.params import ParamsError
+
+    with pytest.raises(ParamsError, match="not_a_key"):
+        pipeline.run_stage("00-echo", "x")
+
+
+def test_snakemake_dag_dry_run():
+    """The DAG of the shipped demo crossing resolves (snakemake --dry-run)."""
+    exe = shutil.which("snakemake", path=str(paths.ROOT / ".venv" / "bin")) or shutil.which("snakemake")
+    if exe is None:
+        pytest.skip("snakemake not installed")
+    if not (paths.ROOT / "params" / "demo.yaml").exists():
+        pytest.skip("params/demo.yaml not shipped yet")
+    r = subprocess.run([exe, "--dry-run", "--quiet", "--cores", "1", "--config", "crossings=demo"],
+                       cwd=paths.ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr

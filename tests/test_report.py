@@ -1,0 +1,51 @@
+"""Report helpers degrade gracefully when artefacts are absent; the summary CLI."""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from lib import paths, provenance
+from lib import report as R
+from lib import report_summary
+from lib import stats as S
+
+
+def test_missing_artefacts_give_none_not_errors(data_root):
+    assert R.calibration_summary("nowhere") is None
+    assert R.tracking_summary("nowhere", ["cam1"]) is None
+    assert R.mot_metrics_files("nowhere", ["cam1"]) == []
+    inv = R.inventory("nowhere", ["cam1"])
+    assert not inv["present"].any() and "events" in set(inv["artefact"])
+    pv = R.provenance_tables("nowhere", ["cam1"])
+    assert len(pv["artefacts"]) == 0 and len(pv["raw_inputs"]) == 0 and len(pv["versions"])
+    assert "does not exist" in R.missing_note("Events", paths.processed_file("x", "events.csv"),
+                                              "70-braking-events")
+
+
+def test_tracking_summary_and_json_tables(data_root):
+    tr = pd.DataFrame({"frame": np.arange(50), "t": np.arange(50) * 0.04,
+                       "track_id": np.repeat([1, 2], 25), "class": "car", "score": 1.0,
+                       "x1": 0.0, "y1": 0.0, "x2": 1.0, "y2": 1.0,
+                       "matched": np.r_[np.ones(45, bool), np.zeros(5, bool)]})
+    provenance.write_parquet(paths.tracks_file("x", "cam1"), tr, {"stage": "30-track-vehicles"})
+    ts = R.tracking_summary("x", ["cam1"])
+    assert ts["tracks"][0] == 2 and ts["matched share [%]"][0] == 90.0
+    pv = R.provenance_tables("x", ["cam1"])
+    assert list(pv["artefacts"]["stage"]) == ["30-track-vehicles"]
+    doc = {"rmse": 0.1, "rows": [{"yaw": 0, "v": 1.2}, {"yaw": 30, "v": 0.3}],
+           "nested": {"a": 1, "provenance": {"x": 1}}, "provenance": {"stage": "s"}}
+    tabs = dict(R.json_tables(doc, "validation"))
+    assert set(tabs) == {"validation", "validation.rows", "validation.nested"}
+    assert list(tabs["validation.rows"]["yaw"]) == [0, 30]
+    assert R.md_table(tabs["validation.rows"]).startswith("| yaw | v |")
+
+
+def test_report_summary_cli(data_root, capsys):
+    assert report_summary.main(["nowhere"]) == 1
+    assert "summary.json" in capsys.readouterr().err
+    ev = pd.DataFrame({"mean_decel_ms2": [2.7, 2.9, 3.1, 2.8], "mfdd_decel_ms2": [2.8, 3.0, 3.2, 2.9]})
+    provenance.write_json(paths.processed_file("x", "summary.json"),
+                          S.summarise(ev, {"n_bootstrap": 200}))
+    assert report_summary.main(["x"]) == 0
+    out = capsys.readouterr().out
+    assert "mean_decel_ms2" in out and "report.html" in out and "not rendered yet" in out

@@ -1,0 +1,359 @@
+"""Tests of the synthetic crossing generator (lib.simulate), issue 3 acceptance 1-4 and 6,
+on small scenes (320x180, a few seconds)."""
+from __future__ import annotations
+
+import copy
+import datetime as dt
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+
+from lib import simulate
+from lib.geodesy import LocalFrame
+from lib.simulate import SpecError, build_scene, kinematics as kin, validate_spec
+
+SMALL = {
+    "name": "t-small", "seed": 5, "duration_s": 3.0, "fps": 25, "resolution": [320, 180],
+    "camera": {"height_m": 15, "distance_m": 25, "yaw_deg": 60, "focal_px": 200},
+    "noise": {"sensor_sigma": 1.0, "gnss_sigma_m": 0.015, "gnss_clock_offset_s": 0.5},
+    "occluders": [{"x": 40.0, "y": 16.0, "radius_m": 2.0, "height_m": 5.0}],
+    "vehicles": [
+        {"lane": 0, "enter_s": 0.0, "s0_m": 85.0, "v0_kmh": 36, "profile": "brake",
+         "brake_at_s": 0.5, "decel_ms2": 5.0, "gnss": True},
+        {"lane": 2, "enter_s": 0.0, "s0_m": 95.0, "v0_kmh": 30, "profile": "constant",
+         "cls": "van", "gnss": True},
+    ],
+}
+
+
+@pytest.fixture(scope="module")
+def raw(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "raw" / "t-small"
+    simulate.simulate(copy.deepcopy(SMALL), out, write_params=False)
+    return out
+
+
+# -- acceptance 1: geometry ---------------------------------------------------------------
+
+def _dlt(src, dst):
+    """Normalised DLT homography src -> dst (Hartley)."""
+    def norm(p):
+        c = p.mean(0)
+        s = np.sqrt(2) / np.mean(np.linalg.norm(p - c, axis=1))
+        return np.array([[s, 0, -s * c[0]], [0, s, -s * c[1]], [0, 0, 1]])
+    Ts, Td = norm(src), norm(dst)
+    a = np.column_stack([src, np.ones(len(src))]) @ Ts.T
+    b = np.column_stack([dst, np.ones(len(dst))]) @ Td.T
+    rows = []
+    for (x, y, _), (u, v, _) in zip(a, b):
+        rows.append([-x, -y, -1, 0, 0, 0, u * x, u * y, u])
+        rows.append([0, 0, 0, -x, -y, -1, v * x, v * y, v])
+    H = np.linalg.svd(np.array(rows))[2][-1].reshape(3, 3)
+    H = np.linalg.inv(Td) @ H @ Ts
+    return H / H[2, 2]
+
+
+def test_markers_project_exactly_and_homography_maps_footprints(raw):
+    sc = yaml.safe_load((raw / "scene.yaml").read_text())
+    K, R, t = (np.array(sc["camera"][k]) for k in ("K", "R", "t"))
+    mk = pd.DataFrame(sc["markers"])
+    assert len(mk) >= 6
+    X = np.column_stack([mk.x, mk.y, np.zeros(len(mk))])
+    p = (X @ R.T + t) @ K.T
+    uv = p[:, :2] / p[:, 2:]
+    assert np.abs(uv - mk[["u", "v"]].to_numpy()).max() < 1e-6
+    w, h = sc["camera"]["image_size"]
+    assert ((uv > 0) & (uv < [w, h])).all()
+    # well spread, not collinear
+    c = uv - uv.mean(0)
+    sv = np.linalg.svd(c, compute_uv=False)
+    assert sv[1] / sv[0] > 0.2
+    # noisy clicks in points.csv: within 5 sigma of the true projection
+    pts = pd.read_csv(raw / "calibration" / "points.csv")
+    assert list(pts.columns) == ["point_id", "u", "v", "x", "y", "lat", "lon", "h"]
+    err = pts[["u", "v"]].to_numpy() - uv
+    assert np.abs(err).max() < 5 * 0.5 and np.abs(err).max() > 0
+    # homography fitted to the noise-free points maps footprint centres to truth
+    H = _dlt(uv, X[:, :2])
+    tr = pd.read_csv(raw / "truth" / "cam1.csv")
+    g = tr[["x", "y"]].to_numpy()
+    Hw2i = np.array(sc["homography_world_to_image"])
+    q = np.column_stack([g, np.ones(len(g))]) @ Hw2i.T
+    uv_f = q[:, :2] / q[:, 2:]
+    r = np.column_stack([uv_f, np.ones(len(g))]) @ H.T
+    assert np.abs(r[:, :2] / r[:, 2:] - g).max() < 1e-6
+    # lat/lon of the points agree with the ENU frame
+    o = sc["spec"]["geodetic_origin"]
+    x, y, _ = LocalFrame.enu(o["lat"], o["lon"], o["h"]).from_wgs84(pts.lat, pts.lon, pts.h)
+    assert np.abs(x - pts.x).max() < 1e-6 and np.abs(y - pts.y).max() < 1e-6
+
+
+def test_camera_project_matches_homography_and_distortion():
+    s = validate_spec({"camera": {"height_m": 10, "distance_m": 20, "yaw_deg": 30,
+                                  "focal_px": 900, "k1": -0.1}, "resolution": [640, 360]})
+    cam = simulate.Camera.from_spec(s["camera"], s["resolution"])
+    X = np.array([[0.0, 0, 0], [5, -3, 0], [-4, 2, 0]])
+    H = cam.homography()
+    q = np.column_stack([X[:, :2], np.ones(3)]) @ H.T
+    assert np.allclose(q[:, :2] / q[:, 2:], cam.project(X, distort=False), atol=1e-9)
+    # the origin is on the optical axis (pitch null aims at the road centre)
+    assert np.allclose(cam.project(X[:1]), [[320, 180]], atol=1e-9)
+    # distortion agrees with OpenCV's model
+    rv, _ = cv2.Rodrigues(cam.R)
+    uv_cv, _ = cv2.projectPoints(X, rv, cam.t, cam.K, np.array(cam.dist))
+    assert np.abs(uv_cv.reshape(-1, 2) - cam.project(X)).max() < 1e-6
+    assert np.allclose(cam.image_to_world(cam.project(X, distort=False)), X[:, :2], atol=1e-9)
+
+
+# -- acceptance 2: truth self-consistency --------------------------------------------------
+
+def _d4(f, t, h=1e-3):
+    return (f(t - 2 * h) - 8 * f(t - h) + 8 * f(t + h) - f(t + 2 * h)) / (12 * h)
+
+
+@pytest.mark.parametrize("m", [
+    kin.constant(0.0, 3.0, 13.9),
+    kin.brake(0.0, 0.0, 22.2, 1.0, 7.649),
+    kin.brake(0.0, 0.0, 13.9, 1.0, 4.0, J=8.0),
+    kin.stop_go(0.0, 0.0, 12.0, 0.5, 3.0, 1.0, 2.0, J=10.0),
+    kin.accelerate(0.0, 0.0, 1.0, 2.5, 13.9),
+])
+def test_truth_v_and_a_are_derivatives(m):
+    t = np.linspace(0.01, 9.99, 2001)
+    bp = m.breakpoints
+    t = t[np.min(np.abs(t[:, None] - bp[None, :]), axis=1) > 0.01]
+    s, v, a, _ = m.evaluate(t)
+    assert np.abs(_d4(lambda x: m.evaluate(x)[0], t) - v).max() < 1e-9
+    assert np.abs(_d4(lambda x: m.evaluate(x)[1], t) - a).max() < 1e-9
+    # continuity of s and v at the breakpoints
+    for b in bp[1:]:
+        lo, hi = m.evaluate(np.array([b - 1e-9, b + 1e-9]))[:2]
+        assert abs(lo[1] - lo[0]) < 1e-6 and abs(hi[1] - hi[0]) < 1e-6
+
+
+def test_braking_stops_where_v0_squared_over_2a_predicts(raw):
+    v0, D = 36 / 3.6, 4.0
+    m = kin.brake(0.0, 10.0, v0, 2.0, D)
+    s_end = m.evaluate(np.array([100.0]))[0][0]
+    assert abs((s_end - (10.0 + v0 * 2.0)) - v0 ** 2 / (2 * D)) < 1e-9
+    assert abs(kin.braking_distance(v0, D) - v0 ** 2 / (2 * D)) < 1e-12
+    # the same in the written truth: v01 brakes at 0.5 s from 10 m/s at 5 m/s^2
+    D = 5.0
+    tr = pd.read_csv(raw / "truth" / "cam1.csv")
+    v1 = tr[tr.vehicle_id == "v01"].sort_values("t")
+    on = v1[v1.t <= 0.5 + 1e-12].iloc[-1]
+    stopped = v1[v1.phase == "stopped"]
+    assert len(stopped) > 0
+    s_on = on.s + v0 * (0.5 - on.t)
+    assert abs(stopped.s.iloc[0] - s_on - v0 ** 2 / (2 * D)) < 1e-9
+    assert (stopped.v == 0).all() and (stopped.a == 0).all()
+    assert set(v1.phase) == {"cruise", "brake", "stopped"}
+    brk = v1[v1.phase == "brake"]
+    assert np.allclose(brk.a, -D) and np.allclose(np.diff(brk.v), -D * 0.04, atol=1e-9)
+
+
+@pytest.mark.parametrize("v0, D, J", [(13.9, 4.0, 8.0), (22.2, 7.649, 20.0), (2.0, 6.0, 2.0)])
+def test_jerk_limited_braking_distance(v0, D, J):
+    m = kin.brake(0.0, 0.0, v0, 1.0, D, J)
+    s_end, v_end, a_end, ph = m.evaluate(np.array([1.0 + kin.braking_duration(v0, D, J), 60.0]))
+    assert abs(s_end[1] - v0 - kin.braking_distance(v0, D, J)) < 1e-9
+    assert abs(s_end[0] - s_end[1]) < 1e-9 and abs(v_end[0]) < 1e-9 and ph[1] == "stopped"
+    assert kin.braking_distance(v0, D, J) > kin.braking_distance(v0, D)
+
+
+def test_truth_file_contract(raw):
+    tr = pd.read_csv(raw / "truth" / "cam1.csv")
+    assert list(tr.columns) == simulate.TRUTH_COLUMNS
+    ts = pd.read_csv(raw / "videos" / "cam1.timestamps.csv")
+    assert list(ts.columns) == ["frame", "t"] and len(ts) == 75
+    assert (tr.x2 > tr.x1).all() and (tr.y2 > tr.y1).all()
+    assert tr.x1.min() >= 0 and tr.x2.max() <= 320 and tr.y2.max() <= 180
+    assert tr.visibility.between(0, 1).all()
+    m = tr.merge(ts, on="frame", suffixes=("", "_ts"))
+    assert np.allclose(m.t, m.t_ts, atol=0)
+
+
+def test_video_pts_and_dropped_frames(tmp_path):
+    import av
+
+    spec = copy.deepcopy(SMALL)
+    spec.update(fps=29.97, frame_drop_prob=0.05, duration_s=2.0, seed=9)
+    out = simulate.simulate(spec, tmp_path / "raw", write_params=False)
+    ts = pd.read_csv(out / "videos" / "cam1.timestamps.csv")
+    n_nominal = int(2.0 * 29.97)
+    assert len(ts) < n_nominal  # some frames dropped
+    with av.open(str(out / "videos" / "cam1.mp4")) as c:
+        times = [float(f.pts * f.time_base) for f in c.decode(video=0)]
+    assert len(times) == len(ts)
+    assert np.abs(np.array(times) - ts.t.to_numpy()).max() < 1e-3
+    k = np.rint(ts.t.to_numpy() * 29.97)
+    assert np.allclose(ts.t, k / 29.97, atol=1e-12)
+
+
+def test_deterministic(raw, tmp_path):
+    out = simulate.simulate(copy.deepcopy(SMALL), tmp_path / "again", write_params=False)
+    for f in ("truth/cam1.csv", "calibration/points.csv", "gnss/v01.nmea", "scene.yaml",
+              "videos/cam1.timestamps.csv", "videos/cam1.mp4"):
+        assert (out / f).read_bytes() == (raw / f).read_bytes(), f
+    import av
+
+    def planes(p):  # raw decoded YUV planes (no colour conversion)
+        with av.open(str(p)) as c:
+            return [b"".join(bytes(pl) for pl in f.planes) for f in c.decode(video=0)]
+    assert planes(out / "videos/cam1.mp4") == planes(raw / "videos/cam1.mp4")
+
+
+def test_raw_folder_not_overwritten(raw):
+    with pytest.raises(FileExistsError, match="--force"):
+        simulate.simulate(copy.deepcopy(SMALL), raw, write_params=False)
+
+
+# -- acceptance 3: GNSS ---------------------------------------------------------------------
+
+def test_gnss_nmea_parses_and_matches_antenna_truth(raw):
+    import pynmea2
+
+    sc = yaml.safe_load((raw / "scene.yaml").read_text())
+    o = sc["spec"]["geodetic_origin"]
+    frame = LocalFrame.enu(o["lat"], o["lon"], o["h"])
+    start = dt.datetime.fromisoformat(sc["gnss"]["start_utc"].replace("Z", "+00:00"))
+    off = sc["gnss"]["clock_offset_s"]
+    sig = sc["spec"]["noise"]["gnss_sigma_m"]
+    scene = build_scene(copy.deepcopy(SMALL))
+    for vid in ("v01", "v02"):
+        lines = (raw / "gnss" / f"{vid}.nmea").read_text().splitlines()
+        gga, rmc = [], []
+        for ln in lines:
+            msg = pynmea2.parse(ln, check=True)  # raises on a bad checksum
+            (gga if msg.sentence_type == "GGA" else rmc).append(msg)
+        assert len(gga) == len(rmc) > 20
+        ts = np.array([(dt.datetime.combine(r.datestamp, r.timestamp).replace(
+            tzinfo=dt.timezone.utc) - start).total_seconds() for r in rmc])
+        assert np.allclose(np.diff(ts), 0.05, atol=1e-6)  # 20 Hz, fractional seconds
+        lat = np.array([g.latitude for g in gga])
+        lon = np.array([g.longitude for g in gga])
+        h = np.array([float(g.altitude) + float(g.geo_sep) for g in gga])
+        x, y, z = frame.from_wgs84(lat, lon, h)
+        st = next(v for v in scene.vehicles if v.vid == vid).state(ts - off)
+        ex, ey = x - st["antenna_x"], y - st["antenna_y"]
+        assert np.abs(ex).max() < 4 * sig and np.abs(ey).max() < 4 * sig
+        assert 0.5 * sig < np.std(ex) < 1.5 * sig
+        spd = np.array([r.spd_over_grnd for r in rmc]) * 0.514444444
+        assert np.abs(spd - st["v"]).max() < 1e-3
+
+
+def test_gnss_round_trip_without_noise(tmp_path):
+    import pynmea2
+
+    spec = copy.deepcopy(SMALL)
+    spec["noise"] = {"gnss_sigma_m": 0.0, "sensor_sigma": 0.0}
+    spec["duration_s"] = 1.0
+    sc = build_scene(spec)
+    veh = sc.vehicles[0]
+    lines = sc.gnss_lines(veh, np.random.default_rng(0))
+    gga = [pynmea2.parse(s, check=True) for s in lines[::2]]
+    x, y, _ = sc.frame.from_wgs84([g.latitude for g in gga], [g.longitude for g in gga],
+                                  [float(g.altitude) for g in gga])
+    k0 = int(np.ceil(veh.motion.t_enter * 20 - 1e-9))
+    st = veh.state((k0 + np.arange(len(gga))) / 20)
+    assert np.hypot(x - st["antenna_x"], y - st["antenna_y"]).max() < 1e-3
+
+
+# -- acceptance 4: boxes vs a MOG2 foreground mask -----------------------------------------
+
+def test_truth_box_matches_mog2_foreground():
+    spec = {"name": "t-mog2", "seed": 2, "duration_s": 4.0, "fps": 25, "resolution": [320, 180],
+            "camera": {"height_m": 15, "distance_m": 25, "yaw_deg": 70, "focal_px": 260},
+            "noise": {"sensor_sigma": 1.0},
+            "vehicles": [{"lane": 0, "enter_s": 0.0, "s0_m": 60.0, "v0_kmh": 40,
+                          "color": [200, 40, 30]}]}
+    sc = build_scene(spec)
+    t, _ = simulate.frame_times(sc.spec)
+    # the reference study's MOG2 settings
+    mog = cv2.createBackgroundSubtractorMOG2(history=200, varThreshold=100, detectShadows=True)
+    bg = sc.renderer.post(sc.renderer.bg.copy())
+    for _ in range(30):
+        mog.apply(bg, learningRate=0.05)
+    ious = []
+    for k, tk, img, rows in sc.frames(t):
+        fg = mog.apply(img, learningRate=0.0)
+        r = [r for r in rows if r["vehicle_id"] == "v01"]
+        if not r or r[0]["visibility"] < 0.999:
+            continue
+        r = r[0]
+        m = cv2.morphologyEx((fg == 255).astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3)))
+        n, lab, stats, _ = cv2.connectedComponentsWithStats(m)
+        if n < 2:
+            continue
+        j = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+        x, y, w, h = stats[j, :4]
+        bx = (x, y, x + w, y + h)
+        ix = max(0, min(bx[2], r["x2"]) - max(bx[0], r["x1"]))
+        iy = max(0, min(bx[3], r["y2"]) - max(bx[1], r["y1"]))
+        inter = ix * iy
+        union = (bx[2] - bx[0]) * (bx[3] - bx[1]) + (r["x2"] - r["x1"]) * (r["y2"] - r["y1"]) - inter
+        ious.append(inter / union)
+    assert len(ious) > 30
+    assert np.median(ious) > 0.8 and np.mean(np.array(ious) > 0.8) > 0.9
+
+
+def test_visibility_drops_behind_a_tree():
+    spec = {"name": "t-occ", "seed": 1, "duration_s": 4.0, "fps": 10, "resolution": [320, 180],
+            "camera": {"height_m": 15, "distance_m": 25, "yaw_deg": 90, "focal_px": 200},
+            "noise": {"sensor_sigma": 0.0},
+            "occluders": [{"x": 0.0, "y": -14.0, "radius_m": 3.0, "height_m": 9.5}],
+            "vehicles": [{"lane": 0, "enter_s": 0.0, "s0_m": 85.0, "v0_kmh": 30}]}
+    sc = build_scene(spec)
+    t, _ = simulate.frame_times(sc.spec)
+    vis = [r["visibility"] for _, _, _, rows in sc.frames(t) for r in rows]
+    assert min(vis) < 0.2 and max(vis) > 0.95
+
+
+# -- acceptance 6: bad specs ----------------------------------------------------------------
+
+@pytest.mark.parametrize("patch, key", [
+    ({"colour": 1}, "colour"),
+    ({"camera": {"height_m": 12, "zoom": 2}}, "camera.zoom"),
+    ({"vehicles": [{"lane": 0, "v0_kmh": -5}]}, "vehicles[0].v0_kmh"),
+    ({"vehicles": [{"lane": 0, "v0_kmh": 50, "profile": "brake", "brake_at_s": 3.0,
+                    "decel_ms2": 0.5}]}, "vehicles[0].decel_ms2"),
+    ({"camera": {"height_m": -2}}, "camera.height_m"),
+    ({"camera": {"height_m": 0}}, "camera.height_m"),
+    ({"vehicles": [{"lane": 9}]}, "vehicles[0].lane"),
+    ({"vehicles": [{"profile": "brake"}]}, "vehicles[0].brake_at_s"),
+    ({"road": {"stop_line_x_m": 20.0}, "braking_study": {"n": 40}}, "braking_study.n"),
+    ({"braking_study": {"n": 2}}, "road.stop_line_x_m"),
+])
+def test_bad_spec_names_the_key(patch, key):
+    spec = {"name": "bad", "duration_s": 2, "resolution": [320, 180],
+            "camera": {"height_m": 15, "distance_m": 25, "yaw_deg": 60, "focal_px": 200}}
+    spec.update(patch)
+    with pytest.raises(SpecError) as ei:
+        build_scene(spec, source="spec.yaml")
+    assert "spec.yaml" in str(ei.value) and key in str(ei.value)
+
+
+def test_bad_params_file_names_file_and_scene_key(tmp_path):
+    p = tmp_path / "bad.yaml"
+    p.write_text(yaml.safe_dump({"crossing": "bad", "scene": {"seed": 1, "speed": 3}}))
+    with pytest.raises(SpecError) as ei:
+        simulate.load_spec(p)
+    assert str(p) in str(ei.value) and "scene.speed: unknown key" in str(ei.value)
+
+
+def test_bare_spec_writes_params_file(tmp_path):
+    spec = copy.deepcopy(SMALL)
+    spec["duration_s"] = 0.4
+    f = tmp_path / "t-bare.yaml"
+    f.write_text(yaml.safe_dump(spec))
+    pf = tmp_path / "params" / "t-bare.yaml"
+    simulate.simulate(f, tmp_path / "raw" / "t-bare", write_params=pf)
+    from lib import params
+
+    p = params.load(pf)
+    assert p["crossing"] == "t-small" or p["crossing"] == spec["name"]
+    assert p["clips"] == ["cam1"] and p["scene"]["seed"] == 5
+    assert p["calibration"]["points_file"] == "calibration/points.csv"

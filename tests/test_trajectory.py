@@ -1,0 +1,281 @@
+"""Unit tests of lib.trajectory and lib.validation (issue 5)."""
+from __future__ import annotations
+
+import json
+import warnings
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from lib import params as params_mod
+from lib import trajectory as T
+from lib import validation as V
+
+
+def make_camera(yaw_deg=45.0, height=15.0, dist=40.0, f=900.0, size=(1920, 1080)):
+    """Pinhole camera aimed at the world origin (same geometry as the simulator's)."""
+    yaw = np.radians(yaw_deg)
+    C = np.array([-dist * np.cos(yaw), -dist * np.sin(yaw), height])
+    fwd = -C / np.linalg.norm(C)
+    right = np.cross(fwd, [0, 0, 1.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(fwd, right)
+    R = np.vstack([right, down, fwd])
+    K = np.array([[f, 0, size[0] / 2], [0, f, size[1] / 2], [0, 0, 1.0]])
+    return T.PinholeCamera(K, R, -R @ C), size
+
+
+def calib_of(cam, size):
+    Hw2i = cam.K @ np.column_stack([cam.R[:, 0], cam.R[:, 1], cam.t])
+    return T.HomographyCalibration(np.linalg.inv(Hw2i), image_size=list(size))
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(5)
+
+
+def braking_scene(cam, t, v0=13.9, tb=2.0, d=4.0, y=-1.75, x0=-25.0, noise_px=0.0, rng=None,
+                  shape="sedan"):
+    tau = np.clip(t - tb, 0, v0 / d)
+    s = v0 * np.minimum(t, tb) + v0 * tau - 0.5 * d * tau ** 2
+    v = np.where(t < tb, v0, np.maximum(v0 - d * (t - tb), 0))
+    a = np.where((t >= tb) & (t < tb + v0 / d), -d, 0.0)
+    x = x0 + s
+    xy = np.column_stack([x, np.full_like(x, y)])
+    boxes = T.cuboid_boxes(cam, xy, 0.0, T.DEFAULT_DIMS["car"], shape)
+    if noise_px:
+        boxes = boxes + rng.normal(0, noise_px, boxes.shape)
+    phase = np.where(t < tb, "cruise", np.where(t < tb + v0 / d, "brake", "stopped"))
+    tracks = pd.DataFrame({"frame": np.arange(t.size), "t": t, "track_id": 1, "class": "car",
+                           "score": 1.0, "x1": boxes[:, 0], "y1": boxes[:, 1],
+                           "x2": boxes[:, 2], "y2": boxes[:, 3], "matched": True})
+    truth = pd.DataFrame({"frame": np.arange(t.size), "t": t, "vehicle_id": "v01", "cls": "car",
+                          "x": x, "y": xy[:, 1], "s": s, "v": v, "a": a, "phase": phase,
+                          "x1": boxes[:, 0], "y1": boxes[:, 1], "x2": boxes[:, 2],
+                          "y2": boxes[:, 3], "visibility": 1.0})
+    return tracks, truth
+
+
+# ---- camera and reference points -----------------------------------------------------------
+
+@pytest.mark.parametrize("yaw", [10.0, 30.0, 60.0, 80.0])
+def test_camera_from_homography(yaw):
+    cam, size = make_camera(yaw)
+    rec = T.camera_of(calib_of(cam, size))
+    assert rec.K[0, 0] == pytest.approx(900.0, rel=1e-6)
+    np.testing.assert_allclose(rec.center, cam.center, atol=1e-6)
+    X = np.array([[3.0, -2.0, 1.2], [-10.0, 4.0, 0.0]])
+    np.testing.assert_allclose(rec.project(X), cam.project(X), atol=1e-6)
+
+
+def test_camera_needs_principal_point():
+    cam, size = make_camera(40)
+    cal = calib_of(cam, size)
+    cal.image_size = None
+    with pytest.raises(T.TrajectoryError, match="image_size"):
+        T.camera_of(cal)
+
+
+def test_footprint_fit_recovers_centre():
+    cam, size = make_camera(35)
+    xy = np.array([[-12.0, -1.75], [0.0, 1.75], [15.0, -5.25]])
+    head = np.array([0.0, np.pi, 0.0])
+    dims = np.tile(T.DEFAULT_DIMS["car"], (3, 1))
+    boxes = T.cuboid_boxes(cam, xy, head, dims, "sedan")
+    init = xy + np.array([[2.0, 1.0], [-1.5, 0.5], [1.0, -1.0]])
+    fit = T.fit_footprint(cam, boxes, head, dims, init, shape="sedan")
+    np.testing.assert_allclose(fit, xy, atol=1e-3)
+
+
+def test_reference_point_errors_footprint_best():
+    """Noise-free boxes: footprint error ~0; centre and bottom-centre err by metres."""
+    cam, size = make_camera(30)
+    t = np.arange(0, 3, 0.04)
+    tracks, truth = braking_scene(cam, t, tb=10.0)
+    cal = calib_of(cam, size)
+    err = {}
+    for ref in T.REF_POINTS:
+        pos = T.project_tracks(tracks, cal, {"ref_point": ref}).merge(truth, on="frame")
+        assert len(pos) > 30
+        err[ref] = float(np.median(np.hypot(pos.x_raw - pos.x, pos.y_raw - pos.y)))
+    assert err["footprint"] < 0.01
+    assert err["center"] > 0.5 and err["bottom_center"] > 0.5
+
+
+# ---- kinematics -----------------------------------------------------------------------------
+
+def test_build_kinematics_contract_and_accuracy(rng):
+    cam, size = make_camera(45)
+    t = np.arange(0, 7, 0.04)
+    tracks, truth = braking_scene(cam, t, noise_px=0.5, rng=rng)
+    kin = T.build_kinematics(tracks, calib_of(cam, size), {})
+    assert list(kin.columns) == T.KINEMATICS_COLUMNS
+    assert kin["track_id"].dtype == np.int64 and kin["frame"].dtype == np.int64
+    assert len(kin) == len(tracks)
+    np.testing.assert_array_equal(kin["t"].to_numpy(), t)       # same time base
+    assert kin["smoother"].iloc[0] == "rts" and kin["ref_point"].iloc[0] == "footprint"
+    assert not kin.isna().any().any()
+    json.loads(kin["smoother_params"].iloc[0])
+    assert (np.diff(kin["s"]) >= -1e-9).all()
+    ev = V.evaluate(kin, truth, tracks)
+    m = ev["metrics"]
+    # a step of 4 m/s^2 placed one frame off costs ~0.35 m/s^2 of RMSE on this short track
+    assert m["v"]["rmse"] < 0.15 and m["a"]["rmse"] < 0.5
+    b = ev["braking"][0]
+    assert abs(b["mean_decel_err_ms2"]) < 0.1
+    assert abs(b["onset_lag_xcorr_s"]) < 0.1
+    # heading along +x, acceleration signed along travel (negative while braking)
+    assert np.allclose(kin["heading"].iloc[:40], 0.0, atol=0.05)
+    assert kin.loc[(kin.t > 3) & (kin.t < 4.5), "a"].mean() < -3.5
+
+
+@pytest.mark.parametrize("method", ["savgol", "spline", "butterworth"])
+def test_second_pass_linear_smoothers(method, rng):
+    cam, size = make_camera(60)
+    t = np.arange(0, 6, 0.04)
+    tracks, truth = braking_scene(cam, t, v0=10.0, tb=20.0, noise_px=0.5, rng=rng)   # constant speed
+    P = T.with_smoother({}, method)
+    kin = T.build_kinematics(tracks, calib_of(cam, size), P)
+    assert kin["smoother"].iloc[0] == method
+    m = V.evaluate(kin, truth, tracks)["metrics"]
+    assert m["v"]["rmse"] < 0.15
+
+
+def test_gap_segments_and_reference_points(rng):
+    cam, size = make_camera(45)
+    t = np.arange(0, 7, 0.04)
+    tracks, truth = braking_scene(cam, t, v0=10.0, tb=20.0)
+    gap = (tracks.t > 2.5) & (tracks.t < 4.5)      # 2 s gap
+    kin = T.build_kinematics(tracks[~gap], calib_of(cam, size), {"ref_point": "center"})
+    assert sorted(kin["segment"].unique()) == [0, 1]
+    assert (kin["ref_point"] == "center").all()
+    # s keeps increasing across the gap
+    assert kin["s"].iloc[-1] > 60
+    assert len(kin) == int((~gap).sum())
+
+
+def test_bad_tracks(rng):
+    cam, size = make_camera(45)
+    cal = calib_of(cam, size)
+    t = np.arange(0, 4, 0.04)
+    tracks, _ = braking_scene(cam, t, v0=10.0, tb=20.0)
+    dup = pd.concat([tracks, tracks.iloc[[10]].assign(frame=999)])
+    with pytest.raises(T.TrajectoryError, match=r"track 1: duplicated or non-monotonic"):
+        T.build_kinematics(dup, cal, {})
+    short = pd.concat([tracks, tracks.iloc[:2].assign(track_id=7, t=[9.0, 9.04])])
+    with pytest.warns(T.TrajectoryWarning, match=r"track 7 skipped: 2 sample"):
+        kin = T.build_kinematics(short, cal, {})
+    assert set(kin.track_id) == {1}
+    nanbox = tracks.copy()
+    nanbox.loc[5, "x1"] = np.nan
+    with pytest.warns(T.TrajectoryWarning, match=r"1 row\(s\) with NaN box"):
+        kin = T.build_kinematics(nanbox, cal, {})
+    assert len(kin) == len(tracks) - 1
+    with pytest.raises(T.TrajectoryError, match="trajectory.ref_point"):
+        T.build_kinematics(tracks, cal, {"ref_point": "roof"})
+    empty = T.build_kinematics(tracks.iloc[:0], cal, {})
+    assert list(empty.columns) == T.KINEMATICS_COLUMNS and len(empty) == 0
+
+
+def test_border_boxes_dropped():
+    cam, size = make_camera(45)
+    t = np.arange(0, 3, 0.04)
+    tracks, _ = braking_scene(cam, t, v0=10.0, tb=20.0)
+    tracks.loc[:4, "y2"] = size[1]                     # cut by the frame
+    pos = T.project_tracks(tracks, calib_of(cam, size), {})
+    assert len(pos) == len(tracks) - 5
+
+
+def test_params_schema_sections(tmp_path):
+    P = params_mod.validate({"crossing": "x"})
+    assert P["trajectory"]["smoother"] == "rts" and P["trajectory"]["gap_alpha"] == 5.0
+    assert P["validation"]["settle_s"] == 1.0 and P["sweep"]["score_weights"]["v"] == 1.0
+    with pytest.raises(params_mod.ParamsError, match=r"trajectory.butterworth.cutoff_hz"):
+        params_mod.validate({"crossing": "x", "trajectory": {"butterworth": {"cutoff_hz": -1}}})
+    with pytest.raises(params_mod.ParamsError, match=r"unknown key"):
+        params_mod.validate({"crossing": "x", "trajectory": {"smoothr": "rts"}})
+
+
+# ---- validation ----------------------------------------------------------------------------
+
+def test_validation_windows_and_lag():
+    t = np.arange(0, 8, 0.04)
+    tb, d, v0 = 3.0, 4.0, 13.9
+    a_true = np.where((t >= tb) & (t < tb + v0 / d), -d, 0.0)
+    phase = np.where(t < tb, "cruise", np.where(t < tb + v0 / d, "brake", "stopped"))
+    truth = pd.DataFrame({"frame": np.arange(t.size), "t": t, "vehicle_id": "v01",
+                          "x": t, "y": 0.0, "s": t, "v": 1.0, "a": a_true, "phase": phase})
+    shift = 5                                          # estimate 0.2 s late
+    a_est = np.r_[np.zeros(shift), a_true[:-shift]]
+    kin = pd.DataFrame({"track_id": 3, "frame": np.arange(t.size), "t": t, "x": t, "y": 0.0,
+                        "s": t, "v": 1.0, "a": a_est})
+    assoc = V.associate(truth, kinematics=kin)
+    assert assoc.iloc[0]["vehicle_id"] == "v01" and assoc.iloc[0]["method"] == "distance"
+    j = V.join(kin, truth, assoc)
+    ev = j["eval"].to_numpy()
+    assert not ev[t < 1.0].any() and not ev[(t >= tb) & (t < tb + 1)].any() and ev[(t > 1.2) & (t < 2.9)].all()
+    b = V.braking(j, truth)[0]
+    assert b["onset_lag_xcorr_s"] == pytest.approx(0.2, abs=0.02)
+    assert b["onset_lag_half_s"] == pytest.approx(0.2, abs=0.03)
+    m = V.metrics(j)
+    assert m["s"]["rmse"] == pytest.approx(0.0) and m["v"]["rmse"] == pytest.approx(0.0)
+    row = V.table_row(m, (30, "brake4"))
+    assert row["s_rmse_study"] == 1.25 and row["profile"] == "50, -4"
+
+
+def test_sweep_and_recommend(rng):
+    cam, size = make_camera(45)
+    t = np.arange(0, 7, 0.04)
+    tracks, truth = braking_scene(cam, t, noise_px=0.5, rng=rng)
+    pos = T.project_tracks(tracks, calib_of(cam, size), {})
+    assoc = V.associate(truth, tracks=tracks)
+    sw = V.sweep(pos, truth, assoc, {}, {"methods": ["butterworth", "rts"],
+                                         "grid": {"butterworth": {"cutoff_hz": [0.3, 1.0, 20.0], "order": [2]},
+                                                  "rts": {"jerk_ms3": [0.3], "robust_jerk": [0.0, 2.0]}}})
+    assert len(sw) == 5
+    assert sw.loc[sw.cutoff_hz == 20.0, "error"].str.contains("Nyquist").all()
+    rec = V.recommend(sw)
+    assert set(rec["per_smoother"]) == {"butterworth", "rts"}
+    assert rec["trajectory"]["smoother"] in ("butterworth", "rts")
+
+
+# ---- stage entry points (notebooks 40, 45, 60) on a temporary data root --------------------
+
+def test_stage_functions_write_artefacts(data_root, rng):
+    import yaml
+
+    from lib import calibration as C
+    from lib import paths, provenance
+
+    cam, size = make_camera(45)
+    t = np.arange(0, 7, 0.04)
+    tracks, truth = braking_scene(cam, t, noise_px=0.5, rng=rng)
+    name = "unit-scene"
+    cal = C.Calibration(H=calib_of(cam, size).H_image_to_world, method="dlt",
+                        image_size=list(size))
+    cal.save(paths.calibration_file(name))
+    provenance.write_parquet(paths.tracks_file(name, "cam1"), tracks)
+    paths.truth_file(name, "cam1").parent.mkdir(parents=True)
+    truth.to_csv(paths.truth_file(name, "cam1"), index=False)
+    P = params_mod.validate({
+        "crossing": name,
+        "validation": {"study_case": {"yaw_deg": 60, "profile": "brake4"},
+                       "ref_points": ["center", "footprint"]},
+        "sweep": {"methods": ["butterworth"],
+                  "grid": {"butterworth": {"cutoff_hz": [0.5, 1.0], "order": [2]}}}})
+    kin, msgs = T.run_clip(name, "cam1", P)
+    stored = pd.read_parquet(paths.kinematics_file(name, "cam1"))
+    assert list(stored.columns) == T.KINEMATICS_COLUMNS and len(stored) == len(kin)
+    assert provenance.read_parquet_provenance(paths.kinematics_file(name, "cam1"))["stage"] == T.STAGE
+    doc, joined = V.validate_crossing(name, P)
+    saved = json.loads(paths.processed_file(name, "validation.json").read_text())
+    row = saved["table_row"]
+    assert row["yaw_deg"] == 60 and row["v_rmse_study"] == 0.62 and row["v_rmse"] < 0.15
+    refs = saved["clips"]["cam1"]["ref_points"]
+    assert refs["footprint"]["metrics"]["pos"]["rmse"] < refs["center"]["metrics"]["pos"]["rmse"]
+    sw, rec = V.sweep_crossing(name, P)
+    assert len(pd.read_csv(paths.processed_file(name, "smoothing_sweep.csv"))) == 2
+    ry = yaml.safe_load(paths.processed_file(name, "smoothing.recommended.yaml").read_text())
+    assert ry["trajectory"]["smoother"] == "butterworth"
