@@ -94,8 +94,11 @@ for _c in CROSSINGS:
 
 
 def raw(c, p):
-    """A raw input path; depends on the simulate rule's folder when it has to be made."""
-    if PARAMS[c].get("scene") and not paths.raw_dir(c).exists():
+    """A raw input path. For a synthetic crossing always the raw folder itself (the simulate
+    rule's output), whether it exists yet or not, so that the set of input files a job records
+    does not change between the run that renders the scene and later runs (otherwise a second
+    run would redo every stage: "set of input files has changed")."""
+    if PARAMS[c].get("scene"):
         return rel(paths.raw_dir(c))
     return rel(p)
 
@@ -196,6 +199,8 @@ def kinematics(w):
 rule smoothing_sweep:
     input:
         kinematics=kinematics,
+        calibration="data/interim/{c}/calibration.json",
+        tracks=lambda w: [f"data/interim/{w.c}/{clip}.tracks.parquet" for clip in clips(w.c)],
         truth=lambda w: [raw(w.c, paths.truth_file(w.c, clip)) for clip in clips(w.c)],
         notebook="notebooks/45-smoothing-sweep.ipynb",
     output:
@@ -208,6 +213,7 @@ rule smoothing_sweep:
     params:
         section=section("sweep"),
         trajectory=section("trajectory"),
+        validation=section("validation"),
     shell:
         stage_cmd("45-smoothing-sweep")
 
@@ -235,6 +241,7 @@ rule align_gnss:
 rule validate_simulation:
     input:
         kinematics=kinematics,
+        calibration="data/interim/{c}/calibration.json",
         tracks=lambda w: [f"data/interim/{w.c}/{clip}.tracks.parquet" for clip in clips(w.c)],
         truth=lambda w: [raw(w.c, paths.truth_file(w.c, clip)) for clip in clips(w.c)],
         notebook="notebooks/60-validate-simulation.ipynb",
@@ -246,6 +253,7 @@ rule validate_simulation:
         "logs/{c}/60-validate-simulation.log",
     params:
         section=section("validation"),
+        trajectory=section("trajectory"),
     shell:
         stage_cmd("60-validate-simulation")
 
@@ -254,6 +262,7 @@ rule validate_simulation:
 rule braking_events:
     input:
         kinematics=kinematics,
+        calibration="data/interim/{c}/calibration.json",
         notebook="notebooks/70-braking-events.ipynb",
     output:
         events="data/processed/{c}/events.csv",

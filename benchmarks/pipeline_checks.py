@@ -555,6 +555,16 @@ def incomplete_markers(c: str) -> list[str]:
     return sorted(out)
 
 
+def _lock_is_ours(lock: Path, c: str) -> bool:
+    """True when a Snakemake lock file names data files of crossing ``c`` and of no other."""
+    try:
+        text = lock.read_text()
+    except OSError:
+        return False
+    crossings = set(re.findall(r"data/(?:raw|interim|processed)/([^/\s]+)/", text))
+    return crossings == {c}
+
+
 def killed_run(runner: Runner, c: str, kill_rule: str, kill_delay: float, timeout: float,
                res: dict) -> None:
     locks_dir = ROOT / ".snakemake" / "locks"
@@ -608,8 +618,10 @@ def killed_run(runner: Runner, c: str, kill_rule: str, kill_delay: float, timeou
     info["temp_leftovers_after_kill"] = temp_leftovers(c)
     print(f"  temp files of interrupted atomic writes left by the kill: "
           f"{info['temp_leftovers_after_kill'] or 'none'}")
-    # stale locks of the killed run only (other crossings' runs keep theirs)
-    new_locks = sorted((set(os.listdir(locks_dir)) if locks_dir.exists() else set()) - locks_before)
+    # stale locks of the killed run only: lock files that appeared after it started and list
+    # files of crossing <c> only (another crossing's Snakemake keeps its locks; never --unlock)
+    new_locks = sorted(n for n in (set(os.listdir(locks_dir)) if locks_dir.exists() else set())
+                       - locks_before if _lock_is_ours(locks_dir / n, c))
     for name in new_locks:
         (locks_dir / name).unlink(missing_ok=True)
     info["stale_locks_removed"] = new_locks
@@ -626,10 +638,11 @@ def killed_run(runner: Runner, c: str, kill_rule: str, kill_delay: float, timeou
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("crossing", nargs="?", default="demo")
-    ap.add_argument("--cores", type=int, default=2)
+    ap.add_argument("crossing", nargs="?", default="demo", help="params/<crossing>.yaml (default demo)")
+    ap.add_argument("--cores", type=int, default=2, help="snakemake --cores (default 2)")
     ap.add_argument("--kill-rule", default="track_vehicles",
-                    help="kill the run this many --kill-delay seconds after this rule starts")
+                    help="SIGKILL the run --kill-delay seconds after this rule's job starts "
+                         "(default track_vehicles)")
     ap.add_argument("--kill-delay", type=float, default=3.0, help="seconds (default 3)")
     ap.add_argument("--kill-timeout", type=float, default=3600.0,
                     help="give up waiting for --kill-rule after this many seconds")

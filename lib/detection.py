@@ -324,6 +324,7 @@ class Mog2Detector(Detector):
         self.learning_rate = float(m.get("learning_rate", -1.0))
         self.n_seen = 0
         self.last_mask: np.ndarray | None = None
+        self._fg_count: np.ndarray | None = None
 
     def _scale(self, w: int) -> float:
         mw = int(self.m.get("max_width_px", 0) or 0)
@@ -344,11 +345,32 @@ class Mog2Detector(Detector):
         # a configured rate still learns fast (1/n) while the model builds up
         lr = self.learning_rate if self.learning_rate <= 0 else \
             max(self.learning_rate, 1.0 / (self.n_seen + 1))
-        fg = self.bg.apply(small, learningRate=lr)
+        hold_max = int(self.m.get("freeze_max_frames", 0) or 0)
+        if hold_max > 0 and self.n_seen > 0:
+            # selective update: classify without learning, then learn from a frame in which the
+            # current foreground is replaced by the background estimate, so that a vehicle that
+            # slows down and stops is not absorbed into the background (for at most hold_max
+            # frames per pixel, after which a parked object is allowed to become background)
+            fg = self.bg.apply(small, learningRate=0.0)
+        else:
+            fg = self.bg.apply(small, learningRate=lr)
         self.n_seen += 1
         # shadows are 127 in MOG2's mask: drop them, then binarise
         fg[fg == 127] = 0
         _, fg = cv2.threshold(fg, int(self.m.get("threshold", 200)), 255, cv2.THRESH_BINARY)
+        if hold_max > 0:
+            if self._fg_count is None or self._fg_count.shape != fg.shape:
+                self._fg_count = np.zeros(fg.shape, np.int32)
+            on = fg > 0
+            self._fg_count[on] += 1
+            self._fg_count[~on] = 0
+            if self.n_seen > 1:
+                k = max(3, int(round(float(self.m.get("freeze_dilate_px", 9)) * s)) | 1)
+                hold = cv2.dilate(fg, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))) > 0
+                hold &= self._fg_count < hold_max
+                upd = small.copy()
+                upd[hold] = self.bg.getBackgroundImage()[hold]
+                self.bg.apply(upd, learningRate=lr)
         return fg, s
 
     def _morph(self, fg: np.ndarray, cfg: Mapping, s: float) -> np.ndarray:

@@ -604,6 +604,7 @@ def write_events(crossing: str, events: pd.DataFrame, rejected: pd.DataFrame,
             rejected.to_excel(xw, sheet_name="rejected", index=False)
             units.to_excel(xw, sheet_name="units", index=False)
             prov_rows.to_excel(xw, sheet_name="provenance", index=False)
+        provenance.normalize_zip(tmp)  # no save timestamps: reruns are byte-identical
     provenance.write_json(out["provenance"], dict(prov))
     return out
 

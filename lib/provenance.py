@@ -12,9 +12,11 @@ import hashlib
 import io
 import json
 import os
+import re
 import subprocess
 import sys
 import tempfile
+import zipfile
 from importlib import metadata
 from pathlib import Path
 from typing import Any, Iterable, Iterator
@@ -224,3 +226,28 @@ def read_parquet_provenance(path: str | os.PathLike) -> dict | None:
     meta = pq.read_schema(path).metadata or {}
     raw = meta.get(PARQUET_METADATA_KEY)
     return json.loads(raw) if raw else None
+
+
+def normalize_zip(path: str | os.PathLike, date_time=(1980, 1, 1, 0, 0, 0),
+                  stamp: bytes = b"2000-01-01T00:00:00Z") -> Path:
+    """Make a zip-based office file (``.xlsx``) byte-reproducible, in place.
+
+    openpyxl writes the save time into ``docProps/core.xml`` and every zip entry carries a
+    modification time; both are set to fixed values, so that reruns with the same content give
+    byte-identical files. Call it on the temporary file before the atomic rename.
+    """
+    src = Path(path)
+    with zipfile.ZipFile(src) as zin:
+        items = [(i, zin.read(i.filename)) for i in zin.infolist()]
+    tmp = src.with_name(src.name + ".norm")
+    with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as zout:
+        for info, data in items:
+            if info.filename == "docProps/core.xml":
+                data = re.sub(rb"(<dcterms:(created|modified)[^>]*>)[^<]*(</dcterms:\2>)",
+                              rb"\g<1>" + stamp + rb"\g<3>", data)
+            zi = zipfile.ZipInfo(info.filename, date_time=date_time)
+            zi.compress_type = zipfile.ZIP_DEFLATED
+            zi.external_attr = info.external_attr
+            zout.writestr(zi, data)
+    os.replace(tmp, src)
+    return src

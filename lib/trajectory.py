@@ -94,7 +94,7 @@ DEFAULTS: dict[str, Any] = {
     "footprint_top_weight": 0.0,
     "footprint_model": "sedan",
     "border_margin_px": 2.0,
-    "box_gate": 0.2,
+    "box_gate": 0.35,
     "footprint_iterations": 2,
     "heading_window_s": 1.0,
     "pixel_sigma_px": 1.0,

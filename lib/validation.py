@@ -252,7 +252,8 @@ def _xcorr_lag(t, est, true, t0, window_s, max_lag_s, dt=0.01) -> float | None:
     r = r - r.mean()
     if np.allclose(r, 0) or np.allclose(e, 0):
         return None
-    L = int(round(max_lag_s / dt))
+    # lags longer than the window leave no overlap: bound them by the series length
+    L = min(int(round(max_lag_s / dt)), len(e) - 2)
     lags = np.arange(-L, L + 1)
     cc = np.array([np.dot(e[max(0, k):len(e) + min(0, k)], r[max(0, -k):len(r) - max(0, k)])
                    / max(1, len(e) - abs(k)) for k in lags])

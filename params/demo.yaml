@@ -11,7 +11,7 @@ scene:
   fps: 25
   frame_drop_prob: 0.0
   resolution: [1280, 720]
-  camera: {height_m: 15.0, distance_m: 30.0, yaw_deg: 115.0, pitch_deg: 17.0, focal_px: 650.0, k1: 0.0}
+  camera: {height_m: 26.0, distance_m: 18.0, yaw_deg: 112.0, pitch_deg: null, focal_px: 560.0, k1: 0.0}
   noise: {sensor_sigma: 2.0, blur_px: 0.0, click_sigma_px: 0.5, gnss_sigma_m: 0.015, gnss_clock_offset_s: 0.0}
   geodetic_origin: {lat: 50.0341, lon: 15.7733, h: 220.0}
   road: {length_m: 300.0, lanes_per_direction: 1, lane_width_m: 3.5, sidewalk_m: 3.0, zebra_x_m: 23.5,
@@ -40,6 +40,11 @@ scene:
     van_share: 0.1
     bus_share: 0.03
 calibration: {points_file: calibration/points.csv, world: xy}
+detection:
+  mog2:
+    freeze_max_frames: 250
+    large: {close_kernel_px: 9, close_iterations: 1}
+trajectory: {gap_alpha: 12.0}
 events:
   region:
   - [-70.0, -3.6]

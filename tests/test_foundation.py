@@ -134,3 +134,20 @@ def test_paths_follow_data_root(data_root):
 def test_gitignore_keeps_lib_tracked():
     gi = (paths.ROOT / ".gitignore").read_text().splitlines()
     assert "!lib/" in gi
+
+
+def test_xlsx_normalised_is_byte_reproducible(tmp_path):
+    import time
+
+    df = pd.DataFrame({"a": [1.5, 2.5]})
+    outs = []
+    for i in range(2):
+        out = tmp_path / f"{i}.xlsx"
+        with provenance.atomic_path(out) as tmp:
+            with pd.ExcelWriter(tmp, engine="openpyxl") as xw:
+                df.to_excel(xw, index=False)
+            provenance.normalize_zip(tmp)
+        outs.append(out)
+        time.sleep(1.1)
+    assert outs[0].read_bytes() == outs[1].read_bytes()
+    pd.testing.assert_frame_equal(pd.read_excel(outs[0]), df)

@@ -145,8 +145,10 @@ def write_all(out: Path) -> None:
 
     demo = {"name": "demo", "seed": 2026, "duration_s": 146, "fps": 25, "frame_drop_prob": 0.0,
             "resolution": [1280, 720],
-            "camera": {"height_m": 15.0, "distance_m": 30.0, "yaw_deg": 115.0, "pitch_deg": 17.0,
-                       "focal_px": 650.0, "k1": 0.0},
+            # a high pole camera (26 m) looking steeply down on the approach: vehicles in
+            # adjacent lanes do not overlap in the image, so background subtraction separates them
+            "camera": {"height_m": 26.0, "distance_m": 18.0, "yaw_deg": 112.0, "pitch_deg": None,
+                       "focal_px": 560.0, "k1": 0.0},
             "noise": {"sensor_sigma": 2.0, "blur_px": 0.0, "click_sigma_px": 0.5, "gnss_sigma_m": 0.015,
                       "gnss_clock_offset_s": 0.0},
             "geodetic_origin": {"lat": 50.0341, "lon": 15.7733, "h": 220.0},
@@ -165,7 +167,19 @@ def write_all(out: Path) -> None:
     _dump(out, "demo", "demo crossing: signalised-crossing approach, braking study of 32 stops with decelerations drawn from N(2.89, 0.22) m/s^2, plus opposite and cross traffic (synthetic, lib.simulate)", demo,
           # the measurement region: the straight approach lane 0 (+x, y in [-3.5, 0]) up to
           # 1 m past the stop line at x = 20.5 m, in world metres
-          {"events": {"region": [[-70.0, -3.6], [21.5, -3.6], [21.5, 0.1], [-70.0, 0.1]]}})
+          {"detection": {"mog2": {
+              # selective background update: a car braking to a stop at the stop line stays
+              # foreground while it stands (recall while stopped 0.50 -> 1.00 on this scene)
+              "freeze_max_frames": 250,
+              # a smaller closing kernel keeps cars in adjacent lanes apart (recall while
+              # cruising 0.70 -> 0.87)
+              "large": {"close_kernel_px": 9, "close_iterations": 1}}},
+           # background subtraction loses a car for up to about 0.4 s when it passes another
+           # vehicle; the RTS smoother carries the constant-deceleration motion across such a
+           # short miss, so segments split only at gaps longer than 12 median frame intervals
+           # (0.48 s) instead of the default 5 (0.2 s)
+           "trajectory": {"gap_alpha": 12.0},
+           "events": {"region": [[-70.0, -3.6], [21.5, -3.6], [21.5, 0.1], [-70.0, 0.1]]}})
 
 
 def main(argv=None) -> None:
