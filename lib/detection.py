@@ -346,7 +346,11 @@ class Mog2Detector(Detector):
         lr = self.learning_rate if self.learning_rate <= 0 else \
             max(self.learning_rate, 1.0 / (self.n_seen + 1))
         hold_max = int(self.m.get("freeze_max_frames", 0) or 0)
-        if hold_max > 0 and self.n_seen > 0:
+        # no freezing while the model builds up (the first `history` frames): vehicles in view
+        # at the start of the clip would otherwise leave frozen "ghosts" where they stood
+        if hold_max > 0 and self.n_seen < int(self.m.get("history", 200)):
+            hold_max = 0
+        if hold_max > 0:
             # selective update: classify without learning, then learn from a frame in which the
             # current foreground is replaced by the background estimate, so that a vehicle that
             # slows down and stops is not absorbed into the background (for at most hold_max
@@ -364,13 +368,12 @@ class Mog2Detector(Detector):
             on = fg > 0
             self._fg_count[on] += 1
             self._fg_count[~on] = 0
-            if self.n_seen > 1:
-                k = max(3, int(round(float(self.m.get("freeze_dilate_px", 9)) * s)) | 1)
-                hold = cv2.dilate(fg, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))) > 0
-                hold &= self._fg_count < hold_max
-                upd = small.copy()
-                upd[hold] = self.bg.getBackgroundImage()[hold]
-                self.bg.apply(upd, learningRate=lr)
+            k = max(3, int(round(float(self.m.get("freeze_dilate_px", 9)) * s)) | 1)
+            hold = cv2.dilate(fg, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))) > 0
+            hold &= self._fg_count < hold_max
+            upd = small.copy()
+            upd[hold] = self.bg.getBackgroundImage()[hold]
+            self.bg.apply(upd, learningRate=lr)
         return fg, s
 
     def _morph(self, fg: np.ndarray, cfg: Mapping, s: float) -> np.ndarray:

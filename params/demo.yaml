@@ -45,6 +45,11 @@ detection:
     freeze_max_frames: 250
     large: {close_kernel_px: 9, close_iterations: 1}
 trajectory: {gap_alpha: 12.0}
+sweep:
+  grid:
+    rts:
+      jerk_ms3: [0.3, 1.0]
+      robust_jerk: [0.0, 2.0]
 events:
   region:
   - [-70.0, -3.6]

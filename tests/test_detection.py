@@ -286,3 +286,35 @@ def test_merge_contained_parts_of_one_blob():
     np.testing.assert_array_equal(s, [.5, .8, .7])
     out2, _ = detection.merge_contained(b, np.ones(4), 0.3)   # box 2 is 1/3 inside box 0
     np.testing.assert_array_equal(out2, [[0, 0, 120, 50], [200, 0, 210, 10]])
+
+
+def test_mog2_freeze_keeps_a_stopped_vehicle():
+    """With the selective background update a vehicle that stops stays foreground; without it
+    MOG2 absorbs it into the background."""
+    import numpy as np
+    from lib import detection
+
+    h, w = 120, 200
+    rng = np.random.default_rng(0)
+    road = np.full((h, w, 3), 90, np.uint8)
+
+    def frames():
+        for k in range(400):
+            img = road.copy()
+            x = min(20 + 2 * k, 120)   # drives in, stops at x = 120 from frame 50 on
+            if k >= 10:
+                img[50:70, x:x + 30] = (30, 30, 200)
+            yield np.clip(img + rng.normal(0, 2, img.shape), 0, 255).astype(np.uint8)
+
+    base = {"backend": "mog2", "threads": 1,
+            "mog2": {"history": 30, "max_width_px": 0, "min_side_px": 4,
+                     "large": {"open_kernel_px": 3, "close_kernel_px": 3, "min_area_px": 300},
+                     "small": {"enabled": False}}}
+    counts = {}
+    for hold in (0, 1000):
+        prm = {**base, "mog2": {**base["mog2"], "freeze_max_frames": hold}}
+        det = detection.make_detector(prm)
+        n_last = [len(det.detect(f)) for f in frames()][-50:]
+        counts[hold] = np.mean(n_last)
+    assert counts[1000] == 1.0      # still detected 250-350 frames after it stopped
+    assert counts[0] < 0.2          # absorbed without the selective update

@@ -179,6 +179,8 @@ def write_all(out: Path) -> None:
            # short miss, so segments split only at gaps longer than 12 median frame intervals
            # (0.48 s) instead of the default 5 (0.2 s)
            "trajectory": {"gap_alpha": 12.0},
+           # a smaller robust-RTS grid keeps the demo's sweep to a few minutes on 2 cores
+           "sweep": {"grid": {"rts": {"jerk_ms3": [0.3, 1.0], "robust_jerk": [0.0, 2.0]}}},
            "events": {"region": [[-70.0, -3.6], [21.5, -3.6], [21.5, 0.1], [-70.0, 0.1]]}})
 
 
