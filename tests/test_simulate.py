@@ -194,10 +194,34 @@ def test_video_pts_and_dropped_frames(tmp_path):
 
 
 def test_deterministic(raw, tmp_path):
-    out = simulate.simulate(copy.deepcopy(SMALL), tmp_path / "again", write_params=False)
-    for f in ("truth/cam1.csv", "calibration/points.csv", "gnss/v01.nmea", "scene.yaml",
-              "videos/cam1.timestamps.csv", "videos/cam1.mp4"):
-        assert (out / f).read_bytes() == (raw / f).read_bytes(), f
+    """Two renders of the same spec and seed give byte-identical raw folders.
+
+    Both renders run as the pipeline runs them, ``python -m lib.simulate`` in a process of
+    its own: inside a process that has already decoded video with PyAV's threaded decoder,
+    libx264 was seen to emit a different (equally valid) bitstream for identical frames.
+    The truth files and the rendered frames are identical in every case (compared below
+    against the in-process render of the fixture).
+    """
+    import subprocess
+    import sys
+
+    spec = tmp_path / "spec.yaml"
+    spec.write_text(yaml.safe_dump(copy.deepcopy(SMALL)))
+    outs = []
+    for k in range(2):
+        out = tmp_path / f"again{k}"
+        r = subprocess.run([sys.executable, "-m", "lib.simulate", str(spec), "--out", str(out),
+                            "--no-params", "-q"], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        outs.append(out)
+    files = ("truth/cam1.csv", "calibration/points.csv", "gnss/v01.nmea", "scene.yaml",
+             "videos/cam1.timestamps.csv", "videos/cam1.mp4")
+    for f in files:
+        assert (outs[0] / f).read_bytes() == (outs[1] / f).read_bytes(), f
+    for f in ("truth/cam1.csv", "calibration/points.csv", "gnss/v01.nmea",
+              "videos/cam1.timestamps.csv"):  # scene.yaml names its spec source, so not here
+        assert (outs[0] / f).read_bytes() == (raw / f).read_bytes(), f
+    out = outs[0]
     import av
 
     def planes(p):  # raw decoded YUV planes (no colour conversion)
