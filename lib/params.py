@@ -134,15 +134,26 @@ def load(path: str | os.PathLike) -> dict:
     ParamsError
         When the file is missing, is not YAML, or fails validation.
     """
-    p = paths.resolve(path)
-    if not p.is_file():
-        raise ParamsError(f"{path}: params file not found")
+    return validate(read_yaml(paths.resolve(path), ParamsError, "params file", name=path),
+                    source=path)
+
+
+def read_yaml(path: str | os.PathLike, error: type[Exception] = ParamsError,
+              what: str = "params file", name: str | os.PathLike | None = None) -> Any:
+    """Parse a YAML file; an empty file gives ``{}``.
+
+    Raises ``error`` naming the file (``name``, default ``path``) when it is missing or is not
+    valid YAML.
+    """
+    name = path if name is None else name
+    if not Path(path).is_file():
+        raise error(f"{name}: {what} not found")
     try:
-        with open(p, encoding="utf-8") as f:
+        with open(path, encoding="utf-8") as f:
             data = yaml.safe_load(f)
     except yaml.YAMLError as exc:
-        raise ParamsError(f"{path}: not valid YAML: {exc}") from exc
-    return validate(data if data is not None else {}, source=path)
+        raise error(f"{name}: not valid YAML: {exc}") from exc
+    return {} if data is None else data
 
 
 def deep_merge(base: Mapping, override: Mapping) -> dict:
@@ -163,11 +174,7 @@ def for_notebook(params_file: str | os.PathLike, **overrides: Any) -> dict:
     ``None`` or empty-dict overrides are ignored, so the parameters cell can default every
     section to ``{}``.
     """
-    p = paths.resolve(params_file)
-    if not p.is_file():
-        raise ParamsError(f"{params_file}: params file not found")
-    with open(p, encoding="utf-8") as f:
-        data = yaml.safe_load(f) or {}
+    data = read_yaml(paths.resolve(params_file), ParamsError, "params file", name=params_file)
     if not isinstance(data, dict):
         raise ParamsError(f"{params_file}: expected a mapping of keys at the top level")
     ov = {k: v for k, v in overrides.items() if v not in (None, {}, [])}

@@ -381,3 +381,18 @@ def test_bare_spec_writes_params_file(tmp_path):
     assert p["crossing"] == "t-small" or p["crossing"] == spec["name"]
     assert p["clips"] == ["cam1"] and p["scene"]["seed"] == 5
     assert p["calibration"]["points_file"] == "calibration/points.csv"
+
+
+def test_bare_spec_takes_its_name_from_the_file(tmp_path):
+    from lib.simulate.spec import load_spec
+
+    f = tmp_path / "my-scene.yaml"
+    f.write_text(yaml.safe_dump({"seed": 1, "duration_s": 1, "resolution": [160, 90],
+                                 "vehicles": []}))
+    spec, params = load_spec(f)
+    assert spec["name"] == "my-scene" and params is None
+    (tmp_path / "bad.yaml").write_text("seed: [1\n")
+    with pytest.raises(simulate.SpecError, match="bad.yaml: not valid YAML"):
+        load_spec(tmp_path / "bad.yaml")
+    with pytest.raises(simulate.SpecError, match="spec file not found"):
+        load_spec(tmp_path / "none.yaml")

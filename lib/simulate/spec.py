@@ -353,16 +353,9 @@ def load_spec(path: str | os.PathLike) -> tuple[dict, dict | None]:
     SpecError
         When the file is missing, not YAML, has no ``scene`` (params file) or is invalid.
     """
-    p = Path(path)
-    if not p.is_file():
-        raise SpecError(f"{path}: spec file not found")
-    try:
-        with open(p, encoding="utf-8") as f:
-            data = yaml.safe_load(f)
-    except yaml.YAMLError as exc:
-        raise SpecError(f"{path}: not valid YAML: {exc}") from exc
-    if data is None:
-        data = {}
+    from ..params import read_yaml
+
+    data = read_yaml(path, SpecError, "spec file")
     if is_params_file(data):
         if not isinstance(data.get("scene"), dict):
             raise SpecError(f"{path}: scene: a params file needs a scene spec mapping under "
@@ -376,5 +369,5 @@ def load_spec(path: str | os.PathLike) -> tuple[dict, dict | None]:
         return validate_spec(spec, str(path), "scene"), data
     spec = dict(data)
     if spec.get("name") is None:
-        spec["name"] = p.stem
+        spec["name"] = Path(path).stem
     return validate_spec(spec, str(path), ""), None
