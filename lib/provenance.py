@@ -114,6 +114,20 @@ def record(stage: str, params: Any = None, inputs: Iterable[str | os.PathLike] =
     }
 
 
+def _remove_stale_temps(parent: Path, prefix: str, suffix: str) -> None:
+    """Remove temporary files a killed writer of the same target left behind (``mkstemp``
+    names: ``prefix`` + 8 random characters + ``suffix``). One writer per target is assumed,
+    as in the pipeline, where each artefact belongs to one Snakemake job."""
+    for stale in parent.glob(f"{glob_escape(prefix)}????????{glob_escape(suffix)}"):
+        with contextlib.suppress(FileNotFoundError):
+            stale.unlink()
+
+
+def glob_escape(text: str) -> str:
+    """Escape ``*?[`` for ``Path.glob``."""
+    return re.sub(r"([*?\[])", r"[\1]", text)
+
+
 @contextlib.contextmanager
 def atomic_write(path: str | os.PathLike, mode: str = "w", **kwargs) -> Iterator[io.IOBase]:
     """Open a temporary file beside ``path``; on success rename it onto ``path``.
@@ -123,6 +137,7 @@ def atomic_write(path: str | os.PathLike, mode: str = "w", **kwargs) -> Iterator
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    _remove_stale_temps(path.parent, f".{path.name}.", ".tmp")
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, mode, **kwargs) as f:
@@ -147,6 +162,7 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    _remove_stale_temps(path.parent, f".{path.stem}.", suffix or path.suffix or ".tmp")
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=suffix or path.suffix or ".tmp",
                                dir=path.parent)
     os.close(fd)

@@ -151,3 +151,20 @@ def test_xlsx_normalised_is_byte_reproducible(tmp_path):
         time.sleep(1.1)
     assert outs[0].read_bytes() == outs[1].read_bytes()
     pd.testing.assert_frame_equal(pd.read_excel(outs[0]), df)
+
+
+def test_stale_temp_of_a_killed_writer_is_removed(tmp_path):
+    """A writer killed with SIGKILL leaves its temp file; the next write of the same target
+    removes it (and leaves other files alone)."""
+    stale = tmp_path / ".30-track.cam1.abcd1234.ipynb"
+    stale.write_text("half")
+    other = tmp_path / ".other.abcd1234.ipynb"
+    other.write_text("keep")
+    with provenance.atomic_path(tmp_path / "30-track.cam1.ipynb") as tmp:
+        Path(tmp).write_text("{}")
+    assert not stale.exists() and other.exists()
+    assert (tmp_path / "30-track.cam1.ipynb").read_text() == "{}"
+    stale2 = tmp_path / ".a.json.zzzz9999.tmp"
+    stale2.write_text("half")
+    provenance.write_json(tmp_path / "a.json", {"x": 1})
+    assert not stale2.exists()

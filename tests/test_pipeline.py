@@ -75,6 +75,17 @@ def test_snakemake_dag_dry_run():
         pytest.skip("snakemake not installed")
     if not (paths.ROOT / "params" / "demo.yaml").exists():
         pytest.skip("params/demo.yaml not shipped yet")
-    r = subprocess.run([exe, "--dry-run", "--quiet", "--cores", "1", "--config", "crossings=demo"],
+    r = subprocess.run([exe, "--dry-run", "--nolock", "--quiet", "--cores", "1", "--config", "crossings=demo"],
+                       cwd=paths.ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_slurm_profile_dry_run():
+    """The shipped SLURM profile parses and resolves the DAG (no cluster needed for -n)."""
+    exe = shutil.which("snakemake", path=str(paths.ROOT / ".venv" / "bin")) or shutil.which("snakemake")
+    if exe is None:
+        pytest.skip("snakemake not installed")
+    r = subprocess.run([exe, "--profile", "profiles/slurm", "--dry-run", "--nolock", "--quiet",
+                        "--config", "crossings=demo"],
                        cwd=paths.ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
