@@ -74,18 +74,6 @@ BUILTIN = {
 }
 
 
-def truth_tracks(truth: pd.DataFrame, noise_px: float, rng: np.random.Generator) -> pd.DataFrame:
-    """Truth boxes (visibility >= 0.5) as a tracks table with N(0, noise_px) on each edge."""
-    t = truth[truth["visibility"] >= 0.5].copy()
-    ids = {v: i + 1 for i, v in enumerate(sorted(t["vehicle_id"].unique()))}
-    b = t[["x1", "y1", "x2", "y2"]].to_numpy(float) + rng.normal(0, noise_px, (len(t), 4))
-    return pd.DataFrame({"frame": t["frame"].to_numpy(np.int64), "t": t["t"].to_numpy(float),
-                         "track_id": t["vehicle_id"].map(ids).to_numpy(np.int64),
-                         "class": t["cls"].astype(str).to_numpy(), "score": 1.0,
-                         "x1": b[:, 0], "y1": b[:, 1], "x2": b[:, 2], "y2": b[:, 3],
-                         "matched": True})
-
-
 def truth_kinematics(truth: pd.DataFrame) -> pd.DataFrame:
     """Truth footprint-centre kinematics as a kinematics table (one track per vehicle)."""
     ids = {v: i + 1 for i, v in enumerate(sorted(truth["vehicle_id"].unique()))}
@@ -129,6 +117,7 @@ def run(params_file: str, tracks_from: str, noise_px: float, data_root: str, see
         reuse_tracks: bool = False) -> dict:
     os.environ["WORKBENCH_DATA"] = data_root
     from lib import calibration, gnss, paths, params as params_mod, provenance, trajectory
+    from lib import validation as V
     from lib.simulate import simulate
 
     t0 = time.perf_counter()
@@ -146,7 +135,7 @@ def run(params_file: str, tracks_from: str, noise_px: float, data_root: str, see
         kin = truth_kinematics(truth)
     else:
         if tracks_from == "truth-boxes":
-            tracks = truth_tracks(truth, noise_px, np.random.default_rng(seed))
+            tracks = V.truth_as_tracks(truth, noise_px, np.random.default_rng(seed))
         else:
             from lib import detection, tracking
             if not (reuse_tracks and paths.tracks_file(name, clip).is_file()):

@@ -42,19 +42,6 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def truth_tracks(truth: pd.DataFrame, noise_px: float, min_visibility: float,
-                 rng: np.random.Generator) -> pd.DataFrame:
-    """Truth boxes as a tracks table (one track per vehicle) with N(0, noise_px) on each edge."""
-    t = truth[truth["visibility"] >= min_visibility].copy()
-    ids = {v: i + 1 for i, v in enumerate(sorted(t["vehicle_id"].unique()))}
-    b = t[["x1", "y1", "x2", "y2"]].to_numpy(float) + rng.normal(0, noise_px, (len(t), 4))
-    return pd.DataFrame({"frame": t["frame"].to_numpy(np.int64), "t": t["t"].to_numpy(float),
-                         "track_id": t["vehicle_id"].map(ids).to_numpy(np.int64),
-                         "class": t["cls"].astype(str).to_numpy(), "score": 1.0,
-                         "x1": b[:, 0], "y1": b[:, 1], "x2": b[:, 2], "y2": b[:, 3],
-                         "matched": True})
-
-
 def run_scene(params_file: str, boxes: str, noise_px: float, data_root: str, seed: int,
               reuse: bool = False, ref_points=("center", "bottom_center", "footprint")) -> dict:
     os.environ["WORKBENCH_DATA"] = data_root
@@ -73,7 +60,7 @@ def run_scene(params_file: str, boxes: str, noise_px: float, data_root: str, see
     cal = calibration.calibrate(name, P)
     truth = validation.read_truth(paths.truth_file(name, clip))
     if boxes == "truth":
-        tracks = truth_tracks(truth, noise_px, 0.5, np.random.default_rng(seed))
+        tracks = validation.truth_as_tracks(truth, noise_px, np.random.default_rng(seed), 0.5)
     else:
         from lib import detection, tracking
 

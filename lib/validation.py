@@ -641,3 +641,35 @@ def validate_crossing(crossing: str, params: Mapping, params_file=None) -> tuple
     }
     provenance.write_json(paths.processed_file(crossing, "validation.json"), doc)
     return doc, joined
+
+
+def truth_as_tracks(truth: pd.DataFrame, noise_px: float, rng: np.random.Generator,
+                    min_visibility: float = 0.5) -> pd.DataFrame:
+    """Truth boxes as a tracks table ("perfect detection"), to measure the stages after
+    tracking on their own.
+
+    Parameters
+    ----------
+    truth : DataFrame
+        ``truth/<clip>.csv`` rows (``frame, t, vehicle_id, cls, x1..y2, visibility``).
+    noise_px : float
+        Standard deviation of the N(0, noise_px) noise added to each box edge (px).
+    rng : numpy.random.Generator
+        Source of the noise.
+    min_visibility : float
+        Rows with a smaller visible fraction are left out (as a detector would miss them).
+
+    Returns
+    -------
+    DataFrame
+        Tracks-contract columns; one track per vehicle (ids 1..N in sorted vehicle order),
+        every row ``matched``.
+    """
+    t = truth[truth["visibility"] >= min_visibility]
+    ids = {v: i + 1 for i, v in enumerate(sorted(t["vehicle_id"].unique()))}
+    b = t[["x1", "y1", "x2", "y2"]].to_numpy(float) + rng.normal(0, noise_px, (len(t), 4))
+    return pd.DataFrame({"frame": t["frame"].to_numpy(np.int64), "t": t["t"].to_numpy(float),
+                         "track_id": t["vehicle_id"].map(ids).to_numpy(np.int64),
+                         "class": t["cls"].astype(str).to_numpy(), "score": 1.0,
+                         "x1": b[:, 0], "y1": b[:, 1], "x2": b[:, 2], "y2": b[:, 3],
+                         "matched": True})

@@ -279,3 +279,16 @@ def test_stage_functions_write_artefacts(data_root, rng):
     assert len(pd.read_csv(paths.processed_file(name, "smoothing_sweep.csv"))) == 2
     ry = yaml.safe_load(paths.processed_file(name, "smoothing.recommended.yaml").read_text())
     assert ry["trajectory"]["smoother"] == "butterworth"
+
+
+def test_truth_as_tracks_contract():
+    from lib import validation
+
+    truth = pd.DataFrame({"frame": [0, 0, 1], "t": [0.0, 0.0, 0.04], "vehicle_id": ["v02", "v01", "v01"],
+                          "cls": ["car"] * 3, "x1": [1.0, 10.0, 11.0], "y1": [2.0] * 3,
+                          "x2": [5.0, 20.0, 21.0], "y2": [6.0] * 3, "visibility": [0.4, 1.0, 0.9]})
+    tr = validation.truth_as_tracks(truth, 0.0, np.random.default_rng(0))
+    assert list(tr["track_id"]) == [1, 1] and tr["matched"].all()      # v02 row hidden (0.4)
+    assert tr["x1"].tolist() == [10.0, 11.0] and tr["frame"].dtype == np.int64
+    noisy = validation.truth_as_tracks(truth, 1.0, np.random.default_rng(0), min_visibility=0.0)
+    assert len(noisy) == 3 and not np.allclose(noisy["x1"], [1.0, 10.0, 11.0])
