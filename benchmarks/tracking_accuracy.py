@@ -86,12 +86,35 @@ def occlusion_id_kept(tracks: pd.DataFrame, truth: pd.DataFrame, vehicle: str, i
             "kept": bool(dom_b is not None and dom_b == dom_a)}
 
 
-def evaluate_scene(name: str, data: Path, det_backend: str, tracker: str, jobs_log=print) -> dict:
+def apply_overrides(P: dict, sets: list[str]) -> dict:
+    """``section.key.sub=value`` overrides (value parsed as YAML) on a loaded params dict."""
+    import copy
+
+    import yaml
+
+    P = copy.deepcopy(P)
+    for item in sets or []:
+        key, _, val = item.partition("=")
+        *path, last = key.split(".")
+        d = P
+        for k in path:
+            d = d.setdefault(k, {})
+        d[last] = yaml.safe_load(val)
+    return P
+
+
+def evaluate_scene(name: str, data: Path, det_backend: str, tracker: str, jobs_log=print,
+                   sets: list[str] | None = None, raw: Path | None = None) -> dict:
     from lib import detection, params, paths, tracking
 
     os.environ["WORKBENCH_DATA"] = str(data)
     pf = ROOT / "params" / f"{name}.yaml"
     P = params.load(pf)
+    if sets:
+        P = params.validate(apply_overrides(P, sets), f"{pf} with --set")
+    if raw is not None and not paths.raw_dir(name).exists():
+        paths.raw_dir(name).parent.mkdir(parents=True, exist_ok=True)
+        paths.raw_dir(name).symlink_to((raw / name).resolve())
     raw = paths.raw_dir(name)
     t0 = time.perf_counter()
     if not paths.video_file(name, "cam1").is_file():
@@ -146,6 +169,11 @@ def main(argv=None) -> int:
     ap.add_argument("--scenes", nargs="*", default=MATRIX + ["sim-occlusion-60"])
     ap.add_argument("--backend", default="mog2")
     ap.add_argument("--tracker", default="deepsort")
+    ap.add_argument("--set", dest="sets", action="append", default=[],
+                    help="override a detection/tracking param, e.g. "
+                         "detection.mog2.freeze_max_frames=250 (repeatable; YAML value)")
+    ap.add_argument("--raw", type=Path, default=None,
+                    help="folder holding already rendered raw/<scene> folders to link to")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "out" /
                     "tracking_accuracy.csv")
     a = ap.parse_args(argv)
@@ -156,7 +184,7 @@ def main(argv=None) -> int:
         data = Path(tmp.name)
     rows = []
     for name in a.scenes:
-        rows.append(evaluate_scene(name, data, a.backend, a.tracker))
+        rows.append(evaluate_scene(name, data, a.backend, a.tracker, sets=a.sets, raw=a.raw))
     df = pd.DataFrame(rows)
     cols = ["scene", "mota", "idf1", "precision", "recall", "id_switches", "id_switches_vis50",
             "mota_vis50", "idf1_vis50", "vehicles", "tracks"]

@@ -330,8 +330,8 @@ class Mog2Detector(Detector):
         mw = int(self.m.get("max_width_px", 0) or 0)
         return 1.0 if not mw or w <= mw else mw / w
 
-    def foreground(self, image: np.ndarray) -> tuple[np.ndarray, float]:
-        """Binary foreground mask (uint8 0/255) at processing size and the scale factor."""
+    def _prepare(self, image: np.ndarray) -> tuple[np.ndarray, float]:
+        """Frame at processing size (downscaled, optionally blurred) and the scale factor."""
         import cv2
 
         h, w = image.shape[:2]
@@ -342,6 +342,43 @@ class Mog2Detector(Detector):
         if blur > 1:
             k = max(1, int(round(blur * s))) | 1
             small = cv2.GaussianBlur(small, (k, k), 0)
+        return small, s
+
+    def initialise_background(self, images: Iterable[np.ndarray]) -> np.ndarray:
+        """Start the background model from the per-pixel temporal median of ``images``.
+
+        The median (at processing size) is learned as if it had been seen for ``history``
+        frames, so that the clip's first frames are classified against it at the full
+        history's learning rate: vehicles in view at the start are foreground from the first
+        frame instead of being learned as background (and leaving ghosts when they drive off).
+
+        Parameters
+        ----------
+        images : iterable of (H, W, 3) uint8 arrays
+            BGR frames sampled from the clip start (full-frame size).
+
+        Returns
+        -------
+        ndarray
+            The median background image at processing size (uint8).
+        """
+        prepared = [self._prepare(im)[0] for im in images]
+        if len(prepared) < 3:
+            raise DetectionError("detection.mog2.init_background_s: need at least 3 frames for "
+                                 f"the median background, got {len(prepared)}")
+        med = np.median(np.stack(prepared), axis=0).astype(np.uint8)
+        hist = int(self.m.get("history", 200))
+        # OpenCV's automatic rate is 1/min(2n, history): history/2 updates reach 1/history
+        for _ in range(max(1, (hist + 1) // 2)):
+            self.bg.apply(med, learningRate=-1)
+        self.n_seen = max(self.n_seen, hist)
+        return med
+
+    def foreground(self, image: np.ndarray) -> tuple[np.ndarray, float]:
+        """Binary foreground mask (uint8 0/255) at processing size and the scale factor."""
+        import cv2
+
+        small, s = self._prepare(image)
         # a configured rate still learns fast (1/n) while the model builds up
         lr = self.learning_rate if self.learning_rate <= 0 else \
             max(self.learning_rate, 1.0 / (self.n_seen + 1))
@@ -716,6 +753,21 @@ def detections_frame(rows: list[tuple[int, float, Detections]]) -> pd.DataFrame:
     return df[DETECTION_COLUMNS]
 
 
+def _start_frames(video_path, seconds: float, n: int, max_frames: int | None
+                  ) -> list[np.ndarray]:
+    """Up to ``n`` frames sampled evenly (in time) over the first ``seconds`` of a clip."""
+    times = _video.frame_times(video_path)
+    if max_frames is not None:
+        times = times[:max_frames]
+    if len(times) == 0:
+        return []
+    span = times <= times[0] + seconds
+    last = int(np.flatnonzero(span)[-1])
+    want = set(np.unique(np.round(np.linspace(0, last, max(1, n))).astype(int)).tolist())
+    return [fr.image for fr in _video.iter_frames(video_path, stop=last + 1)
+            if fr.index in want]
+
+
 def detect_video(video_path: str | os.PathLike, params: Mapping[str, Any],
                  max_frames: int | None = None,
                  on_frame: Callable[[_video.Frame, Detections], None] | None = None,
@@ -742,6 +794,10 @@ def detect_video(video_path: str | os.PathLike, params: Mapping[str, Any],
         nothing was detected).
     """
     det = make_detector(params)
+    init_s = float((params.get("mog2") or {}).get("init_background_s", 0) or 0)
+    if isinstance(det, Mog2Detector) and init_s > 0:
+        det.initialise_background(_start_frames(video_path, init_s, int(
+            params["mog2"].get("init_background_frames", 25)), max_frames))
     rows = []
     frames = _video.iter_frames(video_path, stop=max_frames)
     if progress:

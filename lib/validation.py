@@ -672,4 +672,4 @@ def truth_as_tracks(truth: pd.DataFrame, noise_px: float, rng: np.random.Generat
                          "track_id": t["vehicle_id"].map(ids).to_numpy(np.int64),
                          "class": t["cls"].astype(str).to_numpy(), "score": 1.0,
                          "x1": b[:, 0], "y1": b[:, 1], "x2": b[:, 2], "y2": b[:, 3],
-                         "matched": True})
+                         "matched": True, "split": False})

@@ -318,3 +318,60 @@ def test_mog2_freeze_keeps_a_stopped_vehicle():
         counts[hold] = np.mean(n_last)
     assert counts[1000] == 1.0      # still detected 250-350 frames after it stopped
     assert counts[0] < 0.2          # absorbed without the selective update
+
+
+def test_mog2_median_background_initialisation():
+    """A vehicle standing in view at frame 0 and driving off: without initialisation MOG2
+    learns it as background (missed at first, then a ghost where it stood); with the median
+    of the first seconds as starting background it is detected from frame 0 and no ghost is
+    left."""
+    import numpy as np
+    from lib import detection, video
+
+    h, w, n = 120, 240, 60
+    rng = np.random.default_rng(1)
+    road = np.full((h, w, 3), 90, np.uint8)
+    imgs = []
+    for k in range(n):
+        img = road.copy()
+        x = 10 + 4 * k                       # in view at frame 0, moving 4 px/frame
+        if x < w:
+            img[50:70, x:min(w, x + 30)] = (30, 30, 200)
+        imgs.append(np.clip(img + rng.normal(0, 2, img.shape), 0, 255).astype(np.uint8))
+    base = {"backend": "mog2", "threads": 1,
+            "mog2": {"history": 50, "max_width_px": 0, "min_side_px": 4,
+                     "large": {"open_kernel_px": 3, "close_kernel_px": 3, "min_area_px": 300},
+                     "small": {"enabled": False}}}
+
+    def run(init: bool):
+        det = detection.make_detector(base)
+        if init:
+            med = det.initialise_background(imgs[::3])
+            assert med.shape == imgs[0].shape and abs(float(med.mean()) - 90) < 2
+        out = []
+        for k, im in enumerate(imgs[:30]):
+            d = det.detect(im)
+            x = 10 + 4 * k
+            hit = [b for b in d.boxes if b[0] <= x + 15 <= b[2]]
+            ghost = [b for b in d.boxes if b[2] < x - 5]          # blobs behind the vehicle
+            out.append((len(hit), len(ghost)))
+        return np.array(out)
+
+    plain, init = run(False), run(True)
+    assert (init[:, 0] == 1).all() and (init[:, 1] == 0).all()
+    assert plain[:5, 0].sum() < 5 or plain[:, 1].sum() > 0      # the problem being fixed
+    with pytest.raises(detection.DetectionError, match="init_background_s"):
+        detection.make_detector(base).initialise_background(imgs[:2])
+
+
+def test_detect_video_initialises_from_the_clip_start(tmp_path):
+    p = tmp_path / "cam1.mp4"
+    synthetic_clip(p, fps=25, duration_s=3.0, n_vehicles=2, seed=5)
+    got = detection._start_frames(p, 1.0, 6, None)
+    assert len(got) == 6                      # frames 0, 5, 10, 15, 20, 25 (t <= 1.0 s)
+    t = video.frame_times(p)
+    assert detection._start_frames(p, 100.0, 4, 10)[-1].shape == got[0].shape
+    prm = params.deep_merge(params.validate({"crossing": "t"})["detection"],
+                            {"mog2": {"init_background_s": 1.0, "init_background_frames": 6}})
+    d = detection.detect_video(p, prm, max_frames=20)
+    assert list(d.columns) == detection.DETECTION_COLUMNS and len(t) == 75

@@ -172,7 +172,7 @@ def test_empty_detections_and_bad_params(data_root, tmp_path):
     assert dict(back.dtypes.astype(str)) == {
         "frame": "int64", "t": "float64", "track_id": "int64", "class": "object",
         "score": "float64", "x1": "float64", "y1": "float64", "x2": "float64", "y2": "float64",
-        "matched": "bool"}
+        "matched": "bool", "split": "bool"}
     with pytest.raises(tracking.TrackingError, match=r"tracking\.backend.*'sort'"):
         tracking.make_tracker(dict(TRK, backend="sort"), 0.04)
     with pytest.raises(tracking.TrackingError, match=r"cam9\.detections\.parquet"):
@@ -197,3 +197,72 @@ def test_real_clip_tracking_runs(name, embedder):
         assert len(out) == 0 or out.frame.max() < 40
         s = tracking.track_summary(out)
         assert (s.duration_s >= 0).all()
+
+
+def test_split_merged_boxes_fits_predictions_to_the_blob():
+    blob = np.array([[100, 100, 300, 160], [500, 500, 540, 530]], float)
+    pred = np.array([[98, 102, 190, 158], [200, 100, 296, 160], [505, 500, 540, 530]], float)
+    out, src = tracking.split_merged_boxes(blob, pred)
+    # blob 0 holds tracks 0 and 1: the outermost sides take the blob's edges, sizes are kept
+    np.testing.assert_allclose(out, [[100, 102, 192, 158], [204, 100, 300, 160],
+                                     [500, 500, 540, 530]])
+    np.testing.assert_array_equal(src, [0, 0, 1])
+    # a blob only min_growth times bigger than the largest vehicle is kept whole
+    two = np.array([[0, 0, 100, 50], [60, 0, 160, 50]], float)       # blob / largest = 1.6
+    o2, s2 = tracking.split_merged_boxes(np.array([[0, 0, 160, 50.]]), two)
+    np.testing.assert_array_equal(s2, [0, 0])
+    np.testing.assert_allclose(o2, two)
+    o3, s3 = tracking.split_merged_boxes(np.array([[0, 0, 160, 50.]]), two, min_growth=1.7)
+    np.testing.assert_array_equal(s3, [0])
+    # more in the blob than the predicted vehicles (extent 2x): kept whole
+    o4, s4 = tracking.split_merged_boxes(np.array([[100, 100, 500, 160.]]), pred[:2])
+    np.testing.assert_array_equal(s4, [0])
+    # cut by the frame edge: kept whole when the frame size is given
+    o5, s5 = tracking.split_merged_boxes(blob[:1], pred[:2], frame_size=(300, 400))
+    np.testing.assert_array_equal(s5, [0])
+    # fewer than two predictions or no boxes: unchanged
+    o6, s6 = tracking.split_merged_boxes(blob, pred[:1])
+    np.testing.assert_array_equal(o6, blob)
+    assert tracking.split_merged_boxes(np.zeros((0, 4)), pred)[0].shape == (0, 4)
+
+
+def _two_cars_merging(n=60):
+    """Two cars in adjacent lanes, one overtaking the other; their blobs merge into one box for
+    the frames where the image boxes overlap (as MOG2 would report them)."""
+    imgs, dets, truth = [], [], []
+    for k in range(n):
+        img = np.full((200, 400, 3), 90, np.uint8)
+        a = np.array([20 + 5 * k, 60, 20 + 5 * k + 60, 100], float)      # red car, fast
+        b = np.array([120 + 2 * k, 85, 120 + 2 * k + 60, 125], float)    # blue car, slow
+        img[60:100, int(a[0]):int(a[2])] = (40, 40, 200)
+        img[100:125, int(b[0]):int(b[2])] = (200, 60, 40)
+        imgs.append(img)
+        ix = min(a[2], b[2]) - max(a[0], b[0])
+        if ix > -4:
+            dets.append([np.r_[np.minimum(a[:2], b[:2]), np.maximum(a[2:], b[2:])]])
+        else:
+            dets.append([a, b])
+        truth += [(k, k * 0.04, "a", *a), (k, k * 0.04, "b", *b)]
+    tr = pd.DataFrame(truth, columns=["frame", "t", "vehicle_id", "x1", "y1", "x2", "y2"])
+    return imgs, dets, tr
+
+
+@pytest.mark.parametrize("split", [True, False])
+def test_deepsort_splits_merged_blobs_and_keeps_ids(embedder, split):
+    imgs, dets, truth = _two_cars_merging()
+    prm = params.deep_merge(TRK, {"deepsort": {"split_merged": {"enabled": split}}})
+    tr = tracking.DeepSortTracker(prm, 0.04, embedder)
+    for k, (img, d) in enumerate(zip(imgs, dets)):
+        d = np.asarray(d, float)
+        tr.update(k, k * 0.04, d, np.ones(len(d)), np.array(["vehicle"] * len(d), object), img)
+    out = tr.result()
+    merged_frames = [k for k, d in enumerate(dets) if len(d) == 1]
+    assert len(merged_frames) > 10
+    m = tracking.mot_metrics(out, truth)
+    if split:
+        assert out.split.any() and set(out[out.split].frame) <= set(merged_frames)
+        assert out.track_id.nunique() == 2 and m["num_switches"] == 0
+        assert m["mota"] > 0.95
+    else:
+        assert not out.split.any()
+        assert m["mota"] < 0.9      # the merged frames are misses (one box for two cars)
