@@ -72,7 +72,8 @@ DEFAULT_DIMS: dict[str, list[float]] = {
 
 #: Columns of ``<clip>.kinematics.parquet`` (contract).
 KINEMATICS_COLUMNS = ["track_id", "t", "frame", "segment", "x_raw", "y_raw", "x", "y", "s", "v",
-                      "a", "heading", "matched", "smoother", "smoother_params", "ref_point"]
+                      "a", "heading", "matched", "split", "smoother", "smoother_params",
+                      "ref_point"]
 
 #: Default ``trajectory`` params (mirrors ``lib/schemas/trajectory.json``).
 DEFAULTS: dict[str, Any] = {
@@ -98,6 +99,7 @@ DEFAULTS: dict[str, Any] = {
     "footprint_iterations": 2,
     "heading_window_s": 1.0,
     "pixel_sigma_px": 1.0,
+    "split_sigma_px": 8.0,
 }
 
 
@@ -524,6 +526,8 @@ def project_tracks(tracks: pd.DataFrame, calibration, params: Mapping | None = N
         "t": df["t"].to_numpy(float),
         "class": df["class"].astype(str).to_numpy(),
         "matched": df["matched"].astype(bool).to_numpy(),
+        "split": (df["split"].astype(bool).to_numpy() if "split" in df
+                  else np.zeros(len(df), dtype=bool)),
         "x_raw": xy[:, 0], "y_raw": xy[:, 1],
         "mpp_x": mpp[:, 0], "mpp_y": mpp[:, 1],
     })
@@ -638,7 +642,10 @@ def kinematics(positions: pd.DataFrame, params: Mapping | None = None) -> pd.Dat
             warnings.simplefilter("always", smoothing.SegmentSkipped)
             spt = sp
             if method == "rts" and P["pixel_sigma_px"] > 0 and {"mpp_x", "mpp_y"} <= set(g.columns):
-                pix = P["pixel_sigma_px"] * g[["mpp_x", "mpp_y"]].to_numpy(float)
+                px = np.full(len(g), float(P["pixel_sigma_px"]))
+                if P["split_sigma_px"] > 0 and "split" in g:
+                    px[g["split"].to_numpy(bool)] = float(P["split_sigma_px"])
+                pix = px[:, None] * g[["mpp_x", "mpp_y"]].to_numpy(float)
                 spt = {**sp, "meas_sigma_m": np.sqrt(float(sp["meas_sigma_m"]) ** 2 + pix ** 2)}
             xs, vv, aa, seg = smooth_track_sigma(t, xy, method, spt, tid, seg)
         for w in caught:
@@ -679,7 +686,10 @@ def kinematics(positions: pd.DataFrame, params: Mapping | None = None) -> pd.Dat
             "track_id": np.int64(tid), "t": t, "frame": g["frame"].to_numpy(np.int64),
             "segment": seg.astype(np.int64), "x_raw": xy[:, 0], "y_raw": xy[:, 1],
             "x": xs[:, 0], "y": xs[:, 1], "s": s, "v": v, "a": a, "heading": heading,
-            "matched": g["matched"].astype(bool).to_numpy(), "smoother": method,
+            "matched": g["matched"].astype(bool).to_numpy(),
+            "split": (g["split"].astype(bool).to_numpy() if "split" in g
+                      else np.zeros(len(g), dtype=bool)),
+            "smoother": method,
             "smoother_params": sp_json,
             "ref_point": g["ref_point"].to_numpy() if "ref_point" in g else P["ref_point"],
         }))
@@ -710,7 +720,8 @@ def _empty_kinematics() -> pd.DataFrame:
         "frame": pd.Series(dtype="int64"), "segment": pd.Series(dtype="int64"),
         **{c: pd.Series(dtype="float64") for c in ("x_raw", "y_raw", "x", "y", "s", "v", "a",
                                                      "heading")},
-        "matched": pd.Series(dtype="bool"), "smoother": pd.Series(dtype="object"),
+        "matched": pd.Series(dtype="bool"), "split": pd.Series(dtype="bool"),
+        "smoother": pd.Series(dtype="object"),
         "smoother_params": pd.Series(dtype="object"), "ref_point": pd.Series(dtype="object"),
     })[KINEMATICS_COLUMNS]
 
@@ -818,7 +829,7 @@ def positions_from_kinematics(kin: pd.DataFrame, calibration=None) -> pd.DataFra
     :func:`project_tracks` (so the sweep can re-smooth without re-projecting). With a
     calibration the metres-per-pixel columns for the RTS noise model are recomputed."""
     cols = ["track_id", "frame", "t", "matched", "x_raw", "y_raw", "ref_point"]
-    pos = kin[cols].copy()
+    pos = kin[cols + (["split"] if "split" in kin else [])].copy()
     pos["class"] = "car"
     if calibration is not None and len(pos):
         H = _h_image_to_world(calibration)

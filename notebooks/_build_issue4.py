@@ -151,12 +151,17 @@ the CPU) or **`bytetrack`** (`supervision.ByteTrack`). Time-like parameters are 
 Each stored row of a track is the **matched detection box** of that frame (`matched = true`),
 which later stages measure from; frames inside a track's life where it had no detection
 (occlusion) are stored with the Kalman box and `matched = false` (DeepSORT, when
-`tracking.store_unmatched`); nothing is stored after a track's last match.
+`tracking.store_unmatched`); nothing is stored after a track's last match. Vehicles that
+overlap in the image merge into one background-subtraction blob: DeepSORT splits a blob that
+covers the predicted boxes of two or more live tracks into those boxes, each outermost one
+moved onto the blob's measured edge (`tracking.deepsort.split_merged`); such rows have
+`split = true` and the trajectory stage gives them a larger measurement noise
+(`trajectory.split_sigma_px`).
 
 **Inputs:** `data/interim/<c>/<clip>.detections.parquet`, `data/raw/<c>/videos/<clip>.mp4`
 (+ `<clip>.timestamps.csv`), the `tracking` section of `params/<c>.yaml`.
 **Outputs:** `data/interim/<c>/<clip>.tracks.parquet` (`frame, t, track_id, class, score, x1,
-y1, x2, y2, matched`), `data/processed/<c>/<clip>.preview.mp4` (annotated preview: boxes, ids,
+y1, x2, y2, matched, split`), `data/processed/<c>/<clip>.preview.mp4` (annotated preview: boxes, ids,
 trails), figures in `data/processed/<c>/figures/`.
 
 **What a reviewer should look at:** the contact sheet and the preview clip (each vehicle keeps
@@ -195,7 +200,7 @@ tracks = TR.run_clip(crossing, clip, TP, progress=True)
 elapsed = time.perf_counter() - t0
 summ = TR.track_summary(tracks)
 display(Markdown(f"**{summ.shape[0]}** confirmed tracks, median duration **{summ.duration_s.median() if len(summ) else float('nan'):.2f} s**, "
-                 f"{int(tracks.matched.sum())} matched rows, {int((~tracks.matched).sum())} Kalman-only rows; "
+                 f"{int(tracks.matched.sum())} matched rows, {int((~tracks.matched).sum())} Kalman-only rows, {int(tracks.split.sum())} split from merged blobs; "
                  f"{len(t_all) / elapsed:.1f} frames/s -> `{paths.tracks_file(crossing, clip)}`"))
 display(summ.sort_values("duration_s", ascending=False).head(25).round(3))'''),
     new_markdown_cell("## Contact sheet: ids and trails (last 2 s of bottom-centre points)"),
