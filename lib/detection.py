@@ -242,9 +242,14 @@ class Detector:
 # ---------------------------------------------------------------------------------------------
 
 def _kernel(size_px: float, scale: float) -> np.ndarray:
+    """Elliptic structuring element of the odd side nearest to ``size_px * scale`` (px).
+
+    The side is odd so that the anchor is the kernel's centre: with an even side OpenCV's
+    default anchor lies half a pixel off centre and every opening or closing shifts the mask
+    by one pixel (at processing scale) to the right and down, which biased all boxes."""
     import cv2
 
-    k = max(1, int(round(size_px * scale)))
+    k = 2 * int(round((max(1.0, size_px * scale) - 1.0) / 2.0)) + 1
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
 
 

@@ -240,27 +240,50 @@ def _fast_gating(kf):
     return gating_distance
 
 
-def _fit_to_blob(p: np.ndarray, b: np.ndarray) -> np.ndarray:
+def _fit_to_blob(p: np.ndarray, b: np.ndarray, cut: np.ndarray | None = None,
+                 tol: float = 0.25) -> np.ndarray:
     """Fit predicted boxes ``p`` (K, 4) into blob ``b`` (4,): per axis, the box whose side is
     outermost on one side gets that side measured (the blob's) and keeps its predicted size
     (a shift); a box outermost on both sides gets both (stretched); the others keep their
-    prediction."""
+    prediction.
+
+    ``cut`` (K,) flags vehicles cut by the frame edge (entering or leaving the view): their
+    predicted size is unreliable. A blob side then goes to the outermost uncut box only if
+    its predicted side lies within ``tol`` of its own size of the blob's side; otherwise the
+    cut box takes that side as its own edge (without a shift: its size is what is unknown)."""
     q = p.copy()
+    cut = np.zeros(len(p), dtype=bool) if cut is None else np.asarray(cut, dtype=bool)
     for lo_i, hi_i in ((0, 2), (1, 3)):
-        k_lo, k_hi = int(np.argmin(p[:, lo_i])), int(np.argmax(p[:, hi_i]))
+        size = np.maximum(p[:, hi_i] - p[:, lo_i], 1e-9)
+        claim = {}
+        for side, pick, sign in ((lo_i, np.argmin, 1.0), (hi_i, np.argmax, -1.0)):
+            if cut.any() and (~cut).any():
+                unc = np.flatnonzero(~cut)
+                k = int(unc[pick(p[unc, side])])
+                if abs(p[k, side] - b[side]) > tol * size[k]:
+                    cc = np.flatnonzero(cut)
+                    k = int(cc[pick(p[cc, side])])
+            else:
+                k = int(pick(p[:, side]))
+            claim[side] = k
         for k in range(len(p)):
-            if k == k_lo and k == k_hi:
-                q[k, lo_i], q[k, hi_i] = b[lo_i], b[hi_i]
-            elif k == k_lo:
+            lo, hi = claim[lo_i] == k, claim[hi_i] == k
+            if (lo and hi) or (cut[k] and (lo or hi)):
+                if lo:
+                    q[k, lo_i] = b[lo_i]
+                if hi:
+                    q[k, hi_i] = b[hi_i]
+            elif lo:
                 q[k, [lo_i, hi_i]] += b[lo_i] - p[k, lo_i]
-            elif k == k_hi:
+            elif hi:
                 q[k, [lo_i, hi_i]] += b[hi_i] - p[k, hi_i]
     return q
 
 
 def split_merged_boxes(boxes: np.ndarray, predicted: np.ndarray, min_cover: float = 0.6,
                        min_growth: float = 1.3, max_stretch: float = 1.35,
-                       frame_size: tuple[int, int] | None = None, edge_px: float = 2.0
+                       frame_size: tuple[int, int] | None = None, edge_px: float = 2.0,
+                       predicted_cut: np.ndarray | None = None
                        ) -> tuple[np.ndarray, np.ndarray]:
     """Split detections that are one blob of several tracked vehicles into per-vehicle boxes.
 
@@ -272,7 +295,8 @@ def split_merged_boxes(boxes: np.ndarray, predicted: np.ndarray, min_cover: floa
     predicted size, a box outermost on both sides takes both edges, inner sides stay predicted.
     When the blob's extent over the predicted boxes' union lies outside
     ``[1 / max_stretch, max_stretch]`` on either axis (the blob holds more than the predicted
-    vehicles, or much less), the detection is kept whole. So is a detection cut by the frame
+    vehicles, or much less), the detection is kept whole; with a member cut by the frame edge
+    (``predicted_cut``) only the lower bound applies. So is a detection cut by the frame
     edge (within ``edge_px`` of it, when ``frame_size`` is given): a vehicle entering or leaving
     the view has no reliable predicted size.
 
@@ -294,6 +318,9 @@ def split_merged_boxes(boxes: np.ndarray, predicted: np.ndarray, min_cover: floa
         Frame size (px); with it, detections within ``edge_px`` of the edge are not split.
     edge_px : float
         Distance (px) from the frame edge within which a box counts as cut by it.
+    predicted_cut : (M,) bool array, optional
+        Tracks whose vehicle is cut by the frame edge (last matched box at the edge): their
+        predicted size is not trusted when fitting (see ``_fit_to_blob``).
 
     Returns
     -------
@@ -330,9 +357,12 @@ def split_merged_boxes(boxes: np.ndarray, predicted: np.ndarray, min_cover: floa
             u = np.array([p[:, 0].min(), p[:, 1].min(), p[:, 2].max(), p[:, 3].max()])
             sx = (b[2] - b[0]) / max(u[2] - u[0], 1e-9)
             sy = (b[3] - b[1]) / max(u[3] - u[1], 1e-9)
+            mcut = None if predicted_cut is None else np.asarray(predicted_cut, bool)[members]
             lo, hi = 1.0 / max_stretch, max_stretch
+            if mcut is not None and mcut.any():
+                hi = np.inf      # a vehicle cut by the frame edge is larger than predicted
             if area >= min_growth * parea[members].max() and lo <= sx <= hi and lo <= sy <= hi:
-                out.append(_fit_to_blob(p, b))
+                out.append(_fit_to_blob(p, b, mcut))
                 src.extend([j] * len(p))
                 continue
         out.append(b[None, :])
@@ -367,6 +397,7 @@ class DeepSortTracker(Tracker):
             int(d.get("max_batch", 32)))
         self.store_unmatched = bool(self.params.get("store_unmatched", True))
         self.edge_px = float(d.get("edge_px", 2.0))
+        self._cut: dict[str, bool] = {}     # track key -> last matched box cut by the frame edge
         sm = d.get("split_merged", {}) or {}
         self.split_cfg = None if not sm.get("enabled", True) else {
             "max_gap": frames_from_seconds(float(sm.get("max_gap_s", 0.2)), dt),
@@ -396,10 +427,12 @@ class DeepSortTracker(Tracker):
                     and tr.time_since_update <= self.split_cfg["max_gap"]]
             if len(live) >= 2:
                 pred = np.array([tr.to_ltrb(orig=False) for tr in live], dtype=np.float64)
+                pcut = np.array([self._cut.get(str(tr.track_id), False) for tr in live])
                 boxes, src = split_merged_boxes(
                     boxes, pred, frame_size=None if self.split_cfg["at_edge"] else
                     (image.shape[1], image.shape[0]),
-                    edge_px=max(self.edge_px, 0.0), **self.split_cfg["args"])
+                    edge_px=max(self.edge_px, 0.0), predicted_cut=pcut,
+                    **self.split_cfg["args"])
                 split = np.bincount(src, minlength=len(scores))[src] > 1
                 scores, classes = scores[src], classes[src]
         feats = self.embedder(image, boxes)
@@ -416,8 +449,10 @@ class DeepSortTracker(Tracker):
             cut = (boxes[:, 0] <= m) | (boxes[:, 1] <= m) | (boxes[:, 2] >= w - m) | \
                 (boxes[:, 3] >= h - m)
             for tr in self.ds.tracks:
-                if tr.time_since_update == 0 and tr.others is not None and cut[int(tr.others)]:
-                    tr.mean[6:8] = 0.0
+                if tr.time_since_update == 0 and tr.others is not None:
+                    self._cut[str(tr.track_id)] = bool(cut[int(tr.others)])
+                    if cut[int(tr.others)]:
+                        tr.mean[6:8] = 0.0
         for tr in self.ds.tracks:
             key = str(tr.track_id)
             buf = self._pending.setdefault(key, [])

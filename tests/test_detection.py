@@ -375,3 +375,24 @@ def test_detect_video_initialises_from_the_clip_start(tmp_path):
                             {"mog2": {"init_background_s": 1.0, "init_background_frames": 6}})
     d = detection.detect_video(p, prm, max_frames=20)
     assert list(d.columns) == detection.DETECTION_COLUMNS and len(t) == 75
+
+
+def test_mog2_morphology_does_not_shift_boxes():
+    """Opening/closing with the configured kernels keeps a blob where it is (odd kernels,
+    centred anchors): the box of a clean rectangle is the rectangle at every scale."""
+    import cv2
+
+    for size in (2, 3, 4, 5, 10, 15, 21):
+        for scale in (0.5, 0.75, 1.0):
+            k = detection._kernel(size, scale)
+            assert k.shape[0] % 2 == 1 and k.shape[0] == k.shape[1]
+            assert abs(k.shape[0] - max(1.0, size * scale)) <= 1.0
+    m = np.zeros((120, 200), np.uint8)
+    m[40:80, 50:130] = 255
+    det = detection.Mog2Detector({"backend": "mog2", "mog2": {}})
+    for cfg in ({"open_kernel_px": 5, "close_kernel_px": 21, "close_iterations": 2},
+                {"open_kernel_px": 4, "close_kernel_px": 10}):
+        for s in (0.5, 1.0):
+            out = det._morph(m, cfg, s)
+            x, y, w, h = cv2.boundingRect(out)
+            assert (x, y, x + w, y + h) == (50, 40, 130, 80), (cfg, s)

@@ -266,3 +266,18 @@ def test_deepsort_splits_merged_blobs_and_keeps_ids(embedder, split):
     else:
         assert not out.split.any()
         assert m["mota"] < 0.9      # the merged frames are misses (one box for two cars)
+
+
+def test_split_with_a_vehicle_cut_by_the_frame_edge():
+    """A bus entering at the right frame edge (its predicted box lags: too small) merged with a
+    fully visible car: the car keeps its prediction, the bus takes the blob's far sides."""
+    blob = np.array([[100, 10, 420, 130]], float)                # right edge = frame edge
+    pred = np.array([[220, 10, 420, 100],                        # bus, cut, predicted too short
+                     [195, 90, 345, 130]], float)                # car, fully visible
+    out, src = tracking.split_merged_boxes(blob, pred, predicted_cut=np.array([True, False]))
+    np.testing.assert_array_equal(src, [0, 0])
+    np.testing.assert_allclose(out[0], [100, 10, 420, 100])      # bus: measured left/right/top
+    np.testing.assert_allclose(out[1], [195, 90, 345, 130])      # car: bottom is its own
+    # without the flag the blob is much wider than the predicted boxes: kept whole
+    out2, src2 = tracking.split_merged_boxes(blob, pred)
+    np.testing.assert_array_equal(src2, [0])
