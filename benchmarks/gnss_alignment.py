@@ -139,8 +139,8 @@ def run(params_file: str, tracks_from: str, noise_px: float, data_root: str, see
         else:
             from lib import detection, tracking
             if not (reuse_tracks and paths.tracks_file(name, clip).is_file()):
-                detection.run_clip(name, clip, P)
-                tracking.run_clip(name, clip, P)
+                detection.run_clip(name, clip, P["detection"])
+                tracking.run_clip(name, clip, P["tracking"])
             tracks = pd.read_parquet(paths.tracks_file(name, clip))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")

@@ -65,8 +65,8 @@ def run_scene(params_file: str, boxes: str, noise_px: float, data_root: str, see
         from lib import detection, tracking
 
         if not (reuse and paths.tracks_file(name, clip).is_file()):
-            detection.run_clip(name, clip, P)
-            tracking.run_clip(name, clip, P)
+            detection.run_clip(name, clip, P["detection"])
+            tracking.run_clip(name, clip, P["tracking"])
         tracks = pd.read_parquet(paths.tracks_file(name, clip))
     timing["calib_detect_track_s"] = time.perf_counter() - t1
     case = validation.study_case(P)

@@ -154,7 +154,9 @@ class Detector:
     default_confidence = 0.0
 
     def __init__(self, params: Mapping[str, Any]):
-        self.params = dict(params)
+        from .params import section_params
+
+        self.params = section_params("detection", params)
         conf = self.params.get("confidence")
         self.confidence = float(self.default_confidence if conf is None else conf)
         self.nms_iou = float(self.params.get("nms_iou", 0.5))
@@ -799,10 +801,10 @@ def detect_video(video_path: str | os.PathLike, params: Mapping[str, Any],
         nothing was detected).
     """
     det = make_detector(params)
-    init_s = float((params.get("mog2") or {}).get("init_background_s", 0) or 0)
+    init_s = float(det.params["mog2"].get("init_background_s", 0) or 0)
     if isinstance(det, Mog2Detector) and init_s > 0:
         det.initialise_background(_start_frames(video_path, init_s, int(
-            params["mog2"].get("init_background_frames", 25)), max_frames))
+            det.params["mog2"].get("init_background_frames", 25)), max_frames))
     rows = []
     frames = _video.iter_frames(video_path, stop=max_frames)
     if progress:

@@ -88,6 +88,23 @@ def fill_defaults(instance: Any, sch: Mapping) -> Any:
     return out
 
 
+def section_params(name: str, section: Mapping[str, Any] | None) -> dict:
+    """One stage's section with the schema defaults filled in (for code that is handed a
+    section directly, e.g. ``make_detector``), so that code and schema defaults cannot drift.
+
+    Raises
+    ------
+    ParamsError
+        ``section`` is a whole params mapping (has ``crossing`` or a ``name`` key) instead of
+        its ``name`` section.
+    """
+    sec = dict(section or {})
+    if "crossing" in sec or name in sec:
+        raise ParamsError(f"expected the '{name}' section of the params, got the whole params "
+                          f"mapping (pass params['{name}'])")
+    return fill_defaults(sec, section_schema(name))
+
+
 def validate(data: Any, source: str | os.PathLike = "<params>") -> dict:
     """Validate a params mapping and fill defaults.
 

@@ -193,9 +193,11 @@ class Tracker:
     needs_image = False
 
     def __init__(self, params: Mapping[str, Any], dt: float):
+        from .params import section_params
+
         if not (dt > 0):
             raise TrackingError(f"frame interval must be positive, got {dt}")
-        self.params = dict(params)
+        self.params = section_params("tracking", params)
         self.dt = float(dt)
         self.max_age = frames_from_seconds(self.params.get("max_age_s", 1.0), dt)
         self.n_init = frames_from_seconds(self.params.get("n_init_s", 0.12), dt)

@@ -98,7 +98,7 @@ DEFAULTS: dict[str, Any] = {
     "box_gate": 0.35,
     "footprint_iterations": 2,
     "heading_window_s": 1.0,
-    "pixel_sigma_px": 1.0,
+    "pixel_sigma_px": 2.0,
     "split_sigma_px": 8.0,
 }
 

@@ -396,3 +396,13 @@ def test_mog2_morphology_does_not_shift_boxes():
             out = det._morph(m, cfg, s)
             x, y, w, h = cv2.boundingRect(out)
             assert (x, y, x + w, y + h) == (50, 40, 130, 80), (cfg, s)
+
+
+def test_whole_params_instead_of_the_section_is_refused():
+    full = params.validate({"crossing": "t"})
+    with pytest.raises(params.ParamsError, match=r"'detection' section"):
+        detection.make_detector(full)
+    # a partial section gets the schema defaults (code and schema cannot drift)
+    det = detection.make_detector({"backend": "mog2"})
+    assert det.params["mog2"]["max_width_px"] == full["detection"]["mog2"]["max_width_px"]
+    assert det.params == full["detection"]

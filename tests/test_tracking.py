@@ -281,3 +281,11 @@ def test_split_with_a_vehicle_cut_by_the_frame_edge():
     # without the flag the blob is much wider than the predicted boxes: kept whole
     out2, src2 = tracking.split_merged_boxes(blob, pred)
     np.testing.assert_array_equal(src2, [0])
+
+
+def test_tracker_takes_the_tracking_section_with_schema_defaults():
+    full = params.validate({"crossing": "t"})
+    with pytest.raises(params.ParamsError, match=r"'tracking' section"):
+        tracking.make_tracker(full, 0.04)
+    tr = tracking.make_tracker({"backend": "bytetrack"}, 0.04)
+    assert tr.params == dict(full["tracking"], backend="bytetrack")
