@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -19,14 +18,9 @@ sys.path.insert(0, str(ROOT))
 
 import pandas as pd  # noqa: E402
 
-#: what a person counts in each clip (shared/data/README.md)
-PERSON_COUNT = {"intel-car-detection": "about 5-6 cars, one at a time",
-                "arterial-dusk-topdown": "about 30 cars",
-                "residential-street": "about 15 moving vehicles (+ parked cars)"}
-
 
 def main(argv=None) -> int:
-    from lib import detection, params, paths, tracking
+    from lib import params, survey, tracking
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--tracker", default="deepsort")
@@ -35,7 +29,7 @@ def main(argv=None) -> int:
     ap.add_argument("--yolo-weights", default=None)
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "out")
     a = ap.parse_args(argv)
-    vids = paths.ROOT.parent / "shared" / "data" / "videos"
+    vids = survey.shared_videos()
     if not vids.is_dir():
         print(f"skipped: {vids} not present")
         return 0
@@ -48,21 +42,9 @@ def main(argv=None) -> int:
             dp = dict(P["detection"], backend=b)
             if b == "yolo":
                 dp["yolo"] = dict(dp["yolo"], weights=a.yolo_weights)
-            t0 = time.perf_counter()
-            det = detection.detect_video(vp, dp, max_frames=a.max_frames)
-            t1 = time.perf_counter()
             tp = dict(P["tracking"], backend=a.tracker)
-            tr = tracking.track_video(vp, det, tp, max_frames=a.max_frames)
-            t2 = time.perf_counter()
-            n = len(detection._video.frame_times(vp)[: a.max_frames])
-            s = tracking.track_summary(tr)
-            rows.append({"clip": vp.stem, "backend": b, "frames": n,
-                         "frac_frames_with_det": det.frame.nunique() / n,
-                         "detections": len(det), "confirmed_tracks": len(s),
-                         "median_track_s": float(s.duration_s.median()) if len(s) else 0.0,
-                         "tracks_over_1s": int((s.duration_s > 1).sum()),
-                         "detect_fps": n / (t1 - t0), "track_fps": n / (t2 - t1),
-                         "person_count": PERSON_COUNT.get(vp.stem, "")})
+            row, det, tr = survey.survey_clip(vp, dp, tp, a.max_frames)
+            rows.append(row)
             print(rows[-1], flush=True)
             import matplotlib
 

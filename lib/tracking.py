@@ -243,7 +243,7 @@ def _fast_gating(kf):
 
 
 def _fit_to_blob(p: np.ndarray, b: np.ndarray, cut: np.ndarray | None = None,
-                 tol: float = 0.25) -> np.ndarray:
+                 tol: float = 0.05) -> np.ndarray:
     """Fit predicted boxes ``p`` (K, 4) into blob ``b`` (4,): per axis, the box whose side is
     outermost on one side gets that side measured (the blob's) and keeps its predicted size
     (a shift); a box outermost on both sides gets both (stretched); the others keep their
@@ -251,8 +251,10 @@ def _fit_to_blob(p: np.ndarray, b: np.ndarray, cut: np.ndarray | None = None,
 
     ``cut`` (K,) flags vehicles cut by the frame edge (entering or leaving the view): their
     predicted size is unreliable. A blob side then goes to the outermost uncut box only if
-    its predicted side lies within ``tol`` of its own size of the blob's side; otherwise the
-    cut box takes that side as its own edge (without a shift: its size is what is unknown)."""
+    its predicted side lies within ``tol`` of its own size of the blob's side (a fully
+    visible vehicle's prediction is good to a few pixels); otherwise the cut box takes that
+    side as its own edge (without a shift: its size is what is unknown). A loose ``tol`` lets
+    a stopped car be dragged along by the edge of a bus entering past it."""
     q = p.copy()
     cut = np.zeros(len(p), dtype=bool) if cut is None else np.asarray(cut, dtype=bool)
     for lo_i, hi_i in ((0, 2), (1, 3)):

@@ -289,3 +289,15 @@ def test_tracker_takes_the_tracking_section_with_schema_defaults():
         tracking.make_tracker(full, 0.04)
     tr = tracking.make_tracker({"backend": "bytetrack"}, 0.04)
     assert tr.params == dict(full["tracking"], backend="bytetrack")
+
+
+def test_split_edge_cut_bus_passing_a_stopped_car_does_not_drag_it():
+    """A stopped car's prediction is good to a few px: when the blob's left edge lies 20 px
+    beyond it, that edge is the entering (cut) bus's, and the car keeps its box."""
+    blob = np.array([[1610, 416, 1920, 628]], float)
+    pred = np.array([[1630, 574, 1790, 628],       # stopped car, fully visible
+                     [1700, 416, 1920, 496]], float)  # bus entering at the right edge (cut)
+    out, src = tracking.split_merged_boxes(blob, pred, predicted_cut=np.array([False, True]))
+    np.testing.assert_array_equal(src, [0, 0])
+    np.testing.assert_allclose(out[0], [1630, 574, 1790, 628])
+    np.testing.assert_allclose(out[1], [1610, 416, 1920, 496])
