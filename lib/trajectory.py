@@ -22,8 +22,10 @@ Reference point of a box (params ``trajectory.ref_point``)
     heading is that of the raw trajectory (bottom-centre path, then the fitted path); per box,
     Gauss-Newton on the footprint centre ``(X, Y)`` minimises the pixel differences between
     the cuboid's projected bounding box and the detected box on ``x1``, ``x2``, ``y2`` (and
-    ``y1`` with weight ``footprint_top_weight``, 0 by default, because real cabins are
-    narrower than the cuboid). Two passes (heading from the first fit). Falls back to
+    ``y1`` with weight ``footprint_top_weight``, 1 by default: background-subtraction boxes
+    come out about a pixel too large on every side, and fitting the top edge as well cancels
+    that in the far field, where a pixel is decimetres; 0 for detectors whose top edge is
+    unreliable). Two passes (heading from the first fit). Falls back to
     ``bottom_center`` with a warning when the camera cannot be recovered. Boxes whose width or
     height differs from the fitted nominal vehicle's by more than ``box_gate`` (relative) are
     not measured (blob merged with another vehicle, cut by an occluder, or a stopped vehicle
@@ -92,7 +94,7 @@ DEFAULTS: dict[str, Any] = {
     "min_track_s": 1.0,
     "stop_speed_ms": 0.3,
     "vehicle_dims": {},
-    "footprint_top_weight": 0.0,
+    "footprint_top_weight": 1.0,
     "footprint_model": "sedan",
     "border_margin_px": 2.0,
     "box_gate": 0.35,
