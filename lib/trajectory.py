@@ -660,6 +660,12 @@ def kinematics(positions: pd.DataFrame, params: Mapping | None = None) -> pd.Dat
         speed = np.hypot(vv[:, 0], vv[:, 1])
         v = speed.copy()
         a = np.full(len(t), np.nan)
+        # direction of travel: the velocity's direction while moving (>= stop_speed_ms), held
+        # through stops; near a standstill the smoothed velocity's own direction is noise and
+        # can point backwards, which would flip the sign of the projected acceleration
+        heading = np.arctan2(vv[:, 1], vv[:, 0])
+        heading = pd.Series(np.where(speed >= P["stop_speed_ms"], heading, np.nan)).ffill().bfill()
+        heading = heading.fillna(0.0).to_numpy()
         s = np.zeros(len(t))
         for sid in np.unique(seg):
             idx = np.flatnonzero(seg == sid)
@@ -669,10 +675,10 @@ def kinematics(positions: pd.DataFrame, params: Mapping | None = None) -> pd.Dat
                                                         f"{sid} (speed)", **sp)
             else:
                 v2 = speed[idx]
-                # along-track acceleration from the first pass (RTS: joint state estimate)
+                # along-track acceleration from the first pass (RTS: joint state estimate),
+                # projected on the direction of travel
                 acc = aa[idx]
-                ux, uy = vv[idx, 0] / np.maximum(speed[idx], 1e-9), vv[idx, 1] / np.maximum(speed[idx], 1e-9)
-                a2 = acc[:, 0] * ux + acc[:, 1] * uy
+                a2 = acc[:, 0] * np.cos(heading[idx]) + acc[:, 1] * np.sin(heading[idx])
             v[idx] = v2
             a[idx] = a2
             d = np.hypot(np.diff(xs[idx, 0]), np.diff(xs[idx, 1]))
@@ -681,9 +687,6 @@ def kinematics(positions: pd.DataFrame, params: Mapping | None = None) -> pd.Dat
                 j = idx[0] - 1
                 base = s[j] + float(np.hypot(*(xs[idx[0]] - xs[j])))
             s[idx] = base + np.concatenate([[0.0], np.cumsum(d)])
-        heading = np.arctan2(vv[:, 1], vv[:, 0])
-        heading = pd.Series(np.where(speed >= P["stop_speed_ms"], heading, np.nan)).ffill().bfill()
-        heading = heading.fillna(0.0).to_numpy()
         frames.append(pd.DataFrame({
             "track_id": np.int64(tid), "t": t, "frame": g["frame"].to_numpy(np.int64),
             "segment": seg.astype(np.int64), "x_raw": xy[:, 0], "y_raw": xy[:, 1],
