@@ -801,10 +801,9 @@ def detect_video(video_path: str | os.PathLike, params: Mapping[str, Any],
         nothing was detected).
     """
     det = make_detector(params)
-    init_s = float(det.params["mog2"].get("init_background_s", 0) or 0)
-    if isinstance(det, Mog2Detector) and init_s > 0:
-        det.initialise_background(_start_frames(video_path, init_s, int(
-            det.params["mog2"].get("init_background_frames", 25)), max_frames))
+    if isinstance(det, Mog2Detector) and float(det.m["init_background_s"]) > 0:
+        det.initialise_background(_start_frames(video_path, float(det.m["init_background_s"]),
+                                                int(det.m["init_background_frames"]), max_frames))
     rows = []
     frames = _video.iter_frames(video_path, stop=max_frames)
     if progress:

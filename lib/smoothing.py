@@ -485,27 +485,6 @@ def _ca_matrices(dt: np.ndarray, q: float):
     return F, Q * q
 
 
-def _inv3_sym(P: np.ndarray) -> np.ndarray:
-    """Inverse of a batch of symmetric 3x3 matrices (adjugate formula)."""
-    a, b, c = P[:, 0, 0], P[:, 0, 1], P[:, 0, 2]
-    d, e, f = P[:, 1, 1], P[:, 1, 2], P[:, 2, 2]
-    A = d * f - e * e
-    Bc = c * e - b * f
-    C = b * e - c * d
-    D = a * f - c * c
-    E = b * c - a * e
-    Fm = a * d - b * b
-    det = a * A + b * Bc + c * C
-    inv = np.empty_like(P)
-    inv[:, 0, 0] = A
-    inv[:, 0, 1] = inv[:, 1, 0] = Bc
-    inv[:, 0, 2] = inv[:, 2, 0] = C
-    inv[:, 1, 1] = D
-    inv[:, 1, 2] = inv[:, 2, 1] = E
-    inv[:, 2, 2] = Fm
-    return inv / det[:, None, None]
-
-
 def rts(t, x, jerk_ms3: float = 3.0, meas_sigma_m=0.15, init_v_sigma: float = 30.0,
         init_a_sigma: float = 10.0, robust_jerk: float = 0.0, robust_meas: float = 0.0,
         robust_iter: int = 0, zupt_speed_ms: float = 0.3, zupt_window_s: float = 0.5,

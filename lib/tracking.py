@@ -242,6 +242,12 @@ def _fast_gating(kf):
     return gating_distance
 
 
+def _cut_by_edge(boxes: np.ndarray, width: int, height: int, edge_px: float) -> np.ndarray:
+    """(N,) bool: boxes ``x1, y1, x2, y2`` (px) within ``edge_px`` of the frame edge."""
+    return ((boxes[:, 0] <= edge_px) | (boxes[:, 1] <= edge_px)
+            | (boxes[:, 2] >= width - edge_px) | (boxes[:, 3] >= height - edge_px))
+
+
 def _fit_to_blob(p: np.ndarray, b: np.ndarray, cut: np.ndarray | None = None,
                  tol: float = 0.05) -> np.ndarray:
     """Fit predicted boxes ``p`` (K, 4) into blob ``b`` (4,): per axis, the box whose side is
@@ -260,7 +266,7 @@ def _fit_to_blob(p: np.ndarray, b: np.ndarray, cut: np.ndarray | None = None,
     for lo_i, hi_i in ((0, 2), (1, 3)):
         size = np.maximum(p[:, hi_i] - p[:, lo_i], 1e-9)
         claim = {}
-        for side, pick, sign in ((lo_i, np.argmin, 1.0), (hi_i, np.argmax, -1.0)):
+        for side, pick in ((lo_i, np.argmin), (hi_i, np.argmax)):
             if cut.any() and (~cut).any():
                 unc = np.flatnonzero(~cut)
                 k = int(unc[pick(p[unc, side])])
@@ -348,14 +354,13 @@ def split_merged_boxes(boxes: np.ndarray, predicted: np.ndarray, min_cover: floa
     cover = ix * iy / parea[:, None]
     best = cover.argmax(axis=1)
     ok = cover[np.arange(len(predicted)), best] >= min_cover
+    cut = (_cut_by_edge(boxes, frame_size[0], frame_size[1], edge_px) if frame_size is not None
+           else np.zeros(n, dtype=bool))
     out, src = [], []
     for j in range(n):
         members = np.flatnonzero(ok & (best == j))
         b = boxes[j]
-        cut = frame_size is not None and (
-            b[0] <= edge_px or b[1] <= edge_px or b[2] >= frame_size[0] - edge_px
-            or b[3] >= frame_size[1] - edge_px)
-        if len(members) >= 2 and not cut:
+        if len(members) >= 2 and not cut[j]:
             p = predicted[members]
             area = (b[2] - b[0]) * (b[3] - b[1])
             u = np.array([p[:, 0].min(), p[:, 1].min(), p[:, 2].max(), p[:, 3].max()])
@@ -448,10 +453,7 @@ class DeepSortTracker(Tracker):
             # a box cut by the frame edge grows or shrinks as the vehicle enters or leaves the
             # view, not as it moves: keep that out of the Kalman size velocities (aspect,
             # height), which would otherwise inflate the prediction past the vehicle
-            h, w = image.shape[:2]
-            m = self.edge_px
-            cut = (boxes[:, 0] <= m) | (boxes[:, 1] <= m) | (boxes[:, 2] >= w - m) | \
-                (boxes[:, 3] >= h - m)
+            cut = _cut_by_edge(boxes, image.shape[1], image.shape[0], self.edge_px)
             for tr in self.ds.tracks:
                 if tr.time_since_update == 0 and tr.others is not None:
                     self._cut[str(tr.track_id)] = bool(cut[int(tr.others)])
@@ -483,6 +485,9 @@ class DeepSortTracker(Tracker):
         for key in list(self._pending):
             if key not in alive:
                 del self._pending[key]
+        for key in list(self._cut):
+            if key not in alive:
+                del self._cut[key]
 
     def finish(self):
         self._pending.clear()
