@@ -34,6 +34,10 @@ masking, **`ssd-mobilenet-coco`** (the embedded COCO CNN, `cv2.dnn`), or **`yolo
 weights, ONNX or ultralytics). ROI polygons, class filter, confidence and NMS apply to all.
 Frame times are the true presentation times (`<clip>.timestamps.csv` beside the video when
 present, else the container PTS) -- never `frame / fps`.
+MOG2 starts from the median of the clip's first seconds (`mog2.init_background_s`: vehicles in
+view at frame 0 are found at once and leave no ghost), keeps stopped vehicles out of the
+background for up to `mog2.freeze_max_frames` frames, and uses centred (odd-sized)
+morphology kernels so that boxes are not shifted.
 
 **Inputs:** `data/raw/<c>/videos/<clip>.mp4` (+ `<clip>.timestamps.csv`), the `detection`
 section of `params/<c>.yaml`.

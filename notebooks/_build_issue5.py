@@ -36,8 +36,9 @@ positions per gap-free segment -> differentiation -> second smoothing round on s
 **Inputs:** `data/interim/<c>/calibration.json`, `data/interim/<c>/<clip>.tracks.parquet`, the
 `trajectory` section of `params/<c>.yaml`.
 **Output:** `data/processed/<c>/<clip>.kinematics.parquet` (`track_id, t, frame, segment,
-x_raw, y_raw, x, y, s, v, a, heading, matched, smoother, smoother_params, ref_point`; SI units,
-`a` signed along travel, provenance in the Parquet metadata) and figures in
+x_raw, y_raw, x, y, s, v, a, heading, matched, split, smoother, smoother_params, ref_point`; SI
+units, `a` signed along the direction of travel (held through stops), `split` = position from a
+box the tracker split out of a merged blob (measured with `trajectory.split_sigma_px` noise), provenance in the Parquet metadata) and figures in
 `data/processed/<c>/figures/`.
 
 **What a reviewer should look at:** the warnings (skipped tracks and segments name the track),
