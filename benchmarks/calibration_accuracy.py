@@ -8,7 +8,7 @@ and edge midpoints of a 24 m x 36 m area 16-52 m ahead of the camera, jittered b
 all inside the image) are projected and given
 0.5 px Gaussian click noise per axis; their world coordinates are exact (survey_sigma_m = 0,
 unless --survey-sigma is given, which then perturbs the world points too). The calibration is
-fitted with lib.calibration.fit (all methods, the lowest rms_m kept). 50 independent ground
+fitted with lib.calibration.fit (all methods, the lowest select_by figure kept). 50 independent ground
 points drawn uniformly inside the control points' convex hull are projected with their TRUE
 (noise-free) pixels, so their error is the calibration error alone, which is what the
 Monte-Carlo covariance (Calibration.covariance) describes.

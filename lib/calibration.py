@@ -11,10 +11,24 @@ A static camera looking at a planar road maps the road plane to the image by a h
 ``ransac``       ``cv2.findHomography(..., cv2.RANSAC, threshold)`` (threshold in METRES)
 ``dlt_refined``  DLT refined by ``scipy.optimize.least_squares`` minimising the geometric
                  error in metres on the road plane (optionally symmetric)
+``ml``           maximum likelihood under the stated noise model: DLT refined by
+                 ``scipy.optimize.least_squares`` minimising the Mahalanobis distance between
+                 each clicked pixel and its surveyed point mapped into the image, with
+                 covariance ``click_sigma_px^2 I + J survey_sigma_m^2 J^T`` (Hartley &
+                 Zisserman 2004, sec. 4.2.6; ``J`` = d(pixel)/d(world) at the point)
 
-Per-point residuals are reported in metres (world error of the projected image point) and in
-pixels (image error of the back-projected world point) for each method; the method with the
-lowest ``rms_m`` is kept (ties within 0.1 % go to the simpler method, in the order above).
+Per-point residuals are reported in metres (world error of the projected image point), in
+pixels (image error of the back-projected world point) and normalised by the noise model
+(``err_norm``: the Mahalanobis distance above, in standard deviations) for each method. The
+method with the lowest ``select_by`` figure is kept (ties within 0.1 % go to the simpler
+method, in the order above): ``rms_norm`` (default) or the reference study's ``rms_m``.
+
+Why not ``rms_m``: the click error is in pixels, and a pixel on a far point is decimetres on
+the road, so the world error of the control points is dominated by the far points and is
+smallest for the fits that minimise it (``lsq``, ``dlt_refined``), which bend ``H`` towards
+the far points' click noise. On the 14 shipped scenes (50 noise draws each, true error along
+the vehicles' paths) ``ml`` is the most accurate method in every scene, 4-42 % below ``lsq``
+(``benchmarks/calibration_methods.py``).
 
 With a lens model (``camera_matrix`` + ``dist_coeffs`` in params) the image points are
 undistorted (``cv2.undistortPointsIter`` with ``P=K``, i.e. ideal pixel coordinates) before
@@ -50,13 +64,16 @@ from .geodesy import GeodesyError, LocalFrame
 
 STAGE = "10-calibrate-camera"
 
-#: All fitting methods, simplest first (ties in rms_m go to the earlier one).
-METHODS: tuple[str, ...] = ("lsq", "dlt", "lmeds", "ransac", "dlt_refined")
+#: All fitting methods, simplest first (ties in the selection figure go to the earlier one).
+METHODS: tuple[str, ...] = ("lsq", "dlt", "lmeds", "ransac", "dlt_refined", "ml")
+
+#: Figures a method can be chosen by (the lowest wins).
+SELECT_BY: tuple[str, ...] = ("rms_norm", "rms_m")
 
 #: Samples x points per block in :meth:`Calibration.covariance` (bounds memory, ~30 MB).
 COV_CHUNK = 1_000_000
 
-#: Relative tie tolerance on rms_m when choosing the method (plus 1e-9 m absolute).
+#: Relative tie tolerance on the selection figure when choosing the method (plus 1e-9).
 TIE_REL = 1e-3
 
 #: Defaults of the calibration params section (mirrors lib/schemas/calibration.json) used when
@@ -70,6 +87,7 @@ DEFAULTS: dict[str, Any] = {
     "dist_coeffs": None,
     "image_size": None,
     "methods": list(METHODS),
+    "select_by": "rms_norm",
     "ransac_reproj_threshold_m": 0.25,
     "refine_symmetric": False,
     "consistency_tol_m": 0.05,
@@ -567,6 +585,77 @@ def refine(H0: np.ndarray, src: np.ndarray, dst: np.ndarray, symmetric: bool = F
     return _norm_h(unpack(res.x))
 
 
+def normalised_residuals(H: np.ndarray, src: np.ndarray, dst: np.ndarray, click_sigma_px: float,
+                         survey_sigma_m: float) -> np.ndarray:
+    """Whitened residuals (N,2) of control points under ``H`` (image -> world).
+
+    ``r_i = L_i^-1 (uv_i - H^-1(xy_i))`` with ``L_i L_i^T = s_px^2 I + s_m^2 J_i J_i^T``: the
+    pixel residual of each surveyed point mapped into the image, divided by its standard
+    deviation under the noise model (click error ``click_sigma_px`` per pixel axis, survey
+    error ``survey_sigma_m`` per world axis propagated by the Jacobian ``J_i``, px/m). Their
+    squared norm is the Mahalanobis distance of Hartley & Zisserman (2004), sec. 4.2.6, and
+    ``sum |r_i|^2`` is the negative log-likelihood that :func:`refine_ml` minimises.
+    """
+    sp, sw = float(click_sigma_px), float(survey_sigma_m)
+    if sp <= 0 and sw <= 0:
+        sp = 1.0
+    try:
+        G = np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        return np.full(np.shape(src), np.inf)
+    dst = np.asarray(dst, float)
+    pred, _ = apply_h(G, dst)
+    J = jacobian(G, dst)                                 # d(u,v)/d(x,y), px/m
+    r = np.asarray(src, float) - pred
+    cov = sp ** 2 * np.eye(2) + sw ** 2 * (J @ J.transpose(0, 2, 1))
+    cov = cov + 1e-12 * np.eye(2)
+    try:
+        L = np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        return np.full(r.shape, np.inf)
+    return np.linalg.solve(L, r[..., None])[..., 0]
+
+
+def refine_ml(H0: np.ndarray, src: np.ndarray, dst: np.ndarray, click_sigma_px: float,
+              survey_sigma_m: float) -> np.ndarray:
+    """Maximum-likelihood ``H`` (src = image px -> dst = world m) under the noise model of
+    :func:`normalised_residuals`, refined from ``H0`` with ``scipy.optimize.least_squares``.
+
+    The world -> image map is parametrised by 8 entries in Hartley-normalised coordinates
+    (9th fixed at 1). Unlike :func:`refine`, which minimises the error in metres and so lets
+    the far points' click noise (decimetres per pixel) dominate, every point here counts by
+    its own precision.
+    """
+    from scipy.optimize import least_squares
+
+    src = np.asarray(src, float)
+    dst = np.asarray(dst, float)
+    Ts, Td = hartley(src), hartley(dst)
+    try:
+        Gn0 = Ts @ np.linalg.inv(H0) @ np.linalg.inv(Td)
+    except np.linalg.LinAlgError:
+        return _norm_h(H0)
+    if abs(Gn0[2, 2]) < 1e-9 * np.abs(Gn0).max():
+        return _norm_h(H0)
+    Gn0 = Gn0 / Gn0[2, 2]
+    Tsi = np.linalg.inv(Ts)
+
+    def unpack(p):
+        return np.linalg.inv(Tsi @ np.append(p, 1.0).reshape(3, 3) @ Td)
+
+    def resid(p):
+        try:
+            r = normalised_residuals(unpack(p), src, dst, click_sigma_px, survey_sigma_m).ravel()
+        except np.linalg.LinAlgError:
+            return np.full(2 * len(src), 1e6)
+        return np.where(np.isfinite(r), r, 1e6)
+
+    method = "lm" if 2 * len(src) >= 8 else "trf"
+    res = least_squares(resid, Gn0.ravel()[:8], method=method, xtol=1e-15, ftol=1e-15,
+                        gtol=1e-15, max_nfev=2000)
+    return _norm_h(unpack(res.x))
+
+
 def _jac_det(H: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Determinant of the 2x2 Jacobian d(world)/d(uv) of ``H`` at each point (m^2/px^2)."""
     J = jacobian(H, uv)
@@ -600,9 +689,10 @@ def fit_homography(src: np.ndarray, dst: np.ndarray, method: str, params: Mappin
     method : str
         One of :data:`METHODS`.
     params : dict
-        Calibration section (``ransac_reproj_threshold_m``, ``refine_symmetric``, ``seed``).
+        Calibration section (``ransac_reproj_threshold_m``, ``refine_symmetric``, ``seed``;
+        ``click_sigma_px``, ``survey_sigma_m`` for ``ml``).
     H0 : ndarray, optional
-        Start for ``dlt_refined`` (default: the normalised DLT).
+        Start for ``dlt_refined`` and ``ml`` (default: the normalised DLT).
     rng_seed : int, optional
         Seed for OpenCV's RANSAC/LMEDS sampling (``cv2.setRNGSeed``).
 
@@ -638,6 +728,10 @@ def fit_homography(src: np.ndarray, dst: np.ndarray, method: str, params: Mappin
     if method == "dlt_refined":
         start = dlt(src, dst) if H0 is None else np.asarray(H0, float)
         return refine(start, src, dst, bool(sec["refine_symmetric"])), info
+    if method == "ml":
+        start = dlt(src, dst) if H0 is None else np.asarray(H0, float)
+        return refine_ml(start, src, dst, float(sec["click_sigma_px"]),
+                         float(sec["survey_sigma_m"])), info
     raise CalibrationError(f"calibration.methods: unknown method {method!r} "
                            f"(known: {', '.join(METHODS)})")
 
@@ -981,7 +1075,7 @@ class Calibration:
         return pd.DataFrame(self.residuals)
 
     def methods_table(self) -> pd.DataFrame:
-        """One row per method: rms_m, rms_px, max_m, loo_rms_m, chosen."""
+        """One row per method: rms_m, rms_px, rms_norm, max_m, loo_rms_m, chosen."""
         rows = []
         for name, m in self.methods.items():
             r = {"method": name}
@@ -995,19 +1089,24 @@ class Calibration:
 # fitting pipeline
 # ---------------------------------------------------------------------------------------------
 
-def _residuals(H: np.ndarray, pts: pd.DataFrame, und: np.ndarray, camera) -> list[dict]:
+def _residuals(H: np.ndarray, pts: pd.DataFrame, und: np.ndarray, camera,
+               sec: Mapping | None = None) -> list[dict]:
+    sec = section(sec)
     tmp = Calibration(H=orient(H, und), method="", camera=camera)
     xy = pts[["x", "y"]].to_numpy(float)
     pred, _ = apply_h(H, und)
     back = tmp.world_to_image(xy)
     uv = pts[["u", "v"]].to_numpy(float)
+    nr = np.hypot(*normalised_residuals(H, und, xy, sec["click_sigma_px"],
+                                        sec["survey_sigma_m"]).T)
     out = []
     for i in range(len(pts)):
         ex, ey = pred[i] - xy[i]
         out.append({"point_id": str(pts["point_id"].iat[i]), "u": uv[i, 0], "v": uv[i, 1],
                     "x": xy[i, 0], "y": xy[i, 1], "err_x_m": float(ex), "err_y_m": float(ey),
                     "err_m": float(math.hypot(ex, ey)),
-                    "err_px": float(np.hypot(*(back[i] - uv[i])))})
+                    "err_px": float(np.hypot(*(back[i] - uv[i]))),
+                    "err_norm": float(nr[i])})
     return out
 
 
@@ -1077,9 +1176,10 @@ def fit(points: pd.DataFrame, params: Mapping | None = None, loo: bool = True
         ) -> Calibration:
     """Fit the calibration from validated control points (:func:`load_points`).
 
-    Every method in ``params.methods`` is fitted; per-point residuals (m, px), ``rms_m``,
-    ``rms_px``, ``max_m`` and the leave-one-out RMS are recorded per method in ``methods``;
-    the lowest ``rms_m`` wins (ties within 0.1 % to the simpler method). Then the leave-one-
+    Every method in ``params.methods`` is fitted; per-point residuals (m, px, noise-normalised),
+    ``rms_m``, ``rms_px``, ``rms_norm``, ``max_m`` and the leave-one-out RMS are recorded per
+    method in ``methods``; the lowest ``params.select_by`` figure wins (``rms_norm`` by
+    default, dimensionless; ties within 0.1 % to the simpler method). Then the leave-one-
     out table of the chosen method and the Monte-Carlo samples are computed.
 
     Parameters
@@ -1112,12 +1212,13 @@ def fit(points: pd.DataFrame, params: Mapping | None = None, loo: bool = True
         H, info = fit_homography(und, xy, m, sec)
         entry: dict[str, Any] = dict(info)
         if H is None or not np.all(np.isfinite(H)):
-            entry.update(rms_m=None, rms_px=None, max_m=None)
+            entry.update(rms_m=None, rms_px=None, rms_norm=None, max_m=None)
             methods[m] = entry
             continue
-        res = _residuals(H, pts, und, camera)
+        res = _residuals(H, pts, und, camera, sec)
         H = orient(H, und)
         entry.update(rms_m=_rms(r["err_m"] for r in res), rms_px=_rms(r["err_px"] for r in res),
+                     rms_norm=_rms(r["err_norm"] for r in res),
                      max_m=max(r["err_m"] for r in res), H=H.tolist(), residuals=res)
         if loo and len(pts) >= 5:
             entry["loo_rms_m"] = _rms(r["err_m"] for r in _loo(pts, und, m, sec, camera))
@@ -1126,9 +1227,14 @@ def fit(points: pd.DataFrame, params: Mapping | None = None, loo: bool = True
     if not Hs:
         raise CalibrationError(f"{source}: no fitting method produced a homography "
                                f"({methods})")
+    key = sec["select_by"]
+    if key not in SELECT_BY:
+        raise CalibrationError(f"calibration.select_by: unknown figure {key!r} "
+                               f"(known: {', '.join(SELECT_BY)})")
     order = sorted(Hs, key=lambda m: METHODS.index(m))
-    best = min(methods[m]["rms_m"] for m in order)
-    chosen = next(m for m in order if methods[m]["rms_m"] <= best * (1 + TIE_REL) + 1e-9)
+    score = {m: methods[m][key] if np.isfinite(methods[m][key]) else np.inf for m in order}
+    best = min(score.values())
+    chosen = next(m for m in order if score[m] <= best * (1 + TIE_REL) + 1e-9)
     H = Hs[chosen]
     loo_rows = _loo(pts, und, chosen, sec, camera) if loo else []
     loo_rms = _rms(r["err_m"] for r in loo_rows) if loo_rows else None

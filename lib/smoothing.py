@@ -94,7 +94,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
                     "detrend": 2},
     "rts": {"jerk_ms3": 3.0, "meas_sigma_m": 0.15, "init_v_sigma": 30.0, "init_a_sigma": 10.0,
             "robust_jerk": 0.0, "robust_meas": 0.0, "robust_iter": 0, "zupt_speed_ms": 0.0,
-            "zupt_window_s": 0.5},
+            "zupt_window_s": 0.5, "robust_window_s": 0.0},
 }
 
 
@@ -488,7 +488,7 @@ def _ca_matrices(dt: np.ndarray, q: float):
 def rts(t, x, jerk_ms3: float = 3.0, meas_sigma_m=0.15, init_v_sigma: float = 30.0,
         init_a_sigma: float = 10.0, robust_jerk: float = 0.0, robust_meas: float = 0.0,
         robust_iter: int = 0, zupt_speed_ms: float = 0.3, zupt_window_s: float = 0.5,
-        track=None, chunk: int = 4096):
+        robust_window_s: float = 0.0, track=None, chunk: int = 4096):
     """Kalman filter + Rauch-Tung-Striebel smoother, constant-acceleration model per axis.
 
     Parameters
@@ -519,6 +519,14 @@ def rts(t, x, jerk_ms3: float = 3.0, meas_sigma_m=0.15, init_v_sigma: float = 30
         from the calibration's Jacobian: far points are noisier).
     robust_iter : int
         Number of reweighting passes (``0`` = plain RTS; 6-10 usual when a threshold is set).
+    robust_window_s : float
+        Coarse-to-fine jerk test [s] (``0`` = off): in the first half of the passes ``r_k`` is
+        the largest of the single-step ratio and the ratios across windows of 2, 4, 8, ...
+        samples up to ``robust_window_s`` (see :func:`_jerk_residual`); the later passes use
+        the single-step ratio. At low signal-to-noise the Gaussian first pass spreads a step
+        of the acceleration into a ramp whose per-sample change is within the noise, and the
+        single-step reweighting then stays on that ramp (a local minimum of the heavy-tailed
+        objective); the wider windows see the ramp and free the step.
     zupt_speed_ms, zupt_window_s : float
         Zero-velocity update (as in inertial navigation): a sample is "standing" when the
         raw positions' means over ``[t - w, t]`` and ``[t, t + w]`` (``w = zupt_window_s``)
@@ -542,7 +550,7 @@ def rts(t, x, jerk_ms3: float = 3.0, meas_sigma_m=0.15, init_v_sigma: float = 30
         if val is None or not np.isfinite(val) or val <= 0:
             raise SmoothingError(f"rts: {key}={val!r} must be a positive number")
     for key, val in (("robust_jerk", robust_jerk), ("robust_meas", robust_meas),
-                     ("robust_iter", robust_iter)):
+                     ("robust_iter", robust_iter), ("robust_window_s", robust_window_s)):
         if val is None or not np.isfinite(val) or val < 0:
             raise SmoothingError(f"rts: {key}={val!r} must be >= 0")
     ms = np.asarray(meas_sigma_m if meas_sigma_m is not None else np.nan, dtype=float)
@@ -575,9 +583,12 @@ def rts(t, x, jerk_ms3: float = 3.0, meas_sigma_m=0.15, init_v_sigma: float = 30
         xs = _rts_rows(Ts, Zs, qk, Rk, init_v_sigma, init_a_sigma, still)
         iters = int(robust_iter) if (robust_jerk > 0 or robust_meas > 0) else 0
         dts = np.diff(Ts, axis=1)
-        for _ in range(iters):
+        for it in range(iters):
             if robust_jerk > 0:
-                r = np.abs(np.diff(xs[:, :, 2], axis=1)) / np.sqrt(q * dts)
+                # coarse to fine: wide windows in the first passes find ramps that hide a
+                # step, the later passes (consecutive samples) make the step sharp again
+                w = robust_window_s if it < iters // 2 else 0.0
+                r = _jerk_residual(Ts, xs[:, :, 2], q, w)
                 qk[:, 1:] = q * np.minimum(1.0 + (r / robust_jerk) ** 2, ROBUST_CAP)
             if robust_meas > 0:
                 r = np.abs(Zs - xs[:, :, 0]) / np.sqrt(R)
@@ -591,6 +602,35 @@ def rts(t, x, jerk_ms3: float = 3.0, meas_sigma_m=0.15, init_v_sigma: float = 30
         out[sl] = xs
     res = out.reshape(m, d, n, 3)
     return tuple(restore(np.moveaxis(res[..., k], 1, 2)) for k in range(3))
+
+
+def _jerk_residual(T: np.ndarray, a: np.ndarray, q: float, window_s: float) -> np.ndarray:
+    """Normalised change of the acceleration at each step ``k -> k+1`` (rows x (n-1)).
+
+    ``r_k = |a_{k+1} - a_k| / sqrt(q dt_k)``; with ``window_s > 0`` also the change across
+    wider windows around the step, ``|a_{k+h} - a_{k+1-h}| / sqrt(q (t_{k+h} - t_{k+1-h}))``
+    for ``h = 2, 4, 8, ...`` up to ``window_s`` seconds, and the largest is kept. Under the
+    nominal (Gaussian) model each ratio is N(0, 1); a step of the acceleration that the
+    previous pass spread into a ramp shows up at the wider scales, so the next pass may put it
+    back into one step (the single-step ratio alone cannot see a ramp whose per-sample change
+    is within the noise, and the reweighting then stays stuck on the ramp).
+    """
+    da = np.abs(np.diff(a, axis=1))
+    r = da / np.sqrt(q * np.diff(T, axis=1))
+    if window_s <= 0 or a.shape[1] < 4:
+        return r
+    n = a.shape[1]
+    dt = float(np.median(np.diff(T, axis=1))) if n > 1 else 1.0
+    h = 2
+    while h <= max(2, int(round(window_s / max(dt, 1e-9)))) and 2 * h - 1 <= n:
+        k = np.arange(n - 1)
+        hi = np.minimum(k + h, n - 1)
+        lo = np.maximum(k + 1 - h, 0)
+        span = T[:, hi] - T[:, lo]
+        rh = np.abs(a[:, hi] - a[:, lo]) / np.sqrt(q * np.maximum(span, 1e-9))
+        r = np.maximum(r, rh)
+        h *= 2
+    return r
 
 
 #: Largest process-noise scale of the robust RTS (numerical safeguard; a step of the

@@ -85,9 +85,12 @@ DEFAULTS: dict[str, Any] = {
     "spline": dict(smoothing.DEFAULTS["spline"]),
     "butterworth": dict(smoothing.DEFAULTS["butterworth"]),
     # vehicle prior: piecewise-constant acceleration with sparse steps (robust RTS) and no
-    # reversing (zero-velocity updates); tuned on the validation matrix (see the sweep)
+    # reversing (zero-velocity updates); tuned on the validation matrix (see the sweep); the
+    # coarse-to-fine jerk test (robust_window_s) finds steps that the first pass spread into a
+    # ramp far from the camera (GNSS scene: speed RMSE 0.20 -> 0.08 m/s)
     "rts": {**smoothing.DEFAULTS["rts"], "jerk_ms3": 0.1, "meas_sigma_m": 0.02,
-            "robust_jerk": 1.0, "robust_iter": 25, "zupt_speed_ms": 0.3},
+            "robust_jerk": 1.0, "robust_iter": 25, "zupt_speed_ms": 0.3,
+            "robust_window_s": 0.5},
     "second_pass": "same",
     "gap_alpha": 5.0,
     "use_unmatched": False,

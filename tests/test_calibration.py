@@ -416,3 +416,56 @@ def test_semicolon_decimal_comma_and_comments(tmp_path):
                  "C;850;150;20;30,25\nD;200;140;0;30\n")
     pts = C.load_points(p)
     assert pts["u"].iloc[0] == 100.5 and pts["y"].iloc[2] == 30.25
+
+
+# --- maximum-likelihood fit and the selection rule --------------------------------------------
+def test_normalised_residuals_reference():
+    """Zero on exact points; with survey_sigma 0 the pixel residual over click_sigma (checked
+    against an independent back-projection); survey noise only lowers the normalised error."""
+    df, _ = _synthetic()
+    uv, xy = df[["u", "v"]].to_numpy(), df[["x", "y"]].to_numpy()
+    H = C.dlt(uv, xy)
+    assert np.abs(C.normalised_residuals(H, uv, xy, 0.5, 0.02)).max() < 1e-6
+    uvn = uv + np.array([[0.3, -0.4]] * len(uv))
+    r = C.normalised_residuals(H, uvn, xy, 0.5, 0.0)
+    back, _ = C.apply_h(np.linalg.inv(H), xy)
+    np.testing.assert_allclose(r, (uvn - back) / 0.5, atol=1e-9)
+    rs = C.normalised_residuals(H, uvn, xy, 0.5, 0.05)
+    assert np.all(np.hypot(*rs.T) < np.hypot(*r.T))
+
+
+def test_ml_exact_chosen_by_default_and_study_rule_available():
+    df, _ = _synthetic()
+    cal = C.fit(df, {"n_monte_carlo": 0})
+    assert cal.methods["ml"]["rms_m"] < 1e-6 and cal.methods["ml"]["rms_norm"] < 1e-5
+    noisy, _ = _synthetic(n_noise=0.5, seed=11)
+    cal = C.fit(noisy, {"n_monte_carlo": 0})
+    tab = cal.methods_table()
+    assert cal.method == "ml"                                  # ml minimises rms_norm
+    assert tab.loc["ml", "rms_norm"] == tab["rms_norm"].min()
+    study = C.fit(noisy, {"n_monte_carlo": 0, "select_by": "rms_m"})
+    assert study.method in ("lsq", "dlt_refined")              # they minimise rms_m
+    assert study.rms_m <= cal.rms_m
+    assert all("err_norm" in r for r in cal.residuals)
+    with pytest.raises(C.CalibrationError, match="select_by"):
+        C.fit(noisy, {"n_monte_carlo": 0, "select_by": "loo"})
+
+
+def test_ml_more_accurate_than_world_error_fit_on_far_points():
+    """The true error of H at noise-free pixels of road points spread over the control
+    points' extent, pooled over 20 noise draws: ml (pixel noise weighted per point) beats lsq
+    (world error in metres)."""
+    df, (K, R, t) = _synthetic()
+    b = _bench()
+    xy0 = df[["x", "y"]].to_numpy()
+    g = np.random.default_rng(0).uniform(xy0.min(0), xy0.max(0), (400, 2))
+    uv_true = b.project(K, R, t, g)
+    err = {"lsq": [], "ml": []}
+    for k in range(20):
+        rng = np.random.default_rng(100 + k)
+        uv = df[["u", "v"]].to_numpy() + rng.normal(0, 0.5, (len(df), 2))
+        for m in err:
+            H, _ = C.fit_homography(uv, xy0, m, {"survey_sigma_m": 0.0})
+            w, _ = C.apply_h(H, uv_true)
+            err[m].append(np.sqrt(np.mean(np.sum((w - g) ** 2, axis=1))))
+    assert np.mean(err["ml"]) < 0.95 * np.mean(err["lsq"])

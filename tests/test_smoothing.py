@@ -121,6 +121,42 @@ def test_rts_robust_recovers_braking_step(rng):
     assert np.sqrt(np.mean((a0 - a_true) ** 2)) > np.sqrt(np.mean((a - a_true) ** 2))
 
 
+def test_rts_coarse_to_fine_jerk_test_frees_a_hidden_step():
+    """Stop and go (3 m/s^2 to a stop, 2 s wait, 2 m/s^2 back to 12.5 m/s) receding from the
+    camera: position noise growing from 0.05 to 0.6 m. The single-step reweighting stays on
+    the ramp that the Gaussian first pass made of the end of the acceleration and keeps
+    accelerating to the end; the coarse-to-fine test (robust_window_s) finds the step."""
+    from lib.simulate.kinematics import stop_go
+
+    t = np.arange(0, 17, 1 / FS)
+    s, v, a, _ = stop_go(0.0, 0.0, 12.5, 2.0, 3.0, 2.0, 2.0).evaluate(t)
+    sig = np.linspace(0.05, 0.6, t.size)
+    end = t > 13
+    err = {0.0: [], 0.5: []}
+    for seed in range(5):
+        z = s + np.random.default_rng(seed).normal(0, 1, t.size) * sig
+        for w in err:
+            _, vv, _ = S.rts(t, z, jerk_ms3=0.1, meas_sigma_m=sig, robust_jerk=1.0,
+                             robust_iter=25, zupt_speed_ms=0.3, robust_window_s=w)
+            err[w].append(np.sqrt(np.mean((vv[end] - v[end]) ** 2)))
+    assert np.mean(err[0.5]) < 0.7 * np.mean(err[0.0])
+    with pytest.raises(S.SmoothingError, match="robust_window_s"):
+        S.rts(t, s, robust_jerk=1.0, robust_iter=2, robust_window_s=-1.0)
+
+
+def test_jerk_residual_windows():
+    """Single-step ratio without a window; a ramp of acceleration (change within the noise per
+    sample) stands out at the wider scales."""
+    T = np.arange(50)[None, :] * 0.04
+    a = np.clip((np.arange(50) - 15) / 20.0, 0, 1)[None, :] * 2.0        # 2 m/s^2 over 0.8 s
+    q = 0.1 ** 2
+    r1 = S._jerk_residual(T, a, q, 0.0)
+    np.testing.assert_allclose(r1, np.abs(np.diff(a)) / np.sqrt(q * 0.04))
+    rw = S._jerk_residual(T, a, q, 0.5)
+    assert rw.shape == r1.shape and np.all(rw >= r1 - 1e-12)
+    assert rw.max() > 2 * r1.max()
+
+
 def test_rts_per_sample_noise(rng):
     t = np.arange(0, 6, 1 / FS)
     x, _ = quadratic(t)
