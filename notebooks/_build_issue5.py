@@ -31,7 +31,10 @@ NB40 = nb([
 Turns each track of a clip into kinematics on the road plane, in the order the reference
 study found best: **reference point of the box -> projection to the road plane -> smoothing of
 positions per gap-free segment -> differentiation -> second smoothing round on speed**
-(`lib.trajectory`, `lib.smoothing`).
+(`lib.trajectory`, `lib.smoothing`). The default smoother is a robust Kalman + RTS smoother
+(constant-acceleration model with a heavy-tailed jerk prior, so braking onsets and stops stay
+sharp steps); its coarse-to-fine jerk test (`trajectory.rts.robust_window_s`) also frees a step
+that the first pass smeared into a ramp far from the camera, where a pixel is decimetres.
 
 **Inputs:** `data/interim/<c>/calibration.json`, `data/interim/<c>/<clip>.tracks.parquet`, the
 `trajectory` section of `params/<c>.yaml`.

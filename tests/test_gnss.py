@@ -346,6 +346,29 @@ def test_association_refuses_none_close_and_ambiguous(tmp_path, synth):
     assert "100" in d2["message"] and "999" in d2["message"]
 
 
+def test_clock_offset_free_position_bias(synth):
+    """A constant 0.3 m along-track bias of the video (calibration, reference point) moves a
+    positions-only clock by about b / v; with the bias as a free nuisance parameter the offset
+    comes back within 5 ms, the bias is reported, and the uncertainty is larger than without a
+    bias to fit (only the changes of velocity inform the clock then)."""
+    kin, _ = synth
+    tr = kin[kin.track_id == 100].copy()
+    t = tr["t"].to_numpy()
+    gt = gnss.GnssTrack(t + 1.5, tr["x"].to_numpy(), tr["y"].to_numpy())
+    d = np.array([tr["x"].iloc[-1] - tr["x"].iloc[0], tr["y"].iloc[-1] - tr["y"].iloc[0]])
+    bx, by = 0.3 * d / np.hypot(*d)                             # along the direction of travel
+    biased = tr.assign(x=tr["x"] + bx, y=tr["y"] + by)
+    free = gnss.estimate_clock_offset(biased, gt, search_s=3.0)
+    fixed = gnss.estimate_clock_offset(biased, gt, search_s=3.0, fit_bias=False)
+    assert free["bias_fitted"] and not fixed["bias_fitted"]
+    assert abs(free["offset_s"] - 1.5) < 0.005
+    assert abs(fixed["offset_s"] - 1.5) > 0.01                 # ~0.3 m / ~10 m/s
+    assert abs(np.hypot(free["bias_x_m"], free["bias_y_m"]) - 0.3) < 0.05
+    # same residuals, fewer informative samples: the free-bias fit's formal sigma is larger
+    plain = gnss.estimate_clock_offset(tr, gt, search_s=3.0, fit_bias=False)
+    assert free["sigma_formal_s"] > plain["sigma_formal_s"]
+
+
 def test_constant_speed_uses_position_scan(synth):
     kin, _ = synth
     tr = kin[kin.track_id == 101]
