@@ -54,33 +54,31 @@ def run_scene(params_file: str, draws: int, survey_sigma: float) -> dict:
     P = yaml.safe_load(Path(params_file).read_text())
     sc = build_scene(P["scene"], source=params_file)
     click = float(sc.spec["noise"]["click_sigma_px"])
-    sec = C.section({"click_sigma_px": click, "survey_sigma_m": survey_sigma})
+    sec = {"click_sigma_px": click, "survey_sigma_m": survey_sigma, "n_monte_carlo": 0}
     xy_true, uv_path = true_paths(sc)
     uv0 = sc.marker_uv
     xy0 = sc.markers[:, :2]
+    ids = [f"P{i + 1:02d}" for i in range(len(xy0))]
+
+    def path_error(H) -> float:
+        w, _ = C.apply_h(np.asarray(H, float), uv_path)
+        return float(np.sqrt(np.mean(np.sum((w - xy_true) ** 2, axis=1))))
+
     err = {m: [] for m in C.METHODS}
     chosen = {k: [] for k in C.SELECT_BY}
     for k in range(draws):
         rng = np.random.default_rng([int(sc.spec["seed"]), 1000 + k])
         uv = uv0 + rng.normal(0.0, click, uv0.shape)
         xy = xy0 + rng.normal(0.0, survey_sigma, xy0.shape)
-        fig = {}
-        for m in C.METHODS:
-            H, _ = C.fit_homography(uv, xy, m, sec)
-            if H is None:
-                err[m].append(np.nan)
-                fig[m] = {"rms_m": np.inf, "rms_norm": np.inf, "err": np.nan}
-                continue
-            w, _ = C.apply_h(H, uv_path)
-            e = float(np.sqrt(np.mean(np.sum((w - xy_true) ** 2, axis=1))))
-            err[m].append(e)
-            p, _ = C.apply_h(H, uv)
-            rn = C.normalised_residuals(H, uv, xy, click, survey_sigma)
-            fig[m] = {"rms_m": float(np.sqrt(np.mean(np.sum((p - xy) ** 2, axis=1)))),
-                      "rms_norm": float(np.sqrt(np.mean(np.sum(rn ** 2, axis=1)))), "err": e}
+        pts = pd.DataFrame({"point_id": ids, "u": uv[:, 0], "v": uv[:, 1],
+                            "x": xy[:, 0], "y": xy[:, 1]})
         for key in C.SELECT_BY:
-            best = min(C.METHODS, key=lambda m: (fig[m][key], C.METHODS.index(m)))
-            chosen[key].append((best, fig[best]["err"]))
+            # lib.calibration.fit itself fits every method and applies the selection rule
+            cal = C.fit(pts, {**sec, "select_by": key}, loo=False)
+            chosen[key].append((cal.method, path_error(cal.H)))
+        for m in C.METHODS:
+            H = cal.methods[m].get("H")
+            err[m].append(np.nan if H is None else path_error(H))
     out = {"scene": P["crossing"], "n_markers": int(len(xy0)), "n_path_points": int(len(xy_true)),
            "click_sigma_px": click, "survey_sigma_m": survey_sigma, "methods": {}, "select": {}}
     for m, e in err.items():

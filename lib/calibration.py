@@ -594,7 +594,8 @@ def normalised_residuals(H: np.ndarray, src: np.ndarray, dst: np.ndarray, click_
     deviation under the noise model (click error ``click_sigma_px`` per pixel axis, survey
     error ``survey_sigma_m`` per world axis propagated by the Jacobian ``J_i``, px/m). Their
     squared norm is the Mahalanobis distance of Hartley & Zisserman (2004), sec. 4.2.6, and
-    ``sum |r_i|^2`` is the negative log-likelihood that :func:`refine_ml` minimises.
+    ``sum |r_i|^2`` is the negative log-likelihood that :func:`refine_ml` minimises. With
+    both sigmas 0 the residuals are plain pixels (``click_sigma_px`` taken as 1).
     """
     sp, sw = float(click_sigma_px), float(survey_sigma_m)
     if sp <= 0 and sw <= 0:
@@ -1090,8 +1091,7 @@ class Calibration:
 # ---------------------------------------------------------------------------------------------
 
 def _residuals(H: np.ndarray, pts: pd.DataFrame, und: np.ndarray, camera,
-               sec: Mapping | None = None) -> list[dict]:
-    sec = section(sec)
+               sec: Mapping) -> list[dict]:
     tmp = Calibration(H=orient(H, und), method="", camera=camera)
     xy = pts[["x", "y"]].to_numpy(float)
     pred, _ = apply_h(H, und)

@@ -949,7 +949,8 @@ def estimate_clock_offset(track: pd.DataFrame, gtrack: GnssTrack, *, initial_s: 
        clock. ``skip_first_s`` drops the track's first seconds altogether (the comparison's
        rule: 1 s after first detection).
     3. Uncertainty: Gauss-Newton ``sigma_L^2 = s^2 / sum |v_gnss|^2`` (with the bias free:
-       ``sum |v_gnss - mean v_gnss|^2``) with ``s^2`` the residual variance per coordinate, inflated by ``sqrt(N / N_eff)`` for residual autocorrelation
+       ``sum |v_gnss - mean v_gnss|^2``) with ``s^2`` the residual variance per coordinate,
+       inflated by ``sqrt(N / N_eff)`` for residual autocorrelation
        (``N_eff = N (1 - rho1) / (1 + rho1)``, ``rho1`` lag-1 autocorrelation of the residuals).
 
     Parameters

@@ -583,12 +583,14 @@ def rts(t, x, jerk_ms3: float = 3.0, meas_sigma_m=0.15, init_v_sigma: float = 30
         xs = _rts_rows(Ts, Zs, qk, Rk, init_v_sigma, init_a_sigma, still)
         iters = int(robust_iter) if (robust_jerk > 0 or robust_meas > 0) else 0
         dts = np.diff(Ts, axis=1)
+        # coarse-to-fine window in samples (1 = consecutive samples only)
+        max_h = (max(2, int(round(robust_window_s / float(np.median(dts)))))
+                 if robust_window_s > 0 and dts.size else 1)
         for it in range(iters):
             if robust_jerk > 0:
                 # coarse to fine: wide windows in the first passes find ramps that hide a
                 # step, the later passes (consecutive samples) make the step sharp again
-                w = robust_window_s if it < iters // 2 else 0.0
-                r = _jerk_residual(Ts, xs[:, :, 2], q, w)
+                r = _jerk_residual(Ts, dts, xs[:, :, 2], q, max_h if it < iters // 2 else 1)
                 qk[:, 1:] = q * np.minimum(1.0 + (r / robust_jerk) ** 2, ROBUST_CAP)
             if robust_meas > 0:
                 r = np.abs(Zs - xs[:, :, 0]) / np.sqrt(R)
@@ -604,31 +606,29 @@ def rts(t, x, jerk_ms3: float = 3.0, meas_sigma_m=0.15, init_v_sigma: float = 30
     return tuple(restore(np.moveaxis(res[..., k], 1, 2)) for k in range(3))
 
 
-def _jerk_residual(T: np.ndarray, a: np.ndarray, q: float, window_s: float) -> np.ndarray:
+def _jerk_residual(T: np.ndarray, dts: np.ndarray, a: np.ndarray, q: float,
+                   max_h: int = 1) -> np.ndarray:
     """Normalised change of the acceleration at each step ``k -> k+1`` (rows x (n-1)).
 
-    ``r_k = |a_{k+1} - a_k| / sqrt(q dt_k)``; with ``window_s > 0`` also the change across
-    wider windows around the step, ``|a_{k+h} - a_{k+1-h}| / sqrt(q (t_{k+h} - t_{k+1-h}))``
-    for ``h = 2, 4, 8, ...`` up to ``window_s`` seconds, and the largest is kept. Under the
+    ``r_k = |a_{k+1} - a_k| / sqrt(q dt_k)`` (``dts = diff(T)``); with ``max_h >= 2`` also the
+    change across wider windows around the step, ``|a_{k+h} - a_{k+1-h}| / sqrt(q (t_{k+h} -
+    t_{k+1-h}))`` for ``h = 2, 4, 8, ... <= max_h`` samples, and the largest is kept. Under the
     nominal (Gaussian) model each ratio is N(0, 1); a step of the acceleration that the
     previous pass spread into a ramp shows up at the wider scales, so the next pass may put it
     back into one step (the single-step ratio alone cannot see a ramp whose per-sample change
     is within the noise, and the reweighting then stays stuck on the ramp).
     """
-    da = np.abs(np.diff(a, axis=1))
-    r = da / np.sqrt(q * np.diff(T, axis=1))
-    if window_s <= 0 or a.shape[1] < 4:
-        return r
+    r = np.abs(np.diff(a, axis=1)) / np.sqrt(q * dts)
     n = a.shape[1]
-    dt = float(np.median(np.diff(T, axis=1))) if n > 1 else 1.0
+    if max_h < 2 or n < 4:
+        return r
+    k = np.arange(n - 1)
     h = 2
-    while h <= max(2, int(round(window_s / max(dt, 1e-9)))) and 2 * h - 1 <= n:
-        k = np.arange(n - 1)
+    while h <= max_h and 2 * h - 1 <= n:
         hi = np.minimum(k + h, n - 1)
         lo = np.maximum(k + 1 - h, 0)
-        span = T[:, hi] - T[:, lo]
-        rh = np.abs(a[:, hi] - a[:, lo]) / np.sqrt(q * np.maximum(span, 1e-9))
-        r = np.maximum(r, rh)
+        span = np.maximum(T[:, hi] - T[:, lo], 1e-9)
+        r = np.maximum(r, np.abs(a[:, hi] - a[:, lo]) / np.sqrt(q * span))
         h *= 2
     return r
 

@@ -150,9 +150,10 @@ def test_jerk_residual_windows():
     T = np.arange(50)[None, :] * 0.04
     a = np.clip((np.arange(50) - 15) / 20.0, 0, 1)[None, :] * 2.0        # 2 m/s^2 over 0.8 s
     q = 0.1 ** 2
-    r1 = S._jerk_residual(T, a, q, 0.0)
+    dts = np.diff(T, axis=1)
+    r1 = S._jerk_residual(T, dts, a, q)
     np.testing.assert_allclose(r1, np.abs(np.diff(a)) / np.sqrt(q * 0.04))
-    rw = S._jerk_residual(T, a, q, 0.5)
+    rw = S._jerk_residual(T, dts, a, q, max_h=12)                        # 0.5 s at 25 Hz
     assert rw.shape == r1.shape and np.all(rw >= r1 - 1e-12)
     assert rw.max() > 2 * r1.max()
 
