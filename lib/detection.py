@@ -307,6 +307,46 @@ def merge_contained(boxes: np.ndarray, scores: np.ndarray, frac: float
     return b[alive], sc[alive]
 
 
+def modal_background(frames: np.ndarray, tol: float = 12.0, block: int = 64) -> np.ndarray:
+    """Per-pixel most frequent appearance of a stack of frames: the background where vehicles
+    stand for a large share of the time.
+
+    For each pixel the sample with the most other samples within ``tol`` levels of it in every
+    colour channel is the mode; the background is the mean colour of the samples within
+    ``tol`` of it. A road pixel shows the same grey whenever it is free; the vehicles
+    standing on it one after another (a queue at a stop line) differ from each other, so the
+    road is the mode even when it is covered most of the time, where the median takes a car.
+
+    Parameters
+    ----------
+    frames : (N, H, W, 3) uint8 array
+    tol : float
+        Per-channel tolerance (8-bit levels) of "the same appearance"; raising it merges a
+        vehicle whose colour is close to the road's into the road.
+    block : int
+        Rows processed at once (memory: N^2 x block x W comparisons).
+
+    Returns
+    -------
+    (H, W, 3) uint8 array
+    """
+    f = np.asarray(frames)
+    n, h, w = f.shape[:3]
+    fi = f.astype(np.int16)
+    out = np.empty((h, w, 3), np.uint8)
+    for r0 in range(0, h, block):
+        g = fi[:, r0:r0 + block]                                     # (N, b, W, 3)
+        near = np.ones((n, n) + g.shape[1:3], dtype=bool)             # (N, N, b, W)
+        for c in range(3):
+            near &= np.abs(g[:, None, ..., c] - g[None, :, ..., c]) <= tol
+        best = near.sum(axis=1).argmax(axis=0)                        # (b, W)
+        sel = np.take_along_axis(near, best[None, None], axis=0)[0]   # (N, b, W)
+        col = f[:, r0:r0 + block].astype(np.float32)
+        cnt = np.maximum(sel.sum(axis=0), 1)[..., None]
+        out[r0:r0 + block] = np.clip((col * sel[..., None]).sum(axis=0) / cnt + 0.5, 0, 255)
+    return out
+
+
 class Mog2Detector(Detector):
     """Background subtraction with adaptive two-pass masking (see module docstring).
 
@@ -373,7 +413,11 @@ class Mog2Detector(Detector):
         if len(prepared) < 3:
             raise DetectionError("detection.mog2.init_background_s: need at least 3 frames for "
                                  f"the median background, got {len(prepared)}")
-        med = np.median(np.stack(prepared), axis=0).astype(np.uint8)
+        stack = np.stack(prepared)
+        if self.m["init_background_method"] == "mode":
+            med = modal_background(stack, float(self.m["init_background_tol"]))
+        else:
+            med = np.median(stack, axis=0).astype(np.uint8)
         hist = int(self.m.get("history", 200))
         # OpenCV's automatic rate is 1/min(2n, history): history/2 updates reach 1/history
         for _ in range(max(1, (hist + 1) // 2)):
@@ -403,17 +447,22 @@ class Mog2Detector(Detector):
         else:
             fg = self.bg.apply(small, learningRate=lr)
         self.n_seen += 1
+        # not learned either: pixels MOG2 calls shadow (127). A vehicle's dark, grey parts
+        # (windows, a dark roof) are classified as shadow; learned, they pile up where
+        # vehicles stop one after another and the background grows ghosts of cars there
+        held = fg > 0 if self.m["freeze_shadows"] else fg > 127
         # shadows are 127 in MOG2's mask: drop them, then binarise
         fg[fg == 127] = 0
         _, fg = cv2.threshold(fg, int(self.m.get("threshold", 200)), 255, cv2.THRESH_BINARY)
         if hold_max > 0:
             if self._fg_count is None or self._fg_count.shape != fg.shape:
                 self._fg_count = np.zeros(fg.shape, np.int32)
-            on = fg > 0
+            on = held
             self._fg_count[on] += 1
             self._fg_count[~on] = 0
             k = max(3, int(round(float(self.m.get("freeze_dilate_px", 9)) * s)) | 1)
-            hold = cv2.dilate(fg, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))) > 0
+            hold = cv2.dilate(on.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE,
+                                                                               (k, k))) > 0
             hold &= self._fg_count < hold_max
             upd = small.copy()
             upd[hold] = self.bg.getBackgroundImage()[hold]

@@ -8,48 +8,57 @@ braking is negative). Output: one row per accepted braking-to-stop manoeuvre
 Definitions (all thresholds are params keys of the ``events`` section; see params/README.md)
 -------------------------------------------------------------------------------------------
 candidate
-    Within one track, the speed ``v`` rises above ``v_min_ms`` and later falls below
+    Within one track, the smoothed speed ``v`` rises above ``v_min_ms`` and later falls below
     ``v_stop_ms``. Each such fall is one candidate (a track may hold several stops).
-stop time ``t_stop``
-    The first time, after being above ``v_min_ms``, at which ``v`` falls below ``v_stop_ms``
-    (linear interpolation between the two samples around the crossing).
-onset time ``t_onset``
-    The braking run is the stretch of samples with ``a <= -thr`` that contains the strongest
-    deceleration of the fully developed phase; interruptions of that run shorter than
-    ``onset_hold_s`` (noise) are bridged. ``t_onset`` is the last time before that run at
-    which ``a > -thr``, i.e. the interpolated down-crossing of ``a = -thr``. The threshold is
-    adaptive: ``thr = max(onset_threshold_ms2, onset_fraction * a_dev)`` with ``a_dev`` the
-    developed deceleration (median of ``-a`` while ``v`` is between 80 % and 20 % of the
-    highest speed before the stop). With ``onset_fraction = 0.5`` the onset is the half-rise
-    of the deceleration, which a symmetric smoother leaves at the true onset of a step, and a
-    cruise-phase noise excursion of ``a`` must reach half the braking level to move the onset
-    (a fixed small threshold is moved by every excursion).
+onset ``t_onset`` and stop ``t_stop`` (``phase.method: fit``, the default)
+    The start of the deceleration build-up and the standstill of a physical stop model
+    (cruise, build-up, constant deceleration, release, standstill; :mod:`lib.phase`) fitted
+    to the candidate's *raw* along-track positions (:func:`along_track_raw`) over
+    :func:`fit_window`, weighted by their noise (:func:`noise_model`). With ``phase.pooled``
+    the build-up and release durations are pooled over the clip's stops (empirical Bayes,
+    :func:`lib.phase.population`): each stop's figures are posterior means, with posterior
+    standard deviations (``*_sd_*`` columns). Why not thresholds on the smoothed series: a
+    smoother turns the step at the onset into an S-curve and rounds the kink at the
+    standstill, so a threshold crossing leans one way (onset late, stop ``v_stop / D`` early)
+    by an amount that depends on the bandwidth and the noise; the model has no threshold.
+onset and stop (``phase.method: threshold``)
+    ``t_stop``: the first time, after being above ``v_min_ms``, at which ``v`` falls below
+    ``v_stop_ms`` (linear interpolation). ``t_onset``: the braking run is the stretch of
+    samples with ``a <= -thr`` that contains the strongest deceleration of the fully
+    developed phase (interruptions shorter than ``onset_hold_s`` bridged); ``t_onset`` is the
+    interpolated down-crossing of ``a = -thr_on`` before it, ``thr_on = max(
+    onset_threshold_ms2, onset_fraction * a_dev)`` with ``a_dev`` the developed deceleration
+    (median of ``-a`` while ``v`` is between 80 % and 20 % of the highest speed before the
+    stop). These limits are also the fit's starting values and window.
 braking phase
     ``[t_onset, t_stop]``; ``duration_s = t_stop - t_onset``.
 ``v0_ms``
-    Speed at onset, ``v(t_onset)``.
+    Speed at onset (the model's cruise speed; threshold method: ``v(t_onset)``).
 ``mean_decel_ms2`` (the study's quantity)
-    Mean deceleration over the braking phase, ``(v(t_onset) - v(t_stop)) / duration``. This
-    equals the time average of ``-a`` over the phase (``integral a dt = delta v``) and, for a
-    constant-deceleration stop, the deceleration itself.
+    Mean deceleration over the braking phase, ``(v(t_onset) - v(t_stop)) / duration`` (with
+    the model ``v(t_stop) = 0``). This equals the time average of ``-a`` over the phase
+    (``integral a dt = delta v``) and, for a constant-deceleration stop, the deceleration
+    itself; a build-up lowers it below the plateau level (``developed_decel_ms2``).
 ``mfdd_decel_ms2``
     Mean fully developed deceleration, UN ECE R13-H Annex 4:
     ``MFDD = (vb^2 - ve^2) / (25.92 (se - sb))`` with ``vb = 0.8 v0``, ``ve = 0.1 v0`` in km/h
     and ``sb, se`` the distances travelled (m) when ``vb`` and ``ve`` are reached. In SI units
     this is ``(vb^2 - ve^2) / (2 (se - sb))`` with speeds in m/s (``25.92 = 2 * 3.6^2``).
     ``sb``/``se`` are interpolated in ``s`` at the first crossings of ``vb``/``ve`` after onset.
+    With the model, ``sb``/``se`` are the model's distances at those speeds (exact roots of
+    its pieces), put on the track's path-length scale.
 ``peak_decel_ms2``
-    ``max(-a)`` over the braking phase.
+    ``max(-a)`` over the braking phase (the model's plateau level, threshold method: of the
+    smoothed ``a``).
 ``onset_jerk_ms3``
-    Rate at which deceleration builds up at the onset: minus the least-squares slope of ``a``
-    over ``t_onset +/- jerk_window_s / 2`` (positive = braking harder), m/s^3. (The onset is
-    the half-rise of the deceleration, so the window spans its steepest part.)
+    Rate at which deceleration builds up at the onset: minus the least-squares slope of the
+    smoothed ``a`` over ``t_onset +/- jerk_window_s / 2`` (positive = braking harder), m/s^3.
 ``developed_decel_ms2``
-    Median of ``-a`` while the speed is between 80 % and 20 % of the highest speed before the
-    stop (the level the onset threshold is a fraction of); ``onset_threshold_ms2`` is the
-    threshold used.
+    The model's plateau deceleration (threshold method: the median of ``-a`` while the speed
+    is between 80 % and 20 % of the highest speed before the stop); ``onset_threshold_ms2``
+    is the level of the threshold onset (the fit's starting value).
 ``braking_distance_m``
-    ``s(t_stop) - s(t_onset)``.
+    ``s(t_stop) - s(t_onset)`` (the model's; to the standstill).
 ``heading_change_deg``
     Twice the angle between the chords of the first and second half (by distance) of the
     braking path, cut where ``v < heading_min_speed_ms``; for a constant-curvature turn this
@@ -67,6 +76,12 @@ Rejection reasons (``reason`` column of ``events.rejected.csv``; the first faili
 ``occlusion``       a run of unmatched (Kalman-only / occluded) samples longer than
                     ``max_unmatched_s`` during the braking phase
 ``turning``         heading change above ``max_heading_change_deg``
+``fit``             the phase model could not be fitted (too few raw samples in its window), or
+                    its onset or stop lies more than ``phase.max_shift_s`` (or a third of the
+                    phase) from the smoothed series' (it fitted another manoeuvre)
+``no_standstill``   the raw positions keep moving after the fitted standstill (a rolling
+                    stop, not a stop)
+``implausible``     mean deceleration above ``max_decel_ms2`` (beyond tyre grip)
 ``too_short``       braking phase shorter than ``min_duration_s``
 """
 from __future__ import annotations
@@ -89,17 +104,26 @@ EVENT_COLUMNS = [
     "onset_jerk_ms3", "heading_change_deg",
     "tracked_before_onset_s", "x_onset_m", "y_onset_m", "x_stop_m", "y_stop_m",
     "mfdd_vb_ms", "mfdd_ve_ms", "mfdd_sb_m", "mfdd_se_m",
+    "phase_model", "build_up_s", "release_s", "release_ratio", "fit_rms_m",
+    "mean_decel_sd_ms2", "t_onset_sd_s", "t_stop_sd_s",
 ]
 #: Columns of ``events.rejected.csv``.
 REJECTED_COLUMNS = ["clip", "track_id", "t_onset_s", "t_stop_s", "v_max_ms", "reason", "detail"]
 
-REASONS = ("no_onset", "late_start", "outside_region", "gap", "occlusion", "turning", "too_short")
+REASONS = ("no_onset", "late_start", "outside_region", "gap", "occlusion", "turning", "fit",
+           "no_standstill", "implausible", "too_short")
 
 DEFAULTS = {
-    "region": None, "v_min_ms": 5.0, "v_stop_ms": 0.5, "settle_s": 1.0,
+    "region": None, "v_min_ms": 5.0, "v_stop_ms": 1.0, "settle_s": 1.0,
     "onset_threshold_ms2": 0.5, "onset_hold_s": 0.2, "max_unmatched_s": 0.2,
     "max_heading_change_deg": 20.0, "heading_min_speed_ms": 1.0, "min_duration_s": 0.5,
+    "max_decel_ms2": 10.0,
     "jerk_window_s": 0.5, "onset_fraction": 0.5,
+    "phase": {"method": "fit", "pre_s": 2.0, "post_s": 1.5, "go_margin_s": 0.3,
+              "min_samples": 12, "penalty": 2.0, "max_creep_ms": 0.3, "max_shift_s": 1.0,
+              "pooled": True,
+              "step_prior": 1.0,
+              "variants": ["step", "build_up", "release", "build_up_release"]},
 }
 
 REQUIRED_KINEMATICS = ["track_id", "t", "segment", "x", "y", "s", "v", "a", "heading"]
@@ -255,13 +279,15 @@ def find_candidates(v: np.ndarray, v_min: float, v_stop: float) -> list[tuple[in
 # --------------------------------------------------------------------------------------------
 
 def analyse_candidate(g: Mapping[str, np.ndarray], i_high: int, i_stop: int, w0: int,
-                      prm: Mapping, region: np.ndarray | None) -> tuple[dict, list[tuple[str, str]]]:
+                      prm: Mapping, region: np.ndarray | None,
+                      sigma: np.ndarray | None = None) -> tuple[dict, list[tuple[str, str]]]:
     """Quantities and failed checks of one candidate stop.
 
     Parameters
     ----------
     g : mapping of column name -> array
-        One track's samples sorted by time (``t, v, a, s, x, y, heading, segment, matched``).
+        One track's samples sorted by time (``t, v, a, s, x, y, heading, segment, matched``;
+        ``x_raw, y_raw`` for the phase-model fit).
     i_high, i_stop : int
         From :func:`find_candidates`.
     w0 : int
@@ -270,30 +296,55 @@ def analyse_candidate(g: Mapping[str, np.ndarray], i_high: int, i_stop: int, w0:
         The ``events`` params section.
     region : (M, 2) array or None
         Measurement region polygon (m).
+    sigma : (n,) array, optional
+        Along-track standard deviation (m) of each raw position (relative weights of the
+        phase-model fit; uniform when omitted).
 
     Returns
     -------
     (dict, list of (reason, detail))
         The event row (possibly partial) and the failed checks (empty when accepted).
     """
-    t, v, a, s = g["t"], g["v"], g["a"], g["s"]
+    row, fails, k = _threshold_limits(g, i_high, i_stop, w0, prm)
+    if fails and fails[0][0] == "no_onset":
+        return row, fails
+    method = (prm.get("phase") or {}).get("method", "fit")
+    if method == "fit":
+        fit_fail = _fit_limits(g, row, w0, i_stop, prm, sigma)
+        if fit_fail:
+            fails.append(fit_fail)
+            if "v0_ms" not in row:      # the rejected row keeps the threshold figures
+                _threshold_quantities(g, row, k, i_stop)
+    else:
+        _threshold_quantities(g, row, k, i_stop)
+    _checks(g, row, fails, w0, prm, region)
+    order = {r: i for i, r in enumerate(REASONS)}
+    fails.sort(key=lambda f: order.get(f[0], 99))
+    return row, fails
+
+
+def _threshold_limits(g, i_high, i_stop, w0, prm) -> tuple[dict, list, int]:
+    """Onset and stop by the thresholds of the module docstring (on the smoothed ``a`` and
+    ``v``): the ``threshold`` method, and the starting values of the ``fit`` method.
+    Returns the row (``t_onset_s, t_stop_s, v_max_ms, developed_decel_ms2,
+    onset_threshold_ms2``), the failed checks so far and the index of the first braking
+    sample."""
+    t, v, a = g["t"], g["v"], g["a"]
     thr = float(prm["onset_threshold_ms2"])
     v_stop = float(prm["v_stop_ms"])
     fails: list[tuple[str, str]] = []
     row: dict[str, Any] = {}
-
     t_stop = _cross_time(t[i_stop - 1], t[i_stop], v[i_stop - 1], v[i_stop], v_stop) \
         if i_stop > 0 else float(t[i_stop])
     row["t_stop_s"] = t_stop
     row["v_max_ms"] = float(np.nanmax(v[w0:i_stop + 1]))
-
     # braking run containing the strongest deceleration between w0 and the stop
     aa = np.where(np.isfinite(a), a, 0.0)
     i_peak = w0 + int(np.argmin(aa[w0:i_stop + 1]))
     if aa[i_peak] > -thr:
         fails.append(("no_onset", f"speed fell to {v_stop} m/s but the deceleration never "
                       f"reached onset_threshold_ms2 = {thr} m/s^2"))
-        return row, fails
+        return row, fails, i_peak
     # adaptive onset level: a fraction of the fully developed deceleration (median of -a
     # while the speed is between 80 % and 20 % of the highest speed before the stop)
     thr_on = thr
@@ -318,71 +369,226 @@ def analyse_candidate(g: Mapping[str, np.ndarray], i_high: int, i_stop: int, w0:
         if brake[k - 1]:
             k -= 1
             continue
-        # look back across a short non-braking hole
-        j = k - 1
+        j = k - 1                                   # look back across a short hole
         while j >= w0 and not brake[j]:
             j -= 1
         if j >= w0 and (t[k] - t[j]) <= hold + 1e-12:
             k = j
             continue
         break
-    # onset: first down-crossing of -thr_on inside the run (a noise excursion attached to
-    # the start of the run that stays above -thr_on does not move the onset)
+    # onset: first down-crossing of -thr_on inside the run
     if thr_on > thr:
         kk = k + int(np.argmax(aa[k:i_peak + 1] <= -thr_on))
         if aa[kk] <= -thr_on:
             k = kk
     if k == w0 and (brake[w0] if thr_on <= thr else aa[w0] <= -thr_on):
-        t_onset = float(t[w0])
-        late_reason = "braking already under way at the first sample of the search window " \
-                      f"(t = {t[w0]:.2f} s)"
-        fails.append(("late_start", late_reason))
+        row["t_onset_s"] = float(t[w0])
+        fails.append(("late_start", "braking already under way at the first sample of the "
+                      f"search window (t = {t[w0]:.2f} s)"))
     else:
-        t_onset = _cross_time(t[k - 1], t[k], aa[k - 1], aa[k], -thr_on)
-    row["t_onset_s"] = t_onset
-    i_on = max(k - 1, 0)  # last sample before (or at) onset
+        row["t_onset_s"] = _cross_time(t[k - 1], t[k], aa[k - 1], aa[k], -thr_on)
+    return row, fails, k
 
-    # quantities
+
+def _threshold_quantities(g, row, k, i_stop) -> None:
+    """Event quantities of the ``threshold`` method (interpolated in the smoothed series)."""
+    t, v, a, s = g["t"], g["v"], g["a"], g["s"]
+    t_onset, t_stop = row["t_onset_s"], row["t_stop_s"]
     duration = t_stop - t_onset
-    v0 = _interp(t_onset, t, v)
-    v_end = _interp(t_stop, t, v)
-    s_on, s_end = _interp(t_onset, t, s), _interp(t_stop, t, s)
-    row.update({
-        "duration_s": duration, "v0_ms": v0, "v0_kmh": v0 * 3.6, "v_stop_ms": v_end,
-        "braking_distance_m": s_end - s_on,
-        "mean_decel_ms2": (v0 - v_end) / duration if duration > 0 else float("nan"),
-        "frame_onset": int(g["frame"][min(k, len(t) - 1)]) if "frame" in g else -1,
-        "frame_stop": int(g["frame"][i_stop]) if "frame" in g else -1,
-        "x_onset_m": _interp(t_onset, t, g["x"]), "y_onset_m": _interp(t_onset, t, g["y"]),
-        "x_stop_m": _interp(t_stop, t, g["x"]), "y_stop_m": _interp(t_stop, t, g["y"]),
-        "tracked_before_onset_s": t_onset - float(t[0]),
-    })
-    ph = slice(i_on, i_stop + 1)
+    v0, v_end = _interp(t_onset, t, v), _interp(t_stop, t, v)
+    row.update({"duration_s": duration, "v0_ms": v0, "v_stop_ms": v_end,
+                "braking_distance_m": _interp(t_stop, t, s) - _interp(t_onset, t, s),
+                "mean_decel_ms2": (v0 - v_end) / duration if duration > 0 else float("nan")})
+    i_from = max(k - 1, 0)
+    ph = slice(i_from, i_stop + 1)
     inside = (t[ph] >= t_onset - 1e-9) & (t[ph] <= t_stop + 1e-9)
     a_ph = a[ph][inside]
     row["peak_decel_ms2"] = float(-np.nanmin(a_ph)) if a_ph.size and np.isfinite(a_ph).any() \
         else float("nan")
     # MFDD (UN ECE R13-H): between vb = 0.8 v0 and ve = 0.1 v0
     vb, ve = 0.8 * v0, 0.1 * v0
-    i_from = max(k - 1, 0)
     tb = _first_down_crossing(t, v, vb, i_from, i_stop)
     te = _first_down_crossing(t, v, ve, i_from, len(t) - 1)
     sb, se = _interp(tb, t, s), _interp(te, t, s)
-    row.update({"mfdd_vb_ms": vb, "mfdd_ve_ms": ve, "mfdd_sb_m": sb, "mfdd_se_m": se})
-    row["mfdd_decel_ms2"] = mfdd(vb, ve, sb, se)
-    # jerk at onset
+    row.update({"mfdd_vb_ms": vb, "mfdd_ve_ms": ve, "mfdd_sb_m": sb, "mfdd_se_m": se,
+                "mfdd_decel_ms2": mfdd(vb, ve, sb, se), "phase_model": "threshold"})
+
+
+def along_track_raw(g: Mapping[str, np.ndarray]) -> np.ndarray:
+    """Along-track position (m) of each *raw* sample: the smoothed path length ``s`` plus the
+    raw position's offset from the smoothed one along the direction of travel,
+    ``s_i + (x_raw_i - x_i) cos h_i + (y_raw_i - y_i) sin h_i``."""
+    h = g["heading"]
+    return g["s"] + (g["x_raw"] - g["x"]) * np.cos(h) + (g["y_raw"] - g["y"]) * np.sin(h)
+
+
+def fit_window(g, t_on0: float, t_stop0: float, w0: int, prm: Mapping) -> np.ndarray:
+    """Sample mask of the phase-model fit: from ``phase.pre_s`` before the first onset
+    estimate (not before sample ``w0``) to ``phase.post_s`` after the first standstill
+    estimate, ending ``phase.go_margin_s`` before the smoothed speed rises above ``v_stop_ms``
+    again (the vehicle drives off: the model has no departure)."""
+    ph = prm.get("phase") or {}
+    t, v = g["t"], g["v"]
+    t_a = max(float(t[w0]), t_on0 - float(ph.get("pre_s", 2.0)))
+    t_b = t_stop0 + float(ph.get("post_s", 1.5))
+    after = np.flatnonzero((t > t_stop0) & (v > float(prm["v_stop_ms"])))
+    if after.size:
+        t_b = min(t_b, max(float(t[after[0]]) - float(ph.get("go_margin_s", 0.3)),
+                           t_stop0 + 0.1))
+    m = (t >= t_a - 1e-9) & (t <= t_b + 1e-9)
+    if "matched" in g:
+        m &= np.asarray(g["matched"], dtype=bool)
+    return m
+
+
+def phase_problem(g, row, w0, prm, sigma) -> tuple[dict | None, tuple[str, str] | None]:
+    """The data of one candidate's phase-model fit: raw along-track positions, their sigmas
+    and starting values over :func:`fit_window`, or a failed check (``fit``)."""
+    ph = prm.get("phase") or {}
+    t, v = g["t"], g["v"]
+    d0 = float(row.get("developed_decel_ms2") or 3.0)
+    t_on0 = float(row["t_onset_s"])
+    t_stop0 = float(row["t_stop_s"]) + float(prm["v_stop_ms"]) / max(d0, 0.5)
+    m = fit_window(g, t_on0, t_stop0, w0, prm)
+    if m.sum() < int(ph.get("min_samples", 12)):
+        return None, ("fit", f"{int(m.sum())} raw samples between {t_on0 - 2:.2f} and "
+                      f"{t_stop0:.2f} s (phase.min_samples = {ph.get('min_samples', 12)})")
+    sraw = along_track_raw(g)
+    return {"t": t[m], "s": sraw[m], "sigma": None if sigma is None else sigma[m],
+            "init": {"v0": _interp(t_on0 - 0.3, t, v), "t_on": t_on0, "D": max(d0, 0.5)},
+            "s_smooth": g["s"], "t_all": t}, None
+
+
+def _standstill_check(prob: dict, t_stop: float, prm) -> tuple[str, str] | None:
+    """The model stands still after ``t_stop``: the raw positions there must not keep
+    moving (slope's lower 2-sigma bound below ``phase.max_creep_ms``)."""
+    ph = prm.get("phase") or {}
+    after = prob["t"] > t_stop + 0.1
+    if after.sum() < 5:
+        return None
+    slope, cov = np.polyfit(prob["t"][after], prob["s"][after], 1, cov=True)
+    creep = float(slope[0]) - 2.0 * float(np.sqrt(max(cov[0, 0], 0.0)))
+    if creep > float(ph.get("max_creep_ms", 0.3)):
+        return ("no_standstill", f"raw positions keep moving at {slope[0]:.2f} m/s after the "
+                f"fitted standstill at {t_stop:.2f} s (phase.max_creep_ms = "
+                f"{ph.get('max_creep_ms', 0.3)})")
+    return None
+
+
+def _consistency_check(row: Mapping, q: Mapping, prm) -> tuple[str, str] | None:
+    """The model's limits must agree with the threshold limits of the smoothed series to
+    within ``phase.max_shift_s`` (or a third of the braking phase): a model far from them fits
+    a different manoeuvre (two vehicles in one track, a window cut by a gap)."""
+    ph = prm.get("phase") or {}
+    d0 = float(row["t_stop_s"]) - float(row["t_onset_s"])
+    tol = max(float(ph.get("max_shift_s", 1.0)), d0 / 3)
+    t_stop0 = float(row["t_stop_s"]) + float(prm["v_stop_ms"]) / max(
+        float(row.get("developed_decel_ms2") or 3.0), 0.5)
+    for name, a, b in (("onset", q["t_onset_s"], row["t_onset_s"]), ("stop", q["t_stop_s"], t_stop0)):
+        if not abs(float(a) - float(b)) <= tol:
+            return ("fit", f"phase model {name} {float(a):.2f} s is {float(a) - float(b):+.2f} s "
+                    f"from the smoothed series' (phase.max_shift_s = {ph.get('max_shift_s', 1.0)})")
+    return None
+
+
+def apply_phase(row: dict, prob: dict, q: Mapping, sd: Mapping, extra: Mapping) -> None:
+    """Write the phase model's quantities ``q`` (see :func:`lib.phase.PhaseFit.quantities`),
+    their standard deviations ``sd`` and descriptive ``extra`` columns into ``row``; the
+    MFDD distances are put on the track's (smoothed) path-length scale."""
+    t = prob["t_all"]
+    s_on = _interp(q["t_onset_s"], t, prob["s_smooth"])
+    row.update({k: float(q[k]) for k in ("t_onset_s", "t_stop_s", "duration_s", "v0_ms",
+                                         "mean_decel_ms2", "braking_distance_m",
+                                         "mfdd_decel_ms2", "peak_decel_ms2")})
+    vb, ve = 0.8 * q["v0_ms"], 0.1 * q["v0_ms"]
+    row.update({"v_stop_ms": 0.0, "mfdd_vb_ms": vb, "mfdd_ve_ms": ve,
+                "mfdd_sb_m": s_on + q["mfdd_sb_m"], "mfdd_se_m": s_on + q["mfdd_se_m"],
+                "mean_decel_sd_ms2": float(sd.get("mean_decel_ms2", np.nan)),
+                "t_onset_sd_s": float(sd.get("t_onset_s", np.nan)),
+                "t_stop_sd_s": float(sd.get("t_stop_s", np.nan)), **dict(extra)})
+
+
+def _fit_limits(g, row, w0, i_stop, prm, sigma) -> tuple[str, str] | None:
+    """Onset, standstill and quantities of one candidate from the phase model fitted on its
+    own (:func:`lib.phase.fit_phase`, the variant by information criterion); writes them
+    into ``row``. Returns a failed check (``fit``, ``no_standstill``) or None."""
+    from . import phase
+
+    ph = prm.get("phase") or {}
+    prob, fail = phase_problem(g, row, w0, prm, sigma)
+    if fail:
+        return fail
+    f = phase.fit_phase(prob["t"], prob["s"], prob["sigma"], prob["init"],
+                        variants=tuple(ph.get("variants", phase.VARIANTS)),
+                        penalty=float(ph.get("penalty", 2.0)))
+    if not f.ok:
+        return ("fit", f"phase model: {f.message}")
+    q = f.quantities()
+    fail = _standstill_check(prob, q["t_stop_s"], prm) or _consistency_check(row, q, prm)
+    if fail:
+        return fail
+    apply_phase(row, prob, q, f.sd, {
+        "developed_decel_ms2": float(f.theta[4]), "phase_model": f.variant,
+        "build_up_s": float(f.theta[3]), "release_s": float(f.theta[5]),
+        "release_ratio": float(f.theta[6]), "fit_rms_m": f.rms_m})
+    return None
+
+
+def _pooled_limits(items: list, prm: Mapping) -> None:
+    """Phase limits of every candidate of a clip with the build-up and release pooled over
+    its stops (:func:`lib.phase.profile`, :func:`~lib.phase.population`,
+    :func:`~lib.phase.posterior`); fills each item's row or appends its failed check."""
+    from . import phase
+
+    for it in items:
+        it["prof"] = phase.profile(it["prob"]["t"], it["prob"]["s"], it["prob"]["sigma"],
+                                   it["prob"]["init"])
+    w = phase.population([it["prof"] for it in items],
+                         alpha_step=float((prm.get("phase") or {}).get("step_prior", 1.0)))
+    for it in items:
+        pr = it["prof"]
+        if not pr.ok:
+            it["fails"].append(("fit", f"phase model: {pr.message}"))
+            continue
+        q, sd, pk = phase.posterior(pr, w)
+        fail = _standstill_check(it["prob"], q["t_stop_s"], prm) or \
+            _consistency_check(it["row"], q, prm)
+        if fail:
+            it["fails"].append(fail)
+            continue
+        kb = int(np.argmax(pk))
+        th = pr.theta[kb]
+        res = (phase.evaluate(it["prob"]["t"], th)[0] - it["prob"]["s"])
+        apply_phase(it["row"], it["prob"], q, sd, {
+            "developed_decel_ms2": float(sum(p * x[4] for p, x in zip(pk, pr.theta))),
+            "phase_model": "pooled", "build_up_s": float(sum(p * g[0] for p, g in
+                                                             zip(pk, pr.grid))),
+            "release_s": float(sum(p * g[1] for p, g in zip(pk, pr.grid))),
+            "release_ratio": phase.RELEASE_RATIO, "fit_rms_m": float(np.sqrt(np.mean(res ** 2)))})
+
+
+def _checks(g, row, fails, w0, prm, region) -> None:
+    """Position, jerk and heading quantities at the final limits, then every check after
+    the onset (late start, region, gap, occlusion, turning, too short)."""
+    t, s, a = g["t"], g["s"], g["a"]
+    t_onset, t_stop = row["t_onset_s"], row["t_stop_s"]
+    i_on = max(int(np.searchsorted(t, t_onset, side="right")) - 1, 0)
+    i_st = min(int(np.searchsorted(t, t_stop, side="left")), len(t) - 1)
+    row.update({
+        "frame_onset": int(g["frame"][min(i_on + 1, len(t) - 1)]) if "frame" in g else -1,
+        "frame_stop": int(g["frame"][i_st]) if "frame" in g else -1,
+        "x_onset_m": _interp(t_onset, t, g["x"]), "y_onset_m": _interp(t_onset, t, g["y"]),
+        "x_stop_m": _interp(t_stop, t, g["x"]), "y_stop_m": _interp(t_stop, t, g["y"]),
+        "tracked_before_onset_s": t_onset - float(t[w0]),
+        "v0_kmh": row["v0_ms"] * 3.6,
+    })
     jw = float(prm["jerk_window_s"])
     jm = (t >= t_onset - jw / 2) & (t <= t_onset + jw / 2) & np.isfinite(a)
-    if jm.sum() >= 2:
-        row["onset_jerk_ms3"] = float(-np.polyfit(t[jm], a[jm], 1)[0])
-    else:
-        row["onset_jerk_ms3"] = float("nan")
-    # heading change: twice the angle between the chords of the first and the second half of
-    # the braking path (for a constant-curvature turn this equals the total heading change;
-    # unlike the sample headings it is insensitive to position noise near the stop)
+    row["onset_jerk_ms3"] = float(-np.polyfit(t[jm], a[jm], 1)[0]) if jm.sum() >= 2 \
+        else float("nan")
     row["heading_change_deg"] = _chord_heading_change(t, g["x"], g["y"], s, t_onset, t_stop,
-                                                       float(prm["heading_min_speed_ms"]), v)
-    # checks
+                                                       float(prm["heading_min_speed_ms"]),
+                                                       g["v"])
     settle = float(prm["settle_s"])
     if not any(r == "late_start" for r, _ in fails) and row["tracked_before_onset_s"] < settle - 1e-9:
         fails.append(("late_start", f"track starts {row['tracked_before_onset_s']:.2f} s before "
@@ -393,13 +599,13 @@ def analyse_candidate(g: Mapping[str, np.ndarray], i_high: int, i_stop: int, w0:
         if not ins.all():
             which = " and ".join(n for n, ok in zip(("onset", "stop"), ins) if not ok)
             fails.append(("outside_region", f"{which} position outside the measurement region"))
-    seg = g["segment"][i_on:i_stop + 1]
+    seg = g["segment"][i_on:i_st + 1]
     if len(np.unique(seg)) > 1:
         fails.append(("gap", f"track gap during braking: segments {sorted(set(seg.tolist()))} "
                       f"between t = {t_onset:.2f} and {t_stop:.2f} s"))
     if "matched" in g:
-        m = np.asarray(g["matched"][i_on:i_stop + 1], dtype=bool)
-        tt = t[i_on:i_stop + 1]
+        m = np.asarray(g["matched"][i_on:i_st + 1], dtype=bool)
+        tt = t[i_on:i_st + 1]
         worst = 0.0
         for r0, r1 in _runs(~m):
             lo = tt[r0 - 1] if r0 > 0 else tt[r0]
@@ -412,12 +618,13 @@ def analyse_candidate(g: Mapping[str, np.ndarray], i_high: int, i_stop: int, w0:
     if row["heading_change_deg"] > float(prm["max_heading_change_deg"]):
         fails.append(("turning", f"heading changes by {row['heading_change_deg']:.1f} deg during "
                       f"braking (> max_heading_change_deg = {prm['max_heading_change_deg']})"))
-    if duration < float(prm["min_duration_s"]):
-        fails.append(("too_short", f"braking phase {duration:.2f} s (< min_duration_s = "
+    if not row.get("mean_decel_ms2", 0.0) <= float(prm["max_decel_ms2"]):
+        fails.append(("implausible", f"mean deceleration {row.get('mean_decel_ms2', np.nan):.1f} "
+                      f"m/s^2 above max_decel_ms2 = {prm['max_decel_ms2']} (beyond tyre grip: "
+                      "an identity switch or a merged track)"))
+    if row["duration_s"] < float(prm["min_duration_s"]):
+        fails.append(("too_short", f"braking phase {row['duration_s']:.2f} s (< min_duration_s = "
                       f"{prm['min_duration_s']} s)"))
-    order = {r: i for i, r in enumerate(REASONS)}
-    fails.sort(key=lambda f: order.get(f[0], 99))
-    return row, fails
 
 
 def _chord_heading_change(t, x, y, s, t0, t1, v_min, v) -> float:
@@ -471,7 +678,8 @@ def _check_kinematics(kin: pd.DataFrame, source: str) -> None:
 
 
 def detect_events(kin: pd.DataFrame, prm: Mapping | None = None, region: np.ndarray | None = None,
-                  clip: str = "cam1", source: str = "kinematics") -> tuple[pd.DataFrame, pd.DataFrame]:
+                  clip: str = "cam1", source: str = "kinematics", noise: Mapping | None = None
+                  ) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Find braking-to-stop events in one clip's kinematics.
 
     Parameters
@@ -486,6 +694,12 @@ def detect_events(kin: pd.DataFrame, prm: Mapping | None = None, region: np.ndar
         Clip name written to the output rows.
     source : str
         Name of the input (file) used in error messages.
+    noise : mapping, optional
+        Measurement-noise model of the raw positions for the phase-model fit's weights:
+        ``H`` (image -> world homography, 3x3), ``pixel_sigma_px`` and ``split_sigma_px``
+        (the trajectory stage's box-edge noise of whole and split detections, px),
+        ``meas_sigma_m`` (a floor, m); see :func:`lib.trajectory.along_track_sigma`. Without
+        it the raw positions are weighted equally.
 
     Returns
     -------
@@ -494,6 +708,7 @@ def detect_events(kin: pd.DataFrame, prm: Mapping | None = None, region: np.ndar
     """
     p = dict(DEFAULTS)
     p.update({k: v for k, v in (prm or {}).items() if k in DEFAULTS})
+    p["phase"] = {**DEFAULTS["phase"], **dict((prm or {}).get("phase") or {})}
     _check_kinematics(kin, source)
     if region is not None:
         region = validate_region(region, source)
@@ -504,31 +719,48 @@ def detect_events(kin: pd.DataFrame, prm: Mapping | None = None, region: np.ndar
                 "measurement region; check that its vertices are world metres of this crossing "
                 f"(samples span x {np.nanmin(xy[:, 0]):.1f}..{np.nanmax(xy[:, 0]):.1f}, "
                 f"y {np.nanmin(xy[:, 1]):.1f}..{np.nanmax(xy[:, 1]):.1f} m)")
-    events, rejected = [], []
+    events, rejected, items = [], [], []
+    pooled = p["phase"]["method"] == "fit" and bool(p["phase"].get("pooled", True))
     for tid, df in kin.groupby("track_id", sort=True):
         df = df.sort_values("t", kind="stable")
         g = {c: df[c].to_numpy() for c in df.columns if c in
-             ("t", "v", "a", "s", "x", "y", "heading", "segment", "matched", "frame")}
+             ("t", "v", "a", "s", "x", "y", "heading", "segment", "matched", "frame", "x_raw",
+              "y_raw", "split")}
         for c in ("t", "v", "a", "s", "x", "y", "heading"):
             g[c] = g[c].astype(float)
+        for c in ("x_raw", "y_raw"):
+            g[c] = g[c].astype(float) if c in g else g[c[0]]
         if len(g["t"]) < 3:
             continue
+        sigma = _raw_sigma(g, noise)
         w0 = 0
-        n_stop = 0
         for i_high, i_stop in find_candidates(g["v"], float(p["v_min_ms"]), float(p["v_stop_ms"])):
-            row, fails = analyse_candidate(g, i_high, i_stop, w0, p, region)
-            w0 = i_stop
-            if fails:
-                rejected.append({"clip": clip, "track_id": int(tid),
-                                 "t_onset_s": row.get("t_onset_s", np.nan),
-                                 "t_stop_s": row["t_stop_s"], "v_max_ms": row["v_max_ms"],
-                                 "reason": fails[0][0],
-                                 "detail": "; ".join(f"{r}: {d}" for r, d in fails)})
+            if pooled:
+                items.append(_candidate_item(g, tid, i_high, i_stop, w0, p, sigma))
             else:
-                n_stop += 1
-                row.update({"event_id": f"{clip}-{int(tid)}-{n_stop}", "clip": clip,
-                            "track_id": int(tid)})
-                events.append(row)
+                row, fails = analyse_candidate(g, i_high, i_stop, w0, p, region, sigma)
+                items.append({"tid": tid, "g": g, "w0": w0, "row": row, "fails": fails,
+                              "done": True})
+            w0 = i_stop
+    if pooled:
+        _pooled_limits([it for it in items if "prob" in it], p)
+        for it in items:
+            if not it.get("done"):
+                _finish(it, p, region)
+    n_stop: dict = {}
+    for it in items:
+        row, fails, tid = it["row"], it["fails"], it["tid"]
+        if fails:
+            rejected.append({"clip": clip, "track_id": int(tid),
+                             "t_onset_s": row.get("t_onset_s", np.nan),
+                             "t_stop_s": row["t_stop_s"], "v_max_ms": row["v_max_ms"],
+                             "reason": fails[0][0],
+                             "detail": "; ".join(f"{r}: {d}" for r, d in fails)})
+        else:
+            n_stop[tid] = n_stop.get(tid, 0) + 1
+            row.update({"event_id": f"{clip}-{int(tid)}-{n_stop[tid]}", "clip": clip,
+                        "track_id": int(tid)})
+            events.append(row)
     ev = pd.DataFrame(events, columns=EVENT_COLUMNS) if events else pd.DataFrame(
         {c: pd.Series(dtype="float64") for c in EVENT_COLUMNS})
     if len(ev):
@@ -536,6 +768,64 @@ def detect_events(kin: pd.DataFrame, prm: Mapping | None = None, region: np.ndar
     ev = ev.astype({"event_id": "object", "clip": "object"})
     rj = pd.DataFrame(rejected, columns=REJECTED_COLUMNS)
     return ev.reset_index(drop=True), rj.reset_index(drop=True)
+
+
+def _candidate_item(g, tid, i_high, i_stop, w0, prm, sigma) -> dict:
+    """First pass of a pooled clip: threshold limits and the phase-model data of one
+    candidate (its quantities come later, from the pooled fit)."""
+    row, fails, k = _threshold_limits(g, i_high, i_stop, w0, prm)
+    it = {"tid": tid, "g": g, "w0": w0, "row": row, "fails": fails, "k": k, "i_stop": i_stop}
+    if fails and fails[0][0] == "no_onset":
+        it["done"] = True
+        return it
+    prob, fail = phase_problem(g, row, w0, prm, sigma)
+    if fail:
+        it["fails"].append(fail)
+    else:
+        it["prob"] = prob
+    return it
+
+
+def _finish(it: dict, prm: Mapping, region) -> None:
+    """Second pass of a pooled candidate: threshold figures if the model failed, then the
+    checks, in the order of :data:`REASONS`."""
+    if "v0_ms" not in it["row"]:
+        _threshold_quantities(it["g"], it["row"], it["k"], it["i_stop"])
+    _checks(it["g"], it["row"], it["fails"], it["w0"], prm, region)
+    order = {r: i for i, r in enumerate(REASONS)}
+    it["fails"].sort(key=lambda f: order.get(f[0], 99))
+
+
+def _raw_sigma(g: Mapping[str, np.ndarray], noise: Mapping | None) -> np.ndarray | None:
+    """Along-track standard deviation (m) of each raw position of one track, or None."""
+    if not noise or noise.get("H") is None:
+        return None
+    from .trajectory import along_track_sigma
+
+    px = np.full(len(g["t"]), float(noise.get("pixel_sigma_px", 2.0)))
+    if "split" in g:
+        px[np.asarray(g["split"], dtype=bool)] = float(noise.get("split_sigma_px", 8.0))
+    xy = np.column_stack([g["x_raw"], g["y_raw"]])
+    sig = along_track_sigma(np.asarray(noise["H"], float), xy, g["heading"], px)
+    return np.sqrt(sig ** 2 + float(noise.get("meas_sigma_m", 0.0)) ** 2)
+
+
+def noise_model(crossing: str, P: Mapping) -> dict | None:
+    """The raw-position noise model of a crossing for :func:`detect_events`: its
+    calibration's homography and the ``trajectory`` section's pixel sigmas (None without a
+    calibration)."""
+    cal = paths.calibration_file(crossing)
+    if not cal.is_file():
+        return None
+    with open(cal, encoding="utf-8") as f:
+        H = json.load(f).get("H_image_to_world")
+    if H is None:
+        return None
+    tp = P.get("trajectory") or {}
+    rts = tp.get("rts") or {}
+    return {"H": H, "pixel_sigma_px": float(tp.get("pixel_sigma_px", 2.0)),
+            "split_sigma_px": float(tp.get("split_sigma_px", 8.0)),
+            "meas_sigma_m": float(rts.get("meas_sigma_m", 0.02))}
 
 
 def detect_crossing(crossing: str, P: Mapping, clips: Sequence[str] | None = None
@@ -550,6 +840,7 @@ def detect_crossing(crossing: str, P: Mapping, clips: Sequence[str] | None = Non
     cal = paths.calibration_file(crossing)
     region, region_note = resolve_region(prm, cal, src)
     clips = list(clips if clips is not None else P.get("clips", ["cam1"]))
+    noise = noise_model(crossing, P)
     evs, rjs, inputs = [], [], []
     for clip in clips:
         f = paths.kinematics_file(crossing, clip)
@@ -558,7 +849,7 @@ def detect_crossing(crossing: str, P: Mapping, clips: Sequence[str] | None = Non
                               f"clip {clip!r} first)")
         kin = pd.read_parquet(f)
         try:
-            e, r = detect_events(kin, prm, region, clip=clip, source=str(f))
+            e, r = detect_events(kin, prm, region, clip=clip, source=str(f), noise=noise)
         except EventsError as exc:
             if prm.get("region") is None and "none of the" in str(exc):
                 raise EventsError(f"{exc} (region taken from the {region_note})") from exc

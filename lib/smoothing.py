@@ -817,8 +817,9 @@ def smooth(t, x, method: str = "butterworth", track=None, **params):
     return SMOOTHERS[method](t, x, track=track, **p)
 
 
-def split_segments(t, alpha: float = 5.0) -> np.ndarray:
-    """Segment index per sample: a new segment starts where ``dt > alpha * median(dt)``.
+def split_segments(t, alpha: float = 5.0, min_gap_s: float = 0.0) -> np.ndarray:
+    """Segment index per sample: a new segment starts where
+    ``dt > max(alpha * median(dt), min_gap_s)``.
 
     Parameters
     ----------
@@ -826,6 +827,9 @@ def split_segments(t, alpha: float = 5.0) -> np.ndarray:
         Strictly increasing times [s].
     alpha : float
         Gap factor (default 5).
+    min_gap_s : float
+        Gaps up to this long (s) never split (short misses of a detector, bridged by the
+        smoother's motion model).
 
     Returns
     -------
@@ -837,7 +841,7 @@ def split_segments(t, alpha: float = 5.0) -> np.ndarray:
         return np.zeros(t.size, dtype=np.int64)
     dt = np.diff(t)
     med = np.median(dt)
-    cut = dt > alpha * med
+    cut = dt > max(alpha * med, float(min_gap_s))
     return np.concatenate([[0], np.cumsum(cut)]).astype(np.int64)
 
 

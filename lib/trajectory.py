@@ -33,8 +33,10 @@ Reference point of a box (params ``trajectory.ref_point``)
 
 Segments and kinematics
 -----------------------
-A track is split where ``dt > gap_alpha * median(dt)`` (:func:`lib.smoothing.split_segments`);
-each segment is smoothed alone (never bridged). ``s`` is the cumulative path length of the
+A track is split where ``dt > max(gap_alpha * median(dt), gap_s)``
+(:func:`lib.smoothing.split_segments`),
+except across a gap where the vehicle stood (positions before and after agree within the
+noise, :func:`bridge_standstills`); each segment is smoothed alone. ``s`` is the cumulative path length of the
 smoothed positions (across a gap it continues by the straight-line distance between the
 segment ends: a lower bound, flagged by the ``segment`` column); ``v = |dx/dt|`` (= ds/dt of
 the smoothed path), then the second pass smooths ``v`` again with the same smoother and takes
@@ -93,6 +95,7 @@ DEFAULTS: dict[str, Any] = {
             "robust_window_s": 0.5},
     "second_pass": "same",
     "gap_alpha": 5.0,
+    "gap_s": 0.5,
     "use_unmatched": False,
     "min_track_s": 1.0,
     "stop_speed_ms": 0.3,
@@ -105,6 +108,7 @@ DEFAULTS: dict[str, Any] = {
     "heading_window_s": 1.0,
     "pixel_sigma_px": 2.0,
     "split_sigma_px": 8.0,
+    "bridge_standstill": {"enabled": True, "n_samples": 3, "k_sigma": 3.0, "max_disp_m": 1.0},
 }
 
 
@@ -123,7 +127,8 @@ def section(params: Mapping | None) -> dict:
         p = dict(p["trajectory"])
     out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in DEFAULTS.items()}
     for k, v in p.items():
-        if k in ("savgol", "spline", "butterworth", "rts") and isinstance(v, Mapping):
+        if k in ("savgol", "spline", "butterworth", "rts", "bridge_standstill") \
+                and isinstance(v, Mapping):
             out[k] = {**out[k], **v}
         else:
             out[k] = v
@@ -299,17 +304,21 @@ def cuboid_boxes(camera: PinholeCamera, xy, heading, dims, shape: str = "cuboid"
 
 
 def fit_footprint(camera: PinholeCamera, boxes, heading, dims, init_xy, top_weight: float = 0.0,
-                  iterations: int = 10, shape: str = "sedan") -> np.ndarray:
+                  iterations: int = 10, shape: str = "sedan", measured=None) -> np.ndarray:
     """Footprint centres ``(N, 2)`` [m] whose projected cuboid boxes best match ``boxes``.
 
     Vectorised Gauss-Newton (2 unknowns per box, numerical Jacobian, step-halving) on the pixel
-    residuals of ``x1, y1, x2, y2`` with weights ``(1, top_weight, 1, 1)``.
+    residuals of ``x1, y1, x2, y2`` with weights ``(1, top_weight, 1, 1)``; ``measured``
+    ``(N, 4)`` bool zeroes the weight of edges that were not measured (the predicted inner
+    edges of a split blob part), so such a box is fitted to its measured edges only.
     """
     boxes = np.asarray(boxes, float).reshape(-1, 4)
     N = len(boxes)
     heading = np.broadcast_to(np.asarray(heading, float), (N,))
     dims = np.broadcast_to(np.asarray(dims, float), (N, 3))
     wts = np.array([1.0, float(top_weight), 1.0, 1.0])
+    if measured is not None:
+        wts = wts[None, :] * np.asarray(measured, dtype=bool).reshape(N, 4)
     xy = np.asarray(init_xy, float).reshape(-1, 2).copy()
 
     def resid(p):
@@ -553,6 +562,37 @@ def metres_per_pixel(H_image_to_world: np.ndarray, uv: np.ndarray) -> np.ndarray
     return np.sqrt(np.einsum("nij,nij->ni", J, J))
 
 
+def along_track_sigma(H_image_to_world: np.ndarray, xy: np.ndarray, heading: np.ndarray,
+                      pixel_sigma_px) -> np.ndarray:
+    """Standard deviation (m) along the direction of travel of road-plane positions measured
+    with isotropic image noise.
+
+    With ``J = d(xy)/d(uv)`` the homography's Jacobian at the position's pixel and ``h`` the
+    unit heading, ``sigma = pixel_sigma_px * |J^T h|`` (the square root of ``h^T J J^T h``
+    times the pixel variance).
+
+    Parameters
+    ----------
+    H_image_to_world : (3, 3) array
+    xy : (N, 2) array
+        Road-plane positions, m.
+    heading : (N,) array
+        Direction of travel, rad.
+    pixel_sigma_px : float or (N,) array
+        Image noise per axis, px.
+    """
+    H = np.asarray(H_image_to_world, float)
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    p = np.column_stack([xy, np.ones(len(xy))]) @ np.linalg.inv(H).T
+    uv = p[:, :2] / p[:, 2:3]
+    q = np.column_stack([uv, np.ones(len(uv))]) @ H.T
+    w = q[:, 2:3]
+    J = (H[None, :2, :2] - (q[:, :2] / w)[:, :, None] * H[None, 2:3, :2]) / w[:, :, None]
+    h = np.column_stack([np.cos(heading), np.sin(heading)])
+    g = np.einsum("nij,ni->nj", J, h)                     # J^T h
+    return np.asarray(pixel_sigma_px, float) * np.hypot(g[:, 0], g[:, 1])
+
+
 def _accepts_warn(cal) -> bool:
     import inspect
 
@@ -560,6 +600,15 @@ def _accepts_warn(cal) -> bool:
         return "warn" in inspect.signature(cal.image_to_world).parameters
     except (TypeError, ValueError):
         return False
+
+
+def _measured_edges(df: pd.DataFrame) -> np.ndarray:
+    """(N, 4) bool: measured box edges of tracks rows (``edges`` bitmask of the tracks
+    contract; all four when the column is absent)."""
+    if "edges" not in df:
+        return np.ones((len(df), 4), dtype=bool)
+    c = df["edges"].to_numpy(np.int64).reshape(-1, 1)
+    return (c & np.array([1, 2, 4, 8])) > 0
 
 
 def _footprints(df, boxes, xy0, cam, P, calibration) -> np.ndarray:
@@ -570,6 +619,7 @@ def _footprints(df, boxes, xy0, cam, P, calibration) -> np.ndarray:
         c2 = _undistort(calibration, boxes[:, 2:])
         boxes_u = np.column_stack([c1, c2])
     dims = dims_for(df["class"].to_numpy(), P.get("vehicle_dims"))
+    meas = _measured_edges(df)
     t = df["t"].to_numpy(float)
     tid = df["track_id"].to_numpy()
     starts = np.flatnonzero(np.r_[True, tid[1:] != tid[:-1]])
@@ -580,12 +630,16 @@ def _footprints(df, boxes, xy0, cam, P, calibration) -> np.ndarray:
         for a, b in zip(starts, ends):
             heading[a:b] = heading_from_path(t[a:b], xy[a:b], P["heading_window_s"])
         xy = fit_footprint(cam, boxes_u, heading, dims, xy0, P["footprint_top_weight"],
-                           shape=P["footprint_model"])
+                           shape=P["footprint_model"], measured=meas)
     mb = cuboid_boxes(cam, xy, heading, dims, P["footprint_model"])
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.column_stack([(boxes_u[:, 2] - boxes_u[:, 0]) / (mb[:, 2] - mb[:, 0]),
                                  (boxes_u[:, 3] - boxes_u[:, 1]) / (mb[:, 3] - mb[:, 1])])
-    return xy, np.nan_to_num(ratio, nan=0.0)
+    ratio = np.nan_to_num(ratio, nan=0.0)
+    # a size is only checked where both of its edges were measured
+    ratio[~(meas[:, 0] & meas[:, 2]), 0] = 1.0
+    ratio[~(meas[:, 1] & meas[:, 3]), 1] = 1.0
+    return xy, ratio
 
 
 # ----------------------------------------------------------------------------------------------
@@ -642,16 +696,23 @@ def kinematics(positions: pd.DataFrame, params: Mapping | None = None) -> pd.Dat
                           f"{P['min_track_s']} s or < {smoothing.MIN_SAMPLES} samples)",
                           TrajectoryWarning, stacklevel=2)
             continue
-        seg = smoothing.split_segments(t, P["gap_alpha"])
+        seg = smoothing.split_segments(t, P["gap_alpha"], P["gap_s"])
+        sig_xy = None
+        if P["pixel_sigma_px"] > 0 and {"mpp_x", "mpp_y"} <= set(g.columns):
+            px = np.full(len(g), float(P["pixel_sigma_px"]))
+            if P["split_sigma_px"] > 0 and "split" in g:
+                px[g["split"].to_numpy(bool)] = float(P["split_sigma_px"])
+            pix = px[:, None] * g[["mpp_x", "mpp_y"]].to_numpy(float)
+            sig_xy = np.sqrt(float(sp.get("meas_sigma_m", 0.0) or 0.0) ** 2 + pix ** 2)
+        if P["bridge_standstill"]["enabled"]:
+            bs = P["bridge_standstill"]
+            seg = bridge_standstills(xy, seg, sig_xy, bs["n_samples"], bs["k_sigma"],
+                                     bs["max_disp_m"])
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", smoothing.SegmentSkipped)
             spt = sp
-            if method == "rts" and P["pixel_sigma_px"] > 0 and {"mpp_x", "mpp_y"} <= set(g.columns):
-                px = np.full(len(g), float(P["pixel_sigma_px"]))
-                if P["split_sigma_px"] > 0 and "split" in g:
-                    px[g["split"].to_numpy(bool)] = float(P["split_sigma_px"])
-                pix = px[:, None] * g[["mpp_x", "mpp_y"]].to_numpy(float)
-                spt = {**sp, "meas_sigma_m": np.sqrt(float(sp["meas_sigma_m"]) ** 2 + pix ** 2)}
+            if method == "rts" and sig_xy is not None:
+                spt = {**sp, "meas_sigma_m": sig_xy}
             xs, vv, aa, seg = smooth_track_sigma(t, xy, method, spt, tid, seg)
         for w in caught:
             warnings.warn(str(w.message), TrajectoryWarning, stacklevel=2)
@@ -704,6 +765,59 @@ def kinematics(positions: pd.DataFrame, params: Mapping | None = None) -> pd.Dat
     if not frames:
         return _empty_kinematics()
     return pd.concat(frames, ignore_index=True)[KINEMATICS_COLUMNS]
+
+
+def bridge_standstills(xy: np.ndarray, seg: np.ndarray, sigma: np.ndarray | None = None,
+                       n: int = 3, k: float = 3.0, max_disp_m: float = 1.0) -> np.ndarray:
+    """Join segments across gaps where the vehicle stood.
+
+    A gap (a segment change of :func:`lib.smoothing.split_segments`) is bridged when the mean
+    raw position of the last ``n`` samples before it and of the first ``n`` after it agree
+    within the noise: ``|p_after - p_before| <= k * sqrt(sigma_b^2 / n + sigma_a^2 / n)`` per
+    axis, with ``sigma`` the per-sample position standard deviation (m; 0.05 m when not
+    given), and by at most ``max_disp_m`` (far from the camera the noise alone would admit
+    metres of movement). A vehicle that stood while unmatched (a standstill lost by the
+    tracker or the detector) then keeps one segment, smoothed through the gap; a vehicle that
+    moved while unseen keeps its gap. Raising ``k`` bridges more gaps, also ones with a little
+    movement.
+
+    Parameters
+    ----------
+    xy : (m, 2) array
+        Raw positions, m.
+    seg : (m,) int array
+        Segment index of each sample (consecutive integers).
+    sigma : (m, 2) array, optional
+        Position standard deviation per sample and axis, m.
+    n, k : int, float
+        Samples averaged on each side; threshold in standard deviations.
+
+    Returns
+    -------
+    (m,) int64 array
+        Renumbered segments (0, 1, ... in order).
+    """
+    seg = np.asarray(seg, dtype=np.int64)
+    if seg.size == 0 or seg.max() == seg.min():
+        return seg
+    sig = np.full(xy.shape, 0.05) if sigma is None else np.asarray(sigma, float)
+    cuts = np.flatnonzero(np.diff(seg) != 0) + 1          # first sample after each gap
+    keep = np.ones(len(cuts), dtype=bool)
+    for c_i, c in enumerate(cuts):
+        lo = cuts[c_i - 1] if c_i > 0 else 0
+        hi = cuts[c_i + 1] if c_i + 1 < len(cuts) else len(seg)
+        b = np.arange(max(lo, c - n), c)
+        a = np.arange(c, min(hi, c + n))
+        if not len(b) or not len(a):
+            continue
+        d = np.abs(xy[a].mean(0) - xy[b].mean(0))
+        tol = k * np.sqrt((sig[b] ** 2).mean(0) / len(b) + (sig[a] ** 2).mean(0) / len(a))
+        if np.all(d <= tol) and float(np.hypot(*d)) <= max_disp_m:
+            keep[c_i] = False
+    out = np.zeros(len(seg), dtype=np.int64)
+    for c in cuts[keep]:
+        out[c:] += 1
+    return out
 
 
 def smooth_track_sigma(t, xy, method, sp, tid, seg):

@@ -672,4 +672,155 @@ def truth_as_tracks(truth: pd.DataFrame, noise_px: float, rng: np.random.Generat
                          "track_id": t["vehicle_id"].map(ids).to_numpy(np.int64),
                          "class": t["cls"].astype(str).to_numpy(), "score": 1.0,
                          "x1": b[:, 0], "y1": b[:, 1], "x2": b[:, 2], "y2": b[:, 3],
-                         "matched": True, "split": False})
+                         "matched": True, "split": False, "edges": 15})
+
+
+# ----------------------------------------------------------------------------------------------
+# braking stops against the simulator's exact motion (evaluation only)
+# ----------------------------------------------------------------------------------------------
+
+STOP_COLUMNS = ["vehicle_id", "lane", "t_onset_s", "t_stop_s", "v0_ms", "true_decel_ms2",
+                "x_stop_m", "y_stop_m", "box_h_px", "observable"]
+
+
+def scene_stops(scene: Mapping, truth: pd.DataFrame, pre_s: float = 1.5,
+                min_visibility: float = 0.5, edge_px: float = 1.0) -> pd.DataFrame:
+    """Every braking-to-stop manoeuvre of a simulated scene, from its exact motion.
+
+    Parameters
+    ----------
+    scene : mapping
+        ``scene.yaml`` of the raw folder (``vehicles[].segments``: constant-jerk pieces with
+        ``t0, s0, v0, a0, jerk, phase``; ``lane_p0``, ``lane_dir``; ``camera.image_size``).
+    truth : DataFrame
+        ``truth/<clip>.csv`` (per kept frame and vehicle: box, ``visibility``).
+    pre_s : float
+        A stop is *observable* when the vehicle is in view in every frame from ``pre_s``
+        seconds before its onset until it stands: truth row present with ``visibility >=
+        min_visibility`` and its box at least ``edge_px`` inside the frame.
+    min_visibility, edge_px : float
+        See ``pre_s``.
+
+    Returns
+    -------
+    DataFrame
+        :data:`STOP_COLUMNS`: onset = start of the first braking piece, stop = start of the
+        standstill (exact, not frame-quantised), ``true_decel_ms2 = v0 / (t_stop - t_onset)``
+        (the mean deceleration over the braking phase), ``box_h_px`` the box height at the
+        stop (px).
+    """
+    w, h = (scene.get("camera") or {}).get("image_size") or [np.inf, np.inf]
+    frames = np.sort(truth["frame"].unique())
+    ft = truth.groupby("frame")["t"].first().reindex(frames).to_numpy(float)
+    by_vid = {v: g.sort_values("frame") for v, g in truth.groupby("vehicle_id")}
+    rows = []
+    for veh in scene.get("vehicles") or []:
+        seg = veh.get("segments") or []
+        for k, sg in enumerate(seg):
+            if sg["phase"] != "brake" or (k > 0 and seg[k - 1]["phase"] == "brake"):
+                continue
+            j = k
+            while j < len(seg) and seg[j]["phase"] == "brake":
+                j += 1
+            if j >= len(seg) or seg[j]["phase"] != "stopped":
+                continue
+            t_on, t_st, v0 = float(sg["t0"]), float(seg[j]["t0"]), float(sg["v0"])
+            p = np.asarray(veh["lane_p0"], float) + float(seg[j]["s0"]) * np.asarray(
+                veh["lane_dir"], float)
+            g = by_vid.get(veh["id"])
+            obs, bh = False, float("nan")
+            if g is not None and len(g):
+                need = frames[(ft >= t_on - pre_s) & (ft <= t_st)]
+                ok = g[(g["visibility"] >= min_visibility) & (g["x1"] >= edge_px)
+                       & (g["y1"] >= edge_px) & (g["x2"] <= w - edge_px)
+                       & (g["y2"] <= h - edge_px)]
+                obs = bool(len(need)) and bool(np.isin(need, ok["frame"].to_numpy()).all())
+                obs &= t_on - pre_s >= float(ft[0]) - 1e-9     # the clip must show it too
+                near = g.iloc[[int(np.argmin(np.abs(g["t"].to_numpy(float) - t_st)))]]
+                bh = float((near["y2"] - near["y1"]).iloc[0])
+            rows.append({"vehicle_id": veh["id"], "lane": veh.get("lane"), "t_onset_s": t_on,
+                         "t_stop_s": t_st, "v0_ms": v0, "true_decel_ms2": v0 / (t_st - t_on),
+                         "x_stop_m": float(p[0]), "y_stop_m": float(p[1]), "box_h_px": bh,
+                         "observable": obs})
+    return pd.DataFrame(rows, columns=STOP_COLUMNS)
+
+
+def match_stops(events: pd.DataFrame, stops: pd.DataFrame, max_dt_s: float = 1.5,
+                max_dist_m: float = 6.0) -> pd.DataFrame:
+    """One-to-one matching of detected events to true stops (Hungarian on stop-time
+    difference plus stop-position distance, both gated).
+
+    Returns
+    -------
+    DataFrame
+        One row per true stop (``stops`` columns) with the matched event's ``event_id``
+        (NaN when missed) and errors ``err_decel_ms2`` (event minus truth), ``dt_onset_s``,
+        ``dt_stop_s``, ``err_v0_ms``; plus one row per unmatched event with ``vehicle_id``
+        NaN (a false event).
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    ev = events.reset_index(drop=True)
+    st = stops.reset_index(drop=True)
+    big = 1e9
+    cost = np.full((len(ev), len(st)), big)
+    for i, e in ev.iterrows():
+        dt = np.abs(st["t_stop_s"].to_numpy(float) - float(e["t_stop_s"]))
+        dd = np.hypot(st["x_stop_m"].to_numpy(float) - float(e["x_stop_m"]),
+                      st["y_stop_m"].to_numpy(float) - float(e["y_stop_m"]))
+        ok = (dt <= max_dt_s) & (dd <= max_dist_m)
+        cost[i, ok] = dt[ok] + dd[ok] / max_dist_m
+    out = st.copy()
+    for c in ("event_id", "mean_decel_ms2", "err_decel_ms2", "dt_onset_s", "dt_stop_s",
+              "err_v0_ms"):
+        out[c] = np.nan
+    out["event_id"] = out["event_id"].astype(object)
+    used = set()
+    if len(ev) and len(st):
+        r, c = linear_sum_assignment(cost)
+        for i, j in zip(r, c):
+            if cost[i, j] >= big:
+                continue
+            e = ev.iloc[i]
+            used.add(i)
+            out.loc[j, "event_id"] = e["event_id"]
+            out.loc[j, "mean_decel_ms2"] = float(e["mean_decel_ms2"])
+            out.loc[j, "err_decel_ms2"] = float(e["mean_decel_ms2"]) - out.loc[j, "true_decel_ms2"]
+            out.loc[j, "dt_onset_s"] = float(e["t_onset_s"]) - out.loc[j, "t_onset_s"]
+            out.loc[j, "dt_stop_s"] = float(e["t_stop_s"]) - out.loc[j, "t_stop_s"]
+            out.loc[j, "err_v0_ms"] = float(e["v0_ms"]) - out.loc[j, "v0_ms"]
+    false = ev.drop(index=list(used))
+    if len(false):
+        fr = pd.DataFrame({"event_id": false["event_id"].to_numpy(object),
+                           "t_stop_s": false["t_stop_s"].to_numpy(float),
+                           "x_stop_m": false["x_stop_m"].to_numpy(float),
+                           "y_stop_m": false["y_stop_m"].to_numpy(float),
+                           "mean_decel_ms2": false["mean_decel_ms2"].to_numpy(float)})
+        out = pd.concat([out, fr], ignore_index=True)
+    return out
+
+
+def stop_summary(matched: pd.DataFrame, min_px: float = 0.0) -> dict:
+    """Per-scene figures of :func:`match_stops` output: stops, observable, found (observable
+    stops with an event), false events, signed mean / RMSE of the mean-deceleration error and
+    median onset / stop time errors over the found observable stops with ``box_h_px >=
+    min_px``."""
+    true = matched[matched["vehicle_id"].notna()]
+    obs = true[true["observable"].astype(bool)]
+    found = obs[obs["event_id"].notna()]
+    f = found[found["box_h_px"] >= min_px]
+    e = f["err_decel_ms2"].to_numpy(float)
+
+    def med(c):
+        x = f[c].to_numpy(float)
+        return float(np.median(x)) if x.size else float("nan")
+
+    return {"stops": int(len(true)), "observable": int(len(obs)), "found": int(len(found)),
+            "found_unobservable": int(true[~true["observable"].astype(bool)]["event_id"].notna().sum()),
+            "false": int(matched["vehicle_id"].isna().sum()),
+            "n_scored": int(e.size),
+            "mean_err_ms2": float(e.mean()) if e.size else float("nan"),
+            "rmse_ms2": float(np.sqrt(np.mean(e ** 2))) if e.size else float("nan"),
+            "median_dt_onset_s": med("dt_onset_s"), "median_dt_stop_s": med("dt_stop_s"),
+            "median_err_v0_ms": med("err_v0_ms"),
+            "min_box_h_px": float(obs["box_h_px"].min()) if len(obs) else float("nan")}

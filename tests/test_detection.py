@@ -406,3 +406,28 @@ def test_whole_params_instead_of_the_section_is_refused():
     det = detection.make_detector({"backend": "mog2"})
     assert det.params["mog2"]["max_width_px"] == full["detection"]["mog2"]["max_width_px"]
     assert det.params == full["detection"]
+
+
+def test_modal_background_takes_the_road_under_a_queue():
+    """A stop line where cars of different colours stand 70 % of the time: the per-pixel
+    median takes a car (a ghost in the starting background), the mode takes the road."""
+    import numpy as np
+    from lib import detection
+
+    rng = np.random.default_rng(4)
+    h, w, n = 40, 60, 40
+    road = np.full((h, w, 3), 95, np.uint8)
+    frames = []
+    cars = [(30, 30, 200), (200, 200, 200), (40, 40, 40), (20, 120, 60), (95, 95, 190)]
+    for k in range(n):
+        img = road.copy()
+        if k % 10 < 7:                                     # covered 70 % of the time
+            img[10:30, 15:45] = cars[(k // 10) % len(cars)]
+        frames.append(np.clip(img + rng.normal(0, 2, img.shape), 0, 255).astype(np.uint8))
+    stack = np.stack(frames)       # the last car has the road's grey but another colour
+    med = np.median(stack, axis=0)
+    mode = detection.modal_background(stack, tol=12)
+    assert np.abs(med[20, 30] - 95).max() > 20                 # the median took a car
+    assert np.abs(mode.astype(float) - 95).max() < 6           # the mode is road everywhere
+    det = detection.make_detector({"backend": "mog2", "mog2": {"max_width_px": 0}})
+    assert det.m["init_background_method"] == "mode"

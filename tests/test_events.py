@@ -62,13 +62,18 @@ def test_finds_every_stop_and_no_false_events():
     assert sorted(ev.track_id) == [1, 2, 3, 4]
     assert len(rj) == 0
     truth = dict(zip([1, 2, 3, 4], decels))
+    v0s = dict(zip([1, 2, 3, 4], [12.0, 14.0, 15.0, 16.5]))
     for _, e in ev.iterrows():
-        d = truth[e.track_id]
-        assert abs(e.mfdd_decel_ms2 - d) < 0.05 * d
-        # mean over the braking phase includes the 0.3 s jerk ramp: slightly below d
-        assert abs(e.mean_decel_ms2 - d) < 0.08 * d
-        assert e.peak_decel_ms2 >= d
-        assert abs(e.t_onset_s - (3.0 + 0.3 * (e.track_id - 1))) < 0.25
+        d, v0 = truth[e.track_id], v0s[e.track_id]
+        t_on = 3.0 + 0.3 * (e.track_id - 1)
+        # the profile: 0.3 s build-up, then d to standstill (exact positions, no noise)
+        t_st = t_on + 0.3 + (v0 - d * 0.3 / 2) / d
+        assert abs(e.mfdd_decel_ms2 - d) < 0.02 * d
+        assert e.t_onset_s == pytest.approx(t_on, abs=0.03)
+        assert e.t_stop_s == pytest.approx(t_st, abs=0.03)
+        # the mean over the braking phase includes the build-up: v0 / (t_stop - t_onset) < d
+        assert e.mean_decel_ms2 == pytest.approx(v0 / (t_st - t_on), rel=0.01)
+        assert e.peak_decel_ms2 == pytest.approx(d, rel=0.02)
         assert e.onset_jerk_ms3 > 0
         assert e.heading_change_deg < 2
     assert (ev.filter(like="_decel_ms2") > 0).all().all()
@@ -80,8 +85,8 @@ def test_mfdd_analytic_constant_deceleration():
     sb, se = (v0 ** 2 - vb ** 2) / (2 * d), (v0 ** 2 - ve ** 2) / (2 * d)
     assert E.mfdd(vb, ve, sb, se) == pytest.approx(d, rel=1e-12)
     assert E.mfdd_kmh(vb * 3.6, ve * 3.6, sb, se) == pytest.approx(d, rel=1e-12)
-    # through the detector on a noise-free constant-deceleration stop sampled at 1 ms
-    t = np.arange(0, 10, 0.001)
+    # through the detector on a noise-free constant-deceleration stop sampled at 5 ms
+    t = np.arange(0, 10, 0.005)
     tt = np.clip(t - 2.0, 0, None)
     v = np.maximum(v0 - d * tt, 0)
     a = np.where((t >= 2.0) & (v > 0), -d, 0.0)
@@ -94,8 +99,15 @@ def test_mfdd_analytic_constant_deceleration():
     assert ev.mfdd_decel_ms2[0] == pytest.approx(d, abs=1e-3)
     assert ev.mean_decel_ms2[0] == pytest.approx(d, abs=1e-3)
     assert ev.v0_ms[0] == pytest.approx(v0, abs=1e-6)
-    # braking distance to v_stop: (v0^2 - v_stop^2) / 2d (onset interpolated within one 1 ms step)
-    assert ev.braking_distance_m[0] == pytest.approx((v0 ** 2 - 0.5 ** 2) / (2 * d), abs=0.02)
+    # braking distance to the standstill, v0^2 / 2d
+    assert ev.braking_distance_m[0] == pytest.approx(v0 ** 2 / (2 * d), abs=0.02)
+    assert ev.t_stop_s[0] == pytest.approx(2.0 + v0 / d, abs=0.005)
+    # the threshold method: the stop is where v falls below v_stop_ms (v_stop / d earlier)
+    prm = {**PRM, "phase": {**PRM["phase"], "method": "threshold"}}
+    ev2, _ = E.detect_events(kin, prm)
+    assert ev2.t_stop_s[0] == pytest.approx(2.0 + (v0 - prm["v_stop_ms"]) / d, abs=0.005)
+    assert ev2.braking_distance_m[0] == pytest.approx((v0 ** 2 - prm["v_stop_ms"] ** 2) / (2 * d),
+                                                      abs=0.05)
 
 
 def _reason(kin, **kw):

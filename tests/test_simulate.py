@@ -404,3 +404,101 @@ def test_bare_spec_takes_its_name_from_the_file(tmp_path):
         load_spec(tmp_path / "bad.yaml")
     with pytest.raises(simulate.SpecError, match="spec file not found"):
         load_spec(tmp_path / "none.yaml")
+
+
+# -- braking laws, side-by-side stops, the camera-geometry sweep -------------------------
+
+def _study_spec(**bs):
+    return {"name": "t-study", "seed": 3, "duration_s": 400.0, "fps": 25,
+            "resolution": [640, 360],
+            "camera": {"height_m": 15, "distance_m": 30, "yaw_deg": 60, "focal_px": 500},
+            "road": {"lanes_per_direction": 2, "stop_line_x_m": 20.0, "zebra_x_m": 24.0},
+            "braking_study": {"n": 8, "v0_kmh": [40, 50], "start_s": 0.0,
+                              "other_lane_per_min": 6.0, **bs}}
+
+
+def test_braking_study_laws_and_lanes():
+    """Build-up jerk, release and two stopping lanes are drawn per stop; the stop's pieces
+    follow the law, its mean deceleration is v0 / duration, no traffic uses a study lane."""
+    sc = build_scene(_study_spec(jerk_ms3=[3.0, 8.0], ease_s=[0.6, 1.5], ease_ratio=[0.3, 0.7],
+                                 lanes=[0, 1]))
+    study = [v for v in sc.vehicles if v.source == "braking_study"]
+    assert {v.lane.index for v in study} == {0, 1}
+    assert all(v.lane.index not in (0, 1) for v in sc.vehicles if v.source == "traffic")
+    for v in study:
+        m, meta = v.motion, v.meta
+        k = m.phase.index("brake")
+        assert m.a0[k] == 0.0 and m.j[k] == pytest.approx(-meta["jerk_ms3"])   # build-up
+        assert m.j[m.phase.index("stopped") - 1] > 0                          # release
+        t_on, t_st = meta["t_on"], meta["t_stop"]
+        assert m.t0[k] == pytest.approx(t_on) and m.t0[m.phase.index("stopped")] == pytest.approx(t_st)
+        assert meta["mean_decel_ms2"] == pytest.approx(meta["v0_ms"] / (t_st - t_on))
+        assert meta["mean_decel_ms2"] < meta["decel_ms2"]
+        s_stop = m.evaluate(np.array([t_st]))[0][0]
+        assert s_stop == pytest.approx(meta["s_stop"], abs=1e-6)
+    # without the new keys the scene (and its random stream) is what it was
+    plain = [v for v in build_scene(_study_spec()).vehicles if v.source == "braking_study"]
+    assert {v.lane.index for v in plain} == {0} and "jerk_ms3" not in plain[0].meta
+
+
+def test_sweep_row_places_the_stop_as_asked():
+    from lib import params as lp
+    from lib.simulate import sweep
+    from lib.simulate.camera import Camera
+
+    table = yaml.safe_load(open("benchmarks/stop_sweep.yaml"))
+    defaults = table["defaults"]
+    row = next(r for r in table["scenes"] if r["beside"] == "stop" and r["law"] == "ramp_ease")
+    p = sweep.scene_params(row, defaults)
+    lp.validate(p, "sweep row")
+    sc = p["scene"]
+    cam = Camera.from_spec(validate_spec(copy.deepcopy(sc))["camera"], sc["resolution"])
+    x_stop = sc["road"]["stop_line_x_m"] - 1.0 - 2.3
+    b = sweep.car_box(cam, np.array([x_stop]), -5.25)[0]
+    assert abs((b[3] - b[1]) / row["stop_px"] - 1) <= 0.12
+    assert sweep.visible_approach(cam, x_stop, -5.25) >= 50
+    assert sc["braking_study"]["lanes"] == [0, 1] and sc["braking_study"]["jerk_ms3"]
+    assert sc["fps"] == row["fps"] and sc["frame_drop_prob"] == row["drop"]
+    assert p["events"]["region"][0][0] < x_stop < p["events"]["region"][1][0]
+    with pytest.raises(SpecError, match="no camera distance"):
+        sweep.scene_params({**row, "stop_px": 400, "yaw_deg": 90}, defaults)
+
+
+def test_scene_stops_observability_and_matching():
+    """Exact stops from the motion pieces; a stop is observable only when the vehicle is in
+    view from 1.5 s before its onset; events match by stop time and place."""
+    from lib import validation
+
+    scene = {"camera": {"image_size": [640, 360]}, "vehicles": [
+        {"id": "v1", "lane": 0, "lane_p0": [-100.0, 0.0], "lane_dir": [1.0, 0.0],
+         "segments": [{"t0": 0.0, "s0": 0.0, "v0": 12.0, "a0": 0.0, "jerk": 0.0, "phase": "cruise"},
+                      {"t0": 4.0, "s0": 48.0, "v0": 12.0, "a0": -3.0, "jerk": 0.0, "phase": "brake"},
+                      {"t0": 8.0, "s0": 72.0, "v0": 0.0, "a0": 0.0, "jerk": 0.0, "phase": "stopped"}]},
+        {"id": "v2", "lane": 0, "lane_p0": [-100.0, 0.0], "lane_dir": [1.0, 0.0],
+         "segments": [{"t0": 0.0, "s0": 0.0, "v0": 10.0, "a0": -2.0, "jerk": 0.0, "phase": "brake"},
+                      {"t0": 5.0, "s0": 25.0, "v0": 0.0, "a0": 0.0, "jerk": 0.0, "phase": "stopped"}]}]}
+    t = np.arange(0, 10, 0.04)
+    rows = [{"frame": k, "t": tk, "vehicle_id": v, "x1": 10, "y1": 10, "x2": 60, "y2": 40,
+             "visibility": 1.0} for k, tk in enumerate(t) for v in ("v1", "v2")
+            if not (v == "v1" and tk < 3.0)]
+    truth = pd.DataFrame(rows)
+    st = validation.scene_stops(scene, truth)
+    s1 = st.set_index("vehicle_id").loc["v1"]
+    assert s1.t_onset_s == 4.0 and s1.t_stop_s == 8.0 and s1.true_decel_ms2 == 3.0
+    assert s1.x_stop_m == -28.0 and bool(s1.observable) is False       # seen from 3.0 s only
+    assert bool(st.set_index("vehicle_id").loc["v2"].observable) is False  # onset at 0 s
+    truth2 = pd.DataFrame([r for r in rows] + [{"frame": k, "t": tk, "vehicle_id": "v1",
+                                                "x1": 10, "y1": 10, "x2": 60, "y2": 40,
+                                                "visibility": 1.0}
+                                               for k, tk in enumerate(t) if tk < 3.0])
+    st2 = validation.scene_stops(scene, truth2)
+    assert bool(st2.set_index("vehicle_id").loc["v1"].observable)
+    ev = pd.DataFrame({"event_id": ["e1", "e2"], "t_stop_s": [8.05, 30.0], "t_onset_s": [3.98, 27],
+                       "x_stop_m": [-28.2, 0.0], "y_stop_m": [0.1, 0.0], "v0_ms": [12.1, 9.0],
+                       "mean_decel_ms2": [2.95, 2.0]})
+    m = validation.match_stops(ev, st2)
+    r1 = m[m.vehicle_id == "v1"].iloc[0]
+    assert r1.event_id == "e1" and r1.err_decel_ms2 == pytest.approx(-0.05)
+    assert r1.dt_onset_s == pytest.approx(-0.02) and r1.dt_stop_s == pytest.approx(0.05)
+    s = validation.stop_summary(m)
+    assert s["observable"] == 1 and s["found"] == 1 and s["false"] == 1

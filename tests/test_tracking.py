@@ -172,7 +172,7 @@ def test_empty_detections_and_bad_params(data_root, tmp_path):
     assert dict(back.dtypes.astype(str)) == {
         "frame": "int64", "t": "float64", "track_id": "int64", "class": "object",
         "score": "float64", "x1": "float64", "y1": "float64", "x2": "float64", "y2": "float64",
-        "matched": "bool", "split": "bool"}
+        "matched": "bool", "split": "bool", "edges": "int64"}
     with pytest.raises(tracking.TrackingError, match=r"tracking\.backend.*'sort'"):
         tracking.make_tracker(dict(TRK, backend="sort"), 0.04)
     with pytest.raises(tracking.TrackingError, match=r"cam9\.detections\.parquet"):
@@ -301,3 +301,65 @@ def test_split_edge_cut_bus_passing_a_stopped_car_does_not_drag_it():
     np.testing.assert_array_equal(src, [0, 0])
     np.testing.assert_allclose(out[0], [1630, 574, 1790, 628])
     np.testing.assert_allclose(out[1], [1610, 416, 1920, 496])
+
+
+def test_envelope_iou_finds_a_vehicle_that_stopped_while_unmatched():
+    last = np.array([100, 50, 140, 70.0])
+    vel = np.array([4.0, 0.0])                      # px per frame when last matched
+    # 20 frames later: stopped 10 px on (braked), kept going (80 px on), or 30 px behind
+    stopped = np.array([[110, 50, 150, 70.0]])
+    ahead = np.array([[180, 50, 220, 70.0]])
+    behind = np.array([[70, 50, 110, 70.0]])
+    assert tracking.envelope_iou(last, vel, 20, stopped)[0] == pytest.approx(1.0)
+    assert tracking.envelope_iou(last, vel, 20, ahead)[0] == pytest.approx(1.0)
+    assert tracking.envelope_iou(last, vel, 20, behind)[0] < 0.3     # never backwards
+    assert tracking.envelope_iou(last, vel, 5, ahead)[0] < 0.3       # not that far yet
+    assert tracking.envelope_iou(last, np.zeros(2), 20, stopped)[0] == pytest.approx(0.6)
+
+
+def test_link_fragments_joins_a_lost_standstill_and_not_a_stranger():
+    def frag(tid, t0, t1, x0, vx, y=50.0):
+        t = np.arange(t0, t1, 0.04)
+        x = x0 + vx * (t - t0)
+        return pd.DataFrame({"frame": np.round(t / 0.04).astype(int), "t": t, "track_id": tid,
+                             "class": "vehicle", "score": 1.0, "x1": x, "y1": y, "x2": x + 40,
+                             "y2": y + 20, "matched": True, "split": False, "edges": 15})
+    a = frag(1, 0.0, 2.0, 100, 50)                 # slowing vehicle, lost at x = 200
+    b = frag(2, 3.0, 5.0, 215, 0)                  # found again standing 15 px further on
+    c = frag(3, 3.0, 5.0, 100, 0, y=200)           # another vehicle elsewhere
+    d = frag(4, 5.5, 7.0, 150, 0)                  # behind where track 1/2 stood: not joined
+    out = tracking.link_fragments(pd.concat([a, b, c, d], ignore_index=True))
+    ids = out.groupby("track_id")["t"].agg(["min", "max"])
+    assert sorted(ids.index) == [1, 3, 4]
+    assert ids.loc[1, "max"] == pytest.approx(b["t"].max())
+
+
+def test_split_parts_record_their_measured_edges():
+    blob = np.array([[0, 0, 160, 50.0]])
+    pred = np.array([[0, 10, 80, 50.0], [70, 0, 160, 40.0]])
+    out, src, edges = tracking.split_merged_boxes(blob, pred, with_edges=True)
+    assert len(out) == 2 and (src == 0).all()
+    # the left car takes the blob's left and bottom edges, the right one its right and top
+    assert edges[0].tolist() == [True, False, False, True]
+    assert edges[1].tolist() == [False, True, True, False]
+    code = tracking.edges_code(edges)
+    assert code.tolist() == [9, 6]
+    assert (tracking.edges_mask(code) == edges).all()
+    whole, _, e2 = tracking.split_merged_boxes(blob, pred[:1], with_edges=True)
+    assert e2.all()
+
+
+def test_deepsort_propagates_across_dropped_frames(embedder):
+    """A box moving 6 px per frame interval with every second frame missing from the file:
+    the Kalman filter steps by the real number of intervals, so the track is matched in
+    every frame it is given (no unmatched rows, one id)."""
+    tr = tracking.DeepSortTracker(dict(TRK, n_init_s=0.04), 0.04, embedder=embedder)
+    img = np.full((200, 400, 3), 90, np.uint8)
+    for k in range(0, 40, 2):                      # frames 0, 2, 4, ...: every other dropped
+        x = 20 + 6 * k
+        im = img.copy()
+        im[80:110, x:x + 50] = (30, 30, 200)
+        tr.update(k // 2, 0.04 * k, np.array([[x, 80, x + 50, 110.0]]), np.array([1.0]),
+                  np.array(["vehicle"], dtype=object), im)
+    res = tr.result()
+    assert res["track_id"].nunique() == 1 and res["matched"].all() and len(res) == 20

@@ -292,3 +292,21 @@ def test_truth_as_tracks_contract():
     assert tr["x1"].tolist() == [10.0, 11.0] and tr["frame"].dtype == np.int64
     noisy = validation.truth_as_tracks(truth, 1.0, np.random.default_rng(0), min_visibility=0.0)
     assert len(noisy) == 3 and not np.allclose(noisy["x1"], [1.0, 10.0, 11.0])
+
+
+def test_bridge_standstills_only_where_the_vehicle_stood():
+    """Two gaps: across the first the positions agree (the vehicle stood while lost: one
+    segment), across the second the vehicle moved 4 m (a real gap: segments split)."""
+    n = 30
+    u = np.linspace(0, 1, n)
+    xy = np.r_[np.c_[5 * (1 - (1 - u) ** 2), np.zeros(n)],          # braking to a stop
+               np.c_[np.full(n, 5.02), np.zeros(n)],          # standing after gap 1
+               np.c_[np.linspace(9, 12, n), np.zeros(n)]]     # moved 4 m in gap 2
+    seg = np.repeat([0, 1, 2], n)
+    out = T.bridge_standstills(xy, seg, np.full(xy.shape, 0.05))
+    assert out.tolist() == [0] * (2 * n) + [1] * n
+    # far from the camera (1 m noise) even the 4 m jump agrees within 3 sigma; the
+    # displacement cap keeps it a gap
+    out2 = T.bridge_standstills(xy, seg, np.full(xy.shape, 3.0))
+    assert out2.tolist() == [0] * (2 * n) + [1] * n
+    assert T.bridge_standstills(xy, seg, np.full(xy.shape, 3.0), max_disp_m=10).max() == 0

@@ -25,7 +25,8 @@ camera placement.
 Submodules: ``spec`` (schema, validation, :class:`SpecError`), ``camera`` (true pinhole camera,
 projection, road-plane homography), ``kinematics`` (analytic profiles), ``scene`` (road, lanes,
 vehicles, braking-study scheduling, markers), ``render`` (OpenCV renderer), ``nmea`` (GGA/RMC
-writer), ``preview`` (figures for notebook 05), ``shipped`` (writes the shipped params files).
+writer), ``preview`` (figures for notebook 05), ``shipped`` (writes the shipped params files),
+``sweep`` (the camera-geometry sweep's scenes, evaluation only).
 """
 from __future__ import annotations
 

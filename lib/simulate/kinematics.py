@@ -5,7 +5,9 @@ Profiles (all speeds m/s, accelerations m/s^2 magnitudes, times s on the scene c
 
 ``constant``     cruise at v0.
 ``brake``        cruise at v0 until ``t_on``, then decelerate at D (optionally ramping the
-                 deceleration from 0 to D at jerk J) to a stop, then rest.
+                 deceleration from 0 to D at jerk J, and easing off to ``ease_ratio * D``
+                 over the last ``ease_s`` before standstill; :func:`brake_segments`) to a
+                 stop, then rest.
 ``stop_go``      ``brake``, rest ``wait`` s, accelerate at A back to v0, cruise.
 ``accelerate``   rest until ``t_go``, accelerate at A up to v_max, cruise.
 """
@@ -16,8 +18,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Motion", "braking_distance", "braking_duration", "constant", "brake", "stop_go",
-           "accelerate"]
+__all__ = ["Motion", "brake_segments", "braking_distance", "braking_duration", "constant",
+           "brake", "stop_go", "accelerate"]
 
 PHASES = ("cruise", "brake", "stopped", "accelerate")
 
@@ -41,11 +43,6 @@ class Motion:
         self.t0.append(float(t0)); self.s0.append(float(s0)); self.v0.append(float(v0))
         self.a0.append(float(a0)); self.j.append(float(j)); self.phase.append(phase)
         return self
-
-    def end_state(self, t):
-        """State (s, v, a) at time t of the last segment."""
-        s, v, a, _ = self.evaluate(np.array([t]))
-        return float(s[0]), float(v[0]), float(a[0])
 
     def evaluate(self, t):
         """Evaluate at times ``t`` (array, s).
@@ -89,68 +86,109 @@ class Motion:
         return math.inf
 
 
-def braking_distance(v0: float, D: float, J: float | None = None) -> float:
-    """Distance (m) to stop from v0 (m/s) at deceleration D (m/s^2), with onset jerk J
-    (m/s^3, None = step). Without jerk it is exactly ``v0**2 / (2 D)``."""
-    if not J:
+def brake_segments(v0: float, D: float, J: float | None = None, ease_s: float = 0.0,
+                   ease_ratio: float = 1.0) -> list[tuple[float, float, float]]:
+    """Constant-jerk pieces ``(duration_s, a0, jerk)`` of a stop from ``v0`` (m/s).
+
+    The braking law has up to three phases (Burckhardt's build-up / fully developed / release
+    description of a service stop):
+
+    1. **build-up** (when ``J`` is given): deceleration rises from 0 to ``D`` at jerk ``J``,
+       lasting ``tau = D / J`` and removing ``D tau / 2`` of speed;
+    2. **plateau**: constant deceleration ``D`` for ``t_p`` s;
+    3. **release** (when ``ease_s > 0`` and ``ease_ratio < 1``): the driver eases off, the
+       deceleration falls linearly from ``D`` to ``ease_ratio * D`` over the last ``ease_s``
+       seconds, removing ``(1 + ease_ratio) D ease_s / 2``; the vehicle stands at its end.
+
+    ``t_p = (v0 - D tau / 2 - (1 + r) D t_e / 2) / D``. When the speed is too low for the
+    whole release, it is shortened (no plateau); when it is too low even for the build-up,
+    the stop is a pure ramp of duration ``sqrt(2 v0 / J)``.
+    """
+    v0, D = float(v0), float(D)
+    J = float(J) if J else 0.0
+    r = min(max(float(ease_ratio), 0.0), 1.0)
+    te = float(ease_s) if (ease_s and r < 1.0) else 0.0
+    tau = D / J if J else 0.0
+    dv_r = D * tau / 2
+    if J and v0 <= dv_r:
+        return [(math.sqrt(2 * v0 / J), 0.0, -J)]
+    dv_e = (1 + r) * D * te / 2
+    if v0 - dv_r < dv_e:
+        te = 2 * (v0 - dv_r) / ((1 + r) * D)
+        dv_e = v0 - dv_r
+    tp = max((v0 - dv_r - dv_e) / D, 0.0)
+    out = []
+    if tau > 0:
+        out.append((tau, 0.0, -J))
+    if tp > 0:
+        out.append((tp, -D, 0.0))
+    if te > 0:
+        out.append((te, -D, (1 - r) * D / te))
+    return out
+
+
+def _integrate(v0: float, pieces) -> tuple[float, float]:
+    """Distance (m) and duration (s) of constant-jerk pieces starting at speed ``v0``."""
+    s = t = 0.0
+    v = v0
+    for dt, a0, j in pieces:
+        s += v * dt + a0 * dt ** 2 / 2 + j * dt ** 3 / 6
+        v += a0 * dt + j * dt ** 2 / 2
+        t += dt
+    return s, t
+
+
+def braking_distance(v0: float, D: float, J: float | None = None, ease_s: float = 0.0,
+                     ease_ratio: float = 1.0) -> float:
+    """Distance (m) to stop from v0 (m/s) with the braking law of :func:`brake_segments`.
+    Without jerk and release it is exactly ``v0**2 / (2 D)``."""
+    if not J and not (ease_s and ease_ratio < 1):
         return v0 * v0 / (2 * D)
-    tau = D / J
-    if v0 > D * tau / 2:
-        v1 = v0 - J * tau * tau / 2
-        return v0 * tau - J * tau ** 3 / 6 + v1 * v1 / (2 * D)
-    tau = math.sqrt(2 * v0 / J)
-    return v0 * tau - J * tau ** 3 / 6
+    return _integrate(v0, brake_segments(v0, D, J, ease_s, ease_ratio))[0]
 
 
-def braking_duration(v0: float, D: float, J: float | None = None) -> float:
+def braking_duration(v0: float, D: float, J: float | None = None, ease_s: float = 0.0,
+                     ease_ratio: float = 1.0) -> float:
     """Time (s) from onset to standstill."""
-    if not J:
+    if not J and not (ease_s and ease_ratio < 1):
         return v0 / D
-    tau = D / J
-    if v0 > D * tau / 2:
-        return tau + (v0 - J * tau * tau / 2) / D
-    return math.sqrt(2 * v0 / J)
+    return _integrate(v0, brake_segments(v0, D, J, ease_s, ease_ratio))[1]
 
 
 def constant(t_enter, s0, v0) -> Motion:
     return Motion(t_enter).add(t_enter, s0, v0, 0.0, 0.0, "cruise")
 
 
-def _brake_segments(m: Motion, t_on, s_on, v0, D, J):
+def _brake_segments(m: Motion, t_on, s_on, v0, D, J, ease_s=0.0, ease_ratio=1.0):
     """Append braking segments from (t_on, s_on, v0); returns (t_stop, s_stop)."""
-    if J:
-        tau = D / J
-        if v0 > D * tau / 2:
-            m.add(t_on, s_on, v0, 0.0, -J, "brake")
-            t1 = t_on + tau
-            s1 = s_on + v0 * tau - J * tau ** 3 / 6
-            v1 = v0 - J * tau * tau / 2
-            m.add(t1, s1, v1, -D, 0.0, "brake")
-            t_stop = t1 + v1 / D
-            s_stop = s1 + v1 * v1 / (2 * D)
-        else:
-            tau = math.sqrt(2 * v0 / J)
-            m.add(t_on, s_on, v0, 0.0, -J, "brake")
-            t_stop = t_on + tau
-            s_stop = s_on + v0 * tau - J * tau ** 3 / 6
-    else:
-        m.add(t_on, s_on, v0, -D, 0.0, "brake")
-        t_stop = t_on + v0 / D
-        s_stop = s_on + v0 * v0 / (2 * D)
-    m.add(t_stop, s_stop, 0.0, 0.0, 0.0, "stopped")
-    return t_stop, s_stop
+    t, s, v = float(t_on), float(s_on), float(v0)
+    pieces = brake_segments(v0, D, J, ease_s, ease_ratio)
+    for k, (dt, a0, j) in enumerate(pieces):
+        m.add(t, s, v, a0, j, "brake")
+        if k == len(pieces) - 1 and j == 0.0:
+            # constant deceleration to standstill: closed form (exact stop position)
+            s += v * v / (2 * -a0)
+            t += v / -a0
+            v = 0.0
+            continue
+        s += v * dt + a0 * dt ** 2 / 2 + j * dt ** 3 / 6
+        v += a0 * dt + j * dt ** 2 / 2
+        t += dt
+    m.add(t, s, 0.0, 0.0, 0.0, "stopped")
+    return t, s
 
 
-def brake(t_enter, s0, v0, t_on, D, J=None) -> Motion:
+def brake(t_enter, s0, v0, t_on, D, J=None, ease_s=0.0, ease_ratio=1.0) -> Motion:
     m = Motion(t_enter)
     if t_on > t_enter:
         m.add(t_enter, s0, v0, 0.0, 0.0, "cruise")
-    _brake_segments(m, t_on, s0 + v0 * (t_on - t_enter), v0, D, J)
+    _brake_segments(m, t_on, s0 + v0 * (t_on - t_enter), v0, D, J, ease_s, ease_ratio)
     return m
 
 
-def stop_go(t_enter, s0, v0, t_on, D, wait, A, J=None, v_end=None) -> Motion:
-    m = brake(t_enter, s0, v0, t_on, D, J)
+def stop_go(t_enter, s0, v0, t_on, D, wait, A, J=None, v_end=None, ease_s=0.0,
+            ease_ratio=1.0) -> Motion:
+    m = brake(t_enter, s0, v0, t_on, D, J, ease_s, ease_ratio)
     t_stop, s_stop = m.t0[-1], m.s0[-1]
     v_end = v0 if v_end is None else v_end
     t_go = t_stop + wait

@@ -132,7 +132,8 @@ def _motion_from_entry(v: dict, lane: Lane, L: float, where: str, source: str) -
         tgo = te if v["go_at_s"] is None else float(v["go_at_s"])
         return kin.accelerate(te, s0, tgo, v["accel_ms2"], v0)
     D, J = v["decel_ms2"], v["jerk_ms3"]
-    db = kin.braking_distance(v0, D, J)
+    law = (J, v["ease_s"], v["ease_ratio"])
+    db = kin.braking_distance(v0, D, *law)
     if v["brake_at_s"] is not None:
         t_on = float(v["brake_at_s"])
     else:
@@ -148,8 +149,9 @@ def _motion_from_entry(v: dict, lane: Lane, L: float, where: str, source: str) -
                         f"of the road (stop at lane position {s_stop:.1f} m > "
                         f"{lane.length - L / 2:.1f} m)")
     if prof == "brake":
-        return kin.brake(te, s0, v0, t_on, D, J)
-    return kin.stop_go(te, s0, v0, t_on, D, v["wait_s"], v["accel_ms2"], J)
+        return kin.brake(te, s0, v0, t_on, D, *law)
+    return kin.stop_go(te, s0, v0, t_on, D, v["wait_s"], v["accel_ms2"], J,
+                       ease_s=v["ease_s"], ease_ratio=v["ease_ratio"])
 
 
 def _min_gap(lead: Vehicle | None, m: kin.Motion, lane: Lane, L: float, t1: float) -> float:
@@ -234,12 +236,12 @@ def build_vehicles(spec: dict, road: Road, source: str = "<spec>", prefix: str =
 
 def _braking_study(spec, bs, road: Road, rng, source, pre) -> list[Vehicle]:
     dur = spec["duration_s"]
-    lane = road.lane("main", bs["lane"])
+    lanes = list(bs["lanes"] or [bs["lane"]])
     L = DIMS["car"][0]
     line_s = spec["road"]["stop_line_x_m"] + road.length / 2
     stop_s = line_s - bs["stop_gap_m"] - L / 2
     out: list[Vehicle] = []
-    lead = None
+    leads: dict[int, Vehicle | None] = {k: None for k in lanes}
     t_min = bs["start_s"]
     horizon = 60.0
     for i in range(bs["n"]):
@@ -249,26 +251,42 @@ def _braking_study(spec, bs, road: Road, rng, source, pre) -> list[Vehicle]:
         wait = rng.uniform(*bs["wait_s"])
         A = rng.uniform(*bs["accel_ms2"])
         col = _color(rng)
-        db = kin.braking_distance(v0, D)
+        # optional braking-law and lane draws (only when asked for: scenes without them keep
+        # their random stream and so their vehicles)
+        J = float(rng.uniform(*bs["jerk_ms3"])) if bs["jerk_ms3"] is not None else None
+        ease_s, ease_r = 0.0, 1.0
+        if bs["ease_s"] is not None and rng.uniform() < bs["ease_share"]:
+            ease_s = float(rng.uniform(*bs["ease_s"]))
+            ease_r = float(rng.uniform(*bs["ease_ratio"]))
+        k_lane = int(lanes[rng.integers(len(lanes))]) if bs["lanes"] else lanes[0]
+        lane = road.lane("main", k_lane)
+        law = (J, ease_s, ease_r)
+        db = kin.braking_distance(v0, D, *law)
         s_on = stop_s - db
         if s_on < v0 * bs["cruise_before_s"]:
             raise SpecError(f"{source}: {pre}braking_study.v0_kmh: a stop from "
                             f"{v0 / KMH:.0f} km/h at {D:.2f} m/s^2 needs {db:.1f} m, more than "
                             "the lane offers before the stop line")
 
-        def make(T, v0=v0, D=D, wait=wait, A=A, s_on=s_on):
-            return kin.stop_go(T, 0.0, v0, T + s_on / v0, D, wait, A)
+        def make(T, v0=v0, D=D, wait=wait, A=A, s_on=s_on, law=law):
+            return kin.stop_go(T, 0.0, v0, T + s_on / v0, D, wait, A, law[0], ease_s=law[1],
+                               ease_ratio=law[2])
 
-        m, T = _schedule(make, lead, lane, L, t_min, bs["min_gap_m"], horizon)
-        t_stop = T + s_on / v0 + v0 / D
+        m, T = _schedule(make, leads[k_lane], lane, L, t_min, bs["min_gap_m"], horizon)
+        t_on = T + s_on / v0
+        t_stop = t_on + kin.braking_duration(v0, D, *law)
         if t_stop + 0.5 > dur:
             raise SpecError(f"{source}: {pre}braking_study.n: only {i} of {bs['n']} stops fit "
                             f"in duration_s = {dur} s (stop {i + 1} would end at {t_stop:.1f} s)")
+        meta = {"decel_ms2": D, "v0_ms": v0, "t_on": t_on, "t_stop": t_stop,
+                "s_stop": stop_s, "wait_s": wait, "accel_ms2": A, "study_index": i}
+        if J is not None or ease_s > 0:
+            meta.update({"jerk_ms3": J, "ease_s": ease_s, "ease_ratio": ease_r,
+                         "mean_decel_ms2": v0 / (t_stop - t_on)})
         veh = Vehicle("", "car", DIMS["car"], col, lane, m, False, (-0.4, 0.0), "braking_study",
-                      {"decel_ms2": D, "v0_ms": v0, "t_on": T + s_on / v0, "t_stop": t_stop,
-                       "s_stop": stop_s, "wait_s": wait, "accel_ms2": A, "study_index": i})
+                      meta)
         out.append(veh)
-        lead = veh
+        leads[k_lane] = veh
         t_min = T + 0.5
     # other traffic -----------------------------------------------------------------------
     n = road.n
@@ -291,7 +309,7 @@ def _braking_study(spec, bs, road: Road, rng, source, pre) -> list[Vehicle]:
 
     last_in_lane: dict = {}
     streams = [("main", list(range(n, 2 * n)), bs["opposite_per_min"]),
-               ("main", [k for k in range(n) if k != bs["lane"]], bs["other_lane_per_min"]),
+               ("main", [k for k in range(n) if k not in lanes], bs["other_lane_per_min"]),
                ("cross", list(range(2 * road.m)) if road.cross_x is not None else [],
                 bs["cross_per_min"])]
     main_occ = []

@@ -63,6 +63,11 @@ VEHICLE_SCHEMA: dict = {
                           maximum=12),
         "jerk_ms3": _numn(None, "brake/stop_go: onset jerk magnitude, m/s^3 (deceleration ramps "
                                 "from 0 to decel_ms2); null = step onset", exclusiveMinimum=0),
+        "ease_s": _num(0.0, "brake/stop_go: release phase before standstill, s: the "
+                            "deceleration falls linearly from decel_ms2 to ease_ratio * "
+                            "decel_ms2 over the last ease_s (0 = none)", minimum=0, maximum=10),
+        "ease_ratio": _num(0.5, "brake/stop_go: deceleration at standstill as a fraction of "
+                                "decel_ms2 when ease_s > 0", minimum=0, maximum=1),
         "accel_ms2": _num(2.0, "accelerate/stop_go: acceleration, m/s^2", exclusiveMinimum=0,
                           maximum=8),
         "go_at_s": _numn(None, "accelerate: scene time (s) the vehicle starts from rest "
@@ -204,6 +209,27 @@ SCENE_SCHEMA: dict = {
                            "description": "approach speed range, km/h (uniform)"},
                 "lane": {"type": "integer", "minimum": 0, "default": 0,
                          "description": "approach lane (main road, +x direction)"},
+                "lanes": {"type": ["array", "null"], "items": {"type": "integer", "minimum": 0},
+                          "minItems": 1, "default": None,
+                          "description": "approach lanes (+x); each stop draws one (uniform), "
+                                         "so vehicles stop side by side; null = [lane]"},
+                "jerk_ms3": {"type": ["array", "null"], "items": {"type": "number",
+                                                                  "exclusiveMinimum": 0},
+                             "minItems": 2, "maxItems": 2, "default": None,
+                             "description": "build-up jerk range, m/s^3 (uniform): the "
+                                            "deceleration ramps from 0 to its level; null = "
+                                            "step onset"},
+                "ease_s": {"type": ["array", "null"], "items": {"type": "number", "minimum": 0},
+                           "minItems": 2, "maxItems": 2, "default": None,
+                           "description": "release-phase duration range before standstill, s "
+                                          "(uniform; see vehicles[].ease_s); null = none"},
+                "ease_ratio": {"type": "array", "items": {"type": "number", "minimum": 0,
+                                                          "maximum": 1},
+                               "minItems": 2, "maxItems": 2, "default": [0.3, 0.7],
+                               "description": "deceleration at standstill over the level "
+                                              "(uniform) when ease_s is given"},
+                "ease_share": _num(1.0, "share of the stops that ease off when ease_s is given",
+                                   minimum=0, maximum=1),
                 "start_s": _num(0.0, "earliest enter time of the first stop, s"),
                 "stop_gap_m": _num(1.0, "front bumper to stop line at rest, m", minimum=0),
                 "wait_s": {"type": "array", "items": {"type": "number", "minimum": 0},
@@ -332,6 +358,12 @@ def _semantic_checks(s: dict, source: str, prefix: str) -> None:
     if bs is not None:
         if bs["lane"] >= n:
             err(["braking_study", "lane"], f"lane {bs['lane']} is not a +x lane (0..{n - 1})")
+        for k, ln in enumerate(bs["lanes"] or []):
+            if ln >= n:
+                err(["braking_study", "lanes", k], f"lane {ln} is not a +x lane (0..{n - 1})")
+        for key in ("jerk_ms3", "ease_s", "ease_ratio"):
+            if bs[key] is not None and bs[key][0] > bs[key][1]:
+                err(["braking_study", key], "range must be [low, high]")
         if road["stop_line_x_m"] is None:
             err(["road", "stop_line_x_m"], "a braking_study needs a stop line")
         if bs["v0_kmh"][0] > bs["v0_kmh"][1]:

@@ -1,0 +1,491 @@
+"""The braking phase as a physical model fitted to the raw positions.
+
+Why a model: a smoother turns the corners of a stop into curves. At the onset a step (or a
+ramp) of deceleration becomes an S-shaped rise whose crossing of any threshold depends on the
+smoother's bandwidth and on the noise; at the standstill the kink ``v -> 0`` is rounded, so a
+stop defined as ``v < v_stop`` comes ``v_stop / D`` s before the vehicle stands (0.17 s at
+3 m/s^2 and 0.5 m/s) and later or earlier again by how the smoother spreads the kink. Both
+move ``duration`` and so ``mean_decel = v0 / duration`` in one direction. A parametric stop
+fitted to the *unsmoothed* positions has none of this: its onset and standstill are
+parameters, estimated without a threshold.
+
+The model (times t in s, along-track distance s in m, deceleration ``d = -a >= 0``)
+----------------------------------------------------------------------------------
+Three phases of a service stop (build-up, fully developed, release; e.g. Burckhardt,
+*Reifentechnik*, and UN ECE R13-H's MFDD phases)::
+
+    d(t) = 0                                             t <  t_on           (1) cruise, v = v0
+         = D (t - t_on) / tau_r                          t_on <= t < t_1     (2) build-up
+         = D                                             t_1 <= t < t_2      (3) plateau
+         = D - (1 - r) D (t - t_2) / tau_e               t_2 <= t < t_st     (4) release
+    v(t) = 0, s(t) = s(t_st)                             t >= t_st           (5) standstill
+
+with ``t_1 = t_on + tau_r``, ``t_2 = t_st - tau_e`` and the standstill where the speed reaches
+zero, ``v0 = D tau_r / 2 + D t_p + (1 + r) D tau_e / 2`` (6), i.e. the plateau lasts
+``t_p = (v0 - D tau_r / 2 - (1 + r) D tau_e / 2) / D`` (7). Each piece has constant jerk, so
+``v`` and ``s`` are exact polynomials (``s = s_k + v_k tau + a_k tau^2 / 2 + j_k tau^3 / 6``).
+Parameters ``theta = (s_eq, v0, t_eq, tau_r, D, tau_e, r)``: the onset enters through the
+*equivalent step onset* ``t_eq = t_on + tau_r / 2`` (8), where the plateau's speed line meets
+``v0``, and ``s_eq = s(t_on) + v0 tau_r / 2`` (9), the cruise line at ``t_eq``. The data pin
+``t_eq`` down well whatever the build-up; ``tau_r`` (and so ``t_on = t_eq - tau_r / 2``) only
+through the shape of the corner, a few centimetres of position: the two are nearly
+uncorrelated in this form, which keeps the fit well conditioned. When the speed is too low for
+the whole release it is shortened (``t_p = 0``), as the simulator does.
+
+Fit: weighted least squares of the along-track positions ``s_i`` with per-sample standard
+deviations ``sigma_i`` (scaled by one factor estimated from the residuals), a soft-L1 loss
+(outlying boxes), ``scipy.optimize.least_squares`` (trust-region reflective, bounds
+``tau_r, tau_e in [0, 3] s``, ``r in [0, 1]``). Four nested variants are fitted (step onset or
+build-up, with or without release) and the one with the lowest information criterion
+``IC = sum rho(r_i / scale) + penalty k`` is kept (``k`` free parameters; ``penalty = 2`` is
+Akaike's): a build-up or a release is only described when the data show it, so a clean step
+is not blurred into a ramp by noise.
+
+Derived quantities: ``t_onset = t_on``, ``t_stop = t_st``, ``duration = t_st - t_on``,
+``mean_decel = v0 / duration`` (= time average of ``d`` over the phase), braking distance
+``s(t_st) - s0``, MFDD from the model's ``s`` at ``0.8 v0`` and ``0.1 v0``, and standard
+deviations of each from the fit's covariance ``(J^T J)^-1 s^2`` by the delta method.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Mapping
+
+import numpy as np
+
+__all__ = ["PARAMS", "VARIANTS", "pieces", "evaluate", "PhaseFit", "fit_phase"]
+
+#: Parameter names, in the order of ``theta``.
+PARAMS = ("s_eq", "v0", "t_eq", "tau_r", "D", "tau_e", "r")
+#: Nested model variants: which of ``tau_r`` (build-up) and ``tau_e, r`` (release) are free.
+VARIANTS = {"step": (), "build_up": ("tau_r",), "release": ("tau_e", "r"),
+            "build_up_release": ("tau_r", "tau_e", "r")}
+#: Value a parameter takes when its variant does not free it.
+FIXED = {"tau_r": 0.0, "tau_e": 0.0, "r": 1.0}
+
+
+def pieces(theta) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Constant-jerk pieces of the model, from the onset to the standstill.
+
+    Returns
+    -------
+    t0, s0, v0, a0, j : ndarray (K + 1,)
+        Start time, position, speed, acceleration (signed, m/s^2) and jerk of each piece; the
+        last entry is the standstill (``v0 = a0 = j = 0``).
+    """
+    s0, v0, t_on, tau_r, D, tau_e, r = _onset_form(theta)
+    D = max(D, 1e-6)
+    r = min(max(r, 0.0), 1.0)
+    tau_r, tau_e = max(tau_r, 0.0), (max(tau_e, 0.0) if r < 1.0 else 0.0)
+    out = []          # (duration, a0, jerk)
+    dv_r = D * tau_r / 2
+    if tau_r > 0 and v0 <= dv_r:                       # too slow even for the build-up
+        out.append((math.sqrt(2 * v0 * tau_r / D), 0.0, -D / tau_r))
+    else:
+        dv_e = (1 + r) * D * tau_e / 2
+        if v0 - dv_r < dv_e:                           # shorten the release, no plateau
+            tau_e = 2 * (v0 - dv_r) / ((1 + r) * D)
+            dv_e = v0 - dv_r
+        tp = max((v0 - dv_r - dv_e) / D, 0.0)
+        if tau_r > 0:
+            out.append((tau_r, 0.0, -D / tau_r))
+        if tp > 0:
+            out.append((tp, -D, 0.0))
+        if tau_e > 0:
+            out.append((tau_e, -D, (1 - r) * D / tau_e))
+    t, s, v = t_on, s0, v0
+    T, S, V, A, J = [], [], [], [], []
+    for dt, a0, j in out:
+        T.append(t), S.append(s), V.append(v), A.append(a0), J.append(j)
+        s += v * dt + a0 * dt ** 2 / 2 + j * dt ** 3 / 6
+        v += a0 * dt + j * dt ** 2 / 2
+        t += dt
+    T.append(t), S.append(s), V.append(0.0), A.append(0.0), J.append(0.0)
+    return tuple(np.asarray(x, float) for x in (T, S, V, A, J))
+
+
+def _onset_form(theta) -> tuple[float, ...]:
+    """``(s0, v0, t_on, tau_r, D, tau_e, r)`` from ``theta`` (eqs. 8, 9)."""
+    s_eq, v0, t_eq, tau_r, D, tau_e, r = (float(x) for x in theta)
+    tau_r = max(tau_r, 0.0)
+    return s_eq - v0 * tau_r / 2, v0, t_eq - tau_r / 2, tau_r, D, tau_e, r
+
+
+def evaluate(t, theta) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Model position, speed and acceleration at times ``t`` (arrays, m, m/s, m/s^2)."""
+    t = np.asarray(t, float)
+    T, S, V, A, J = pieces(theta)
+    s0, v0, t_on = _onset_form(theta)[:3]
+    k = np.searchsorted(T, t, side="right") - 1
+    kk = np.clip(k, 0, len(T) - 1)
+    tau = t - T[kk]
+    s = S[kk] + V[kk] * tau + A[kk] * tau ** 2 / 2 + J[kk] * tau ** 3 / 6
+    v = V[kk] + A[kk] * tau + J[kk] * tau ** 2 / 2
+    a = A[kk] + J[kk] * tau
+    before = k < 0
+    s = np.where(before, s0 + v0 * (t - t_on), s)
+    v = np.where(before, v0, v)
+    a = np.where(before, 0.0, a)
+    return s, v, a
+
+
+@dataclass
+class PhaseFit:
+    """Result of :func:`fit_phase` (SI units; ``sd`` holds standard deviations)."""
+
+    theta: np.ndarray
+    variant: str
+    cov: np.ndarray
+    scale: float                  # a-posteriori factor on the given sigmas (1)
+    rms_m: float                  # weighted residual RMS, m
+    n: int
+    ok: bool = True
+    message: str = ""
+    sd: dict = field(default_factory=dict)
+    averaged: dict = field(default_factory=dict)
+
+    @property
+    def t_onset(self) -> float:
+        return float(_onset_form(self.theta)[2])
+
+    @property
+    def t_stop(self) -> float:
+        return float(pieces(self.theta)[0][-1])
+
+    @property
+    def v0(self) -> float:
+        return float(self.theta[1])
+
+    def quantities(self) -> dict:
+        """Event quantities of the fitted model (see the module docstring)."""
+        return _quantities(self.theta)
+
+
+def _quantities(theta) -> dict:
+    T, S, V, A, J = pieces(theta)
+    s0, v0, t_on = _onset_form(theta)[:3]
+    t_st = float(T[-1])
+    dur = t_st - t_on
+    vb, ve = 0.8 * v0, 0.1 * v0
+    sb = float(evaluate([_time_at_speed(theta, vb)], theta)[0][0]) if v0 > 0 else float("nan")
+    se = float(evaluate([_time_at_speed(theta, ve)], theta)[0][0]) if v0 > 0 else float("nan")
+    a = A
+    return {"t_onset_s": t_on, "t_stop_s": t_st, "duration_s": dur, "v0_ms": v0,
+            "mean_decel_ms2": v0 / dur if dur > 0 else float("nan"),
+            "braking_distance_m": float(S[-1] - s0),
+            "mfdd_decel_ms2": (vb * vb - ve * ve) / (2 * (se - sb)) if se > sb else float("nan"),
+            "peak_decel_ms2": float(max(-np.min(A + J * np.r_[np.diff(T), 0.0]), -np.min(A))),
+            "mfdd_sb_m": sb - s0, "mfdd_se_m": se - s0}
+
+
+def _time_at_speed(theta, v_target: float) -> float:
+    """First time (s) the model's speed falls to ``v_target`` (exact: the root of the
+    piece's quadratic ``V + A tau + J tau^2 / 2 = v_target``)."""
+    T, S, V, A, J = pieces(theta)
+    for k in range(len(T) - 1):
+        d = T[k + 1] - T[k]
+        v_end = V[k + 1]
+        if V[k] >= v_target >= v_end:
+            a, b, c = J[k] / 2, A[k], V[k] - v_target
+            if abs(a) < 1e-12:
+                tau = -c / b if b != 0 else 0.0
+            else:
+                disc = max(b * b - 4 * a * c, 0.0)
+                roots = [(-b - np.sqrt(disc)) / (2 * a), (-b + np.sqrt(disc)) / (2 * a)]
+                ok = [r for r in roots if -1e-9 <= r <= d + 1e-9]
+                tau = min(ok) if ok else float(np.clip(roots[0], 0, d))
+            return float(T[k] + min(max(tau, 0.0), d))
+    return float(T[-1])
+
+
+def _residual_fn(t, s_obs, w, free, base):
+    idx = [PARAMS.index(p) for p in free]
+
+    def f(x):
+        th = base.copy()
+        th[idx] = x
+        return (evaluate(t, th)[0] - s_obs) * w
+
+    return f, idx
+
+
+_BOUNDS = {"s_eq": (-np.inf, np.inf), "v0": (0.2, 80.0), "t_eq": (-np.inf, np.inf),
+           "tau_r": (0.0, 3.0), "D": (0.1, 15.0), "tau_e": (0.0, 3.0), "r": (0.0, 1.0)}
+
+
+def fit_phase(t, s, sigma=None, init: Mapping | None = None, variants=tuple(VARIANTS),
+              penalty: float = 2.0, loss: str = "soft_l1", f_scale: float = 2.0) -> PhaseFit:
+    """Fit the stop model to along-track positions.
+
+    Parameters
+    ----------
+    t : (n,) array
+        Sample times, s (strictly increasing; may have gaps).
+    s : (n,) array
+        Along-track positions, m (unsmoothed measurements).
+    sigma : (n,) array or float, optional
+        Relative standard deviation of each position, m (the fit estimates one common scale
+        factor on it); default 1.
+    init : mapping, optional
+        Starting values ``v0, t_on, D`` (and optionally ``tau_r, tau_e, r``), e.g. from the
+        smoothed kinematics (``t_on`` is taken as the equivalent step onset); missing ones
+        are guessed from the data.
+    variants : sequence of str
+        Model variants to try (:data:`VARIANTS`); the lowest information criterion wins.
+    penalty : float
+        Criterion cost per free parameter: 2 = Akaike (AIC), ``ln n`` = Bayes (BIC). Raising
+        it keeps the simpler variant (step onset, no release) unless the data show more.
+    loss, f_scale : str, float
+        Robust loss of ``scipy.optimize.least_squares`` on the whitened residuals;
+        ``f_scale`` in standard deviations.
+
+    Returns
+    -------
+    PhaseFit
+        ``ok`` is False (with ``message``) when fewer than 8 samples are given or no variant
+        converges.
+    """
+    from scipy.optimize import least_squares
+
+    t = np.asarray(t, float)
+    s = np.asarray(s, float)
+    good = np.isfinite(t) & np.isfinite(s)
+    sig = np.broadcast_to(np.asarray(1.0 if sigma is None else sigma, float), t.shape)
+    good &= np.isfinite(sig) & (sig > 0)
+    t, s, sig = t[good], s[good], sig[good]
+    n = len(t)
+    if n < 8:
+        return PhaseFit(np.full(7, np.nan), "", np.full((7, 7), np.nan), np.nan, np.nan, n,
+                        False, f"{n} samples (need 8)")
+    ini = dict(init or {})
+    v0 = float(ini.get("v0", np.polyfit(t[:max(3, n // 5)], s[:max(3, n // 5)], 1)[0]))
+    D = float(ini.get("D", 3.0))
+    t_on = float(ini.get("t_on", t[0] + (t[-1] - t[0]) / 3))
+    s0 = float(np.interp(t_on, t, s))
+    base0 = np.array([s0, max(v0, 0.5), t_on, ini.get("tau_r", 0.3), D,
+                      ini.get("tau_e", 0.3), ini.get("r", 0.6)], float)
+    w = 1.0 / sig
+    fits = []
+    for name in variants:
+        free = ("s_eq", "v0", "t_eq", "D") + VARIANTS[name]
+        base = base0.copy()
+        for p, val in FIXED.items():
+            if p not in free:
+                base[PARAMS.index(p)] = val
+        f, idx = _residual_fn(t, s, w, free, base)
+        lo = np.array([_BOUNDS[p][0] for p in free])
+        hi = np.array([_BOUNDS[p][1] for p in free])
+        starts = [base[idx]]
+        if "tau_r" in free:    # second start with a long build-up
+            x = base[idx].copy()
+            x[free.index("tau_r")] = 0.8
+            starts.append(x)
+        for x0 in starts:
+            x0 = np.clip(x0, lo + 1e-9, hi - 1e-9)
+            try:
+                # scale of the whitened residuals from a plain first pass, then the robust
+                # pass with that scale
+                r1 = least_squares(f, x0, bounds=(lo, hi), method="trf", x_scale="jac")
+                sc = max(1.4826 * float(np.median(np.abs(r1.fun))), 1e-9)
+                res = least_squares(lambda x, f=f, sc=sc: f(x) / sc, r1.x, bounds=(lo, hi),
+                                    method="trf", loss=loss, f_scale=f_scale, x_scale="jac")
+            except (ValueError, np.linalg.LinAlgError):
+                continue
+            fits.append((name, free, idx, base, res, sc, f))
+    if not fits:
+        return PhaseFit(np.full(7, np.nan), "", np.full((7, 7), np.nan), np.nan, np.nan, n,
+                        False, "no model variant converged")
+    # one residual scale for all variants (the most flexible one's), so their robust costs
+    # are comparable: IC = sum rho(r_i / scale) + penalty k
+    sc_c = min(x[5] for x in fits)
+
+    def crit_of(x):
+        z = (x[6](x[4].x) / sc_c / f_scale) ** 2
+        rho = 2 * (np.sqrt(1 + z) - 1) if loss == "soft_l1" else z
+        return float(f_scale ** 2 * np.sum(rho)) + len(x[1]) * penalty
+
+    crit = np.array([crit_of(x) for x in fits])
+    wts = np.exp(-(crit - crit.min()) / 2)
+    wts /= wts.sum()
+    qs = []
+    for x in fits:
+        th = x[3].copy()
+        th[x[2]] = x[4].x
+        qs.append(_quantities(th))
+    averaged = {k: float(sum(w * q[k] for w, q in zip(wts, qs))) for k in qs[0]}
+    averaged["mean_decel_ms2"] = averaged["v0_ms"] / averaged["duration_s"]
+    name, free, idx, base, res, sc, _f = fits[int(np.argmin(crit))]
+    theta = base.copy()
+    theta[idx] = res.x
+    resid = (evaluate(t, theta)[0] - s)
+    J = res.jac * sc                         # Jacobian of the unscaled whitened residuals
+    cov = np.full((7, 7), 0.0)
+    try:
+        cov[np.ix_(idx, idx)] = np.linalg.pinv(J.T @ J) * sc ** 2
+    except np.linalg.LinAlgError:
+        cov[np.ix_(idx, idx)] = np.nan
+    out = PhaseFit(theta, name, cov, float(sc), float(np.sqrt(np.mean(resid ** 2))), n)
+    out.sd = _delta_sd(theta, cov, idx)
+    out.averaged = averaged
+    return out
+
+
+def _delta_sd(theta, cov, idx, eps: float = 1e-5) -> dict:
+    """Standard deviations of the derived quantities (delta method, numerical gradient)."""
+    q0 = _quantities(theta)
+    keys = ["t_onset_s", "t_stop_s", "duration_s", "v0_ms", "mean_decel_ms2",
+            "braking_distance_m", "mfdd_decel_ms2"]
+    G = np.zeros((len(keys), len(theta)))
+    for i in idx:
+        th = np.array(theta, float)
+        h = eps * max(1.0, abs(th[i]))
+        th[i] += h
+        q1 = _quantities(th)
+        G[:, i] = [(q1[k] - q0[k]) / h for k in keys]
+    var = np.einsum("ij,jk,ik->i", G, cov, G)
+    return {k: float(np.sqrt(v)) if v >= 0 else float("nan") for k, v in zip(keys, var)}
+
+
+# ----------------------------------------------------------------------------------------------
+# pooled (empirical-Bayes) build-up and release
+# ----------------------------------------------------------------------------------------------
+
+#: Grid of build-up and release durations (s) of the profile likelihood.
+TAU_R_GRID = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.65, 0.8, 1.0, 1.25, 1.5)
+TAU_E_GRID = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5)
+#: Deceleration at standstill over the level, of the releases on the grid (1).
+RELEASE_RATIO = 0.5
+
+
+@dataclass
+class Profile:
+    """Profile likelihood of one stop over the (build-up, release) grid.
+
+    ``nll[k]``: tempered negative log-likelihood of grid point ``k`` (the other parameters
+    fitted), ``q[k]``: its event quantities, ``theta[k]``: its parameters. ``temper`` is the
+    factor applied for correlated residuals (``(1 - rho_1) / (1 + rho_1)``, the lag-1
+    autocorrelation of the best fit's residuals, clipped to [0.1, 1]).
+    """
+
+    grid: list
+    nll: np.ndarray
+    theta: np.ndarray
+    q: list
+    n: int
+    scale: float
+    temper: float
+    ok: bool = True
+    message: str = ""
+
+
+def profile(t, s, sigma=None, init: Mapping | None = None, tau_r_grid=TAU_R_GRID,
+            tau_e_grid=TAU_E_GRID, loss: str = "soft_l1", f_scale: float = 2.0) -> Profile:
+    """Fit the stop model at every grid point of build-up ``tau_r`` and release ``tau_e``
+    durations and return the profile of the robust negative log-likelihood
+    ``sum rho(r_i / scale) / 2``.
+
+    At each point ``s_eq, v0, t_eq, D`` are fitted (warm-started from the neighbour), with one
+    residual scale for the whole grid from a first step fit (see :func:`fit_phase` for the
+    model and the weights). The release on the grid eases off to zero (``r = 0``): a release
+    from ``D`` to ``r D`` over ``tau`` lengthens the stop by ``(1 - r) tau / 2``, as the
+    ``r = 0`` release over ``(1 - r) tau`` does, and its shape differs only at second order;
+    with ``r`` free the grid would be degenerate (``r -> 1`` is no release at any ``tau_e``).
+    """
+    from scipy.optimize import least_squares
+
+    t = np.asarray(t, float)
+    s = np.asarray(s, float)
+    sig = np.broadcast_to(np.asarray(1.0 if sigma is None else sigma, float), t.shape)
+    ok = np.isfinite(t) & np.isfinite(s) & np.isfinite(sig) & (sig > 0)
+    t, s, sig = t[ok], s[ok], sig[ok]
+    n = len(t)
+    if n < 8:
+        return Profile([], np.zeros(0), np.zeros((0, 7)), [], n, np.nan, 1.0, False,
+                       f"{n} samples (need 8)")
+    first = fit_phase(t, s, sig, init, variants=("step",))
+    if not first.ok:
+        return Profile([], np.zeros(0), np.zeros((0, 7)), [], n, np.nan, 1.0, False,
+                       first.message)
+    w = 1.0 / sig
+    r0 = (evaluate(t, first.theta)[0] - s) * w
+    sc = max(1.4826 * float(np.median(np.abs(r0))), 1e-9)
+    grid, nll, thetas, qs = [], [], [], []
+    lo = np.array([_BOUNDS[p][0] for p in ("s_eq", "v0", "t_eq", "D")])
+    hi = np.array([_BOUNDS[p][1] for p in ("s_eq", "v0", "t_eq", "D")])
+    start = first.theta[[0, 1, 2, 4]].copy()
+    for tr in tau_r_grid:
+        x_row = start.copy()
+        for te in tau_e_grid:
+            def f(x, tr=tr, te=te):
+                th = np.array([x[0], x[1], x[2], tr, x[3], te, RELEASE_RATIO if te > 0 else 1.0])
+                return (evaluate(t, th)[0] - s) * w / sc
+
+            try:
+                res = least_squares(f, np.clip(x_row, lo + 1e-9, hi - 1e-9), bounds=(lo, hi),
+                                    method="trf", loss=loss, f_scale=f_scale, x_scale="jac")
+            except (ValueError, np.linalg.LinAlgError):
+                continue
+            x = res.x
+            th = np.array([x[0], x[1], x[2], tr, x[3], te, RELEASE_RATIO if te > 0 else 1.0])
+            grid.append((tr, te))
+            nll.append(float(res.cost))          # = sum rho / 2 at the common scale
+            thetas.append(th)
+            qs.append(_quantities(th))
+            x_row = x
+            if te == tau_e_grid[0]:
+                start = x
+    if not grid:
+        return Profile([], np.zeros(0), np.zeros((0, 7)), [], n, sc, 1.0, False,
+                       "no grid point converged")
+    nll = np.asarray(nll)
+    kb = int(np.argmin(nll))
+    rb = (evaluate(t, thetas[kb])[0] - s) * w
+    rho1 = float(np.corrcoef(rb[:-1], rb[1:])[0, 1]) if n > 3 and np.std(rb) > 0 else 0.0
+    temper = float(np.clip((1 - rho1) / (1 + rho1), 0.1, 1.0))
+    return Profile(grid, nll * temper, np.asarray(thetas), qs, n, sc, temper)
+
+
+def population(profiles: list, alpha: float = 1.0, iterations: int = 300,
+               alpha_step: float = 1.0) -> np.ndarray:
+    """Shared distribution of (build-up, release) over the grid: the nonparametric maximum
+    likelihood mixing weights ``w_k`` (Kiefer & Wolfowitz 1956) of the stops' profile
+    likelihoods, by EM: ``p_ik = w_k L_ik / sum_k w_k L_ik``, ``w_k = (sum_i p_ik + a_k) /
+    (N + sum_k a_k)`` with pseudo-stops ``a_k = alpha / K`` spread evenly over the grid (a
+    grid point no stop supports keeps a little weight) plus ``alpha_step`` at the plain step
+    without release (Occam: where the stops cannot tell a short build-up from none, the
+    boundary ``tau >= 0`` would otherwise lean every onset early). Drivers at one camera share this distribution;
+    a single stop's own evidence is then weighed against it (:func:`posterior`), so that a
+    build-up or release that one noisy stop cannot show is taken at the rate the other stops
+    show it, instead of at 0 (selection) or at what noise suggests (free fit)."""
+    P = [p for p in profiles if p.ok and len(p.grid)]
+    if not P:
+        return np.zeros(0)
+    K = len(P[0].grid)
+    L = np.array([np.exp(-(p.nll - p.nll.min())) for p in P if len(p.grid) == K])
+    prior = np.full(K, alpha / K)
+    k0 = [i for i, g in enumerate(P[0].grid) if g == (0.0, 0.0)]
+    if k0:
+        prior[k0[0]] += alpha_step
+    w = np.full(K, 1.0 / K)
+    for _ in range(iterations):
+        pk = L * w
+        pk /= pk.sum(axis=1, keepdims=True)
+        w = (pk.sum(axis=0) + prior) / (len(L) + prior.sum())
+    return w
+
+
+def posterior(prof: Profile, weights: np.ndarray | None = None) -> tuple[dict, dict, np.ndarray]:
+    """Event quantities of one stop averaged over the grid with its posterior
+    ``p_k ∝ w_k exp(-nll_k)`` (uniform ``w`` when None). Returns the posterior means, their
+    posterior standard deviations and ``p``."""
+    K = len(prof.grid)
+    w = np.full(K, 1.0 / K) if weights is None or len(weights) != K else np.asarray(weights)
+    lp = np.log(np.maximum(w, 1e-300)) - (prof.nll - prof.nll.min())
+    p = np.exp(lp - lp.max())
+    p /= p.sum()
+    keys = list(prof.q[0])
+    mean = {k: float(sum(pi * q[k] for pi, q in zip(p, prof.q))) for k in keys}
+    sd = {k: float(np.sqrt(max(sum(pi * (q[k] - mean[k]) ** 2 for pi, q in zip(p, prof.q)),
+                               0.0))) for k in keys}
+    return mean, sd, p

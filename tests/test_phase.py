@@ -1,0 +1,107 @@
+"""The braking-phase model (lib.phase) against the simulator's exact motion profiles."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lib import phase
+from lib.simulate import kinematics as K
+
+
+def _motion(v0, D, J=None, ease_s=0.0, ease_ratio=1.0, t_on=3.0):
+    m = K.brake(0.0, 0.0, v0, t_on, D, J, ease_s, ease_ratio)
+    t_st = m.t0[m.phase.index("stopped")]
+    return m, t_on, t_st
+
+
+@pytest.mark.parametrize("law", [dict(), dict(J=5.0), dict(ease_s=1.0, ease_ratio=0.4),
+                                 dict(J=4.0, ease_s=0.8, ease_ratio=0.5)])
+def test_model_reproduces_the_simulator_exactly(law):
+    """Same law, same parameters -> the model's s, v, a equal the simulator's (eqs. 1-9)."""
+    v0, D = 13.0, 3.1
+    m, t_on, t_st = _motion(v0, D, **law)
+    tau_r = D / law["J"] if law.get("J") else 0.0
+    theta = [v0 * tau_r / 2, v0, t_on + tau_r / 2, tau_r, D, law.get("ease_s", 0.0),
+             law.get("ease_ratio", 1.0)]
+    t = np.linspace(0.0, t_st + 2, 2001)
+    s_true, v_true, a_true, _ = m.evaluate(t)
+    s, v, a = phase.evaluate(t, np.array(theta) + np.array([t_on * v0, 0, 0, 0, 0, 0, 0]))
+    np.testing.assert_allclose(s, s_true, atol=1e-9)
+    np.testing.assert_allclose(v, v_true, atol=1e-9)
+    np.testing.assert_allclose(a[np.abs(t - t_on) > 1e-6], a_true[np.abs(t - t_on) > 1e-6],
+                               atol=1e-9)
+    q = phase.PhaseFit(np.array(theta), "x", np.zeros((7, 7)), 1.0, 0.0, 0).quantities()
+    assert q["t_onset_s"] == pytest.approx(t_on)
+    assert q["t_stop_s"] == pytest.approx(t_st)
+    assert q["mean_decel_ms2"] == pytest.approx(v0 / (t_st - t_on))
+    assert q["braking_distance_m"] == pytest.approx(K.braking_distance(v0, D, law.get("J"),
+                                                                       law.get("ease_s", 0.0),
+                                                                       law.get("ease_ratio", 1.0)))
+
+
+def test_fit_recovers_onset_and_standstill_without_noise():
+    for law in (dict(), dict(J=5.0), dict(ease_s=1.2, ease_ratio=0.4)):
+        m, t_on, t_st = _motion(12.5, 2.9, **law)
+        t = np.arange(t_on - 2.0, t_st + 1.5, 1 / 29.97)
+        s = m.evaluate(t)[0]
+        f = phase.fit_phase(t, s, 0.01, init={"v0": 12.0, "t_on": t_on + 0.2, "D": 3.2})
+        q = f.quantities()
+        assert q["t_onset_s"] == pytest.approx(t_on, abs=0.02), (law, f.variant)
+        assert q["t_stop_s"] == pytest.approx(t_st, abs=0.02), (law, f.variant)
+        assert q["mean_decel_ms2"] == pytest.approx(12.5 / (t_st - t_on), rel=0.01)
+
+
+def _stops(rng, n, law, sigma):
+    """``n`` simulated stops (29.97 fps, 3 % dropped frames, position noise ``sigma`` m):
+    list of (t, s, truth onset, truth standstill, truth mean deceleration)."""
+    out = []
+    for _ in range(n):
+        kw = law(rng)
+        v0, D = rng.uniform(10, 15), rng.uniform(2.4, 3.6)
+        m, t_on, t_st = _motion(v0, D, **kw)
+        t = np.arange(t_on - 2.0, t_st + 1.5, 1 / 29.97)
+        t = t[rng.random(len(t)) > 0.03]
+        s = m.evaluate(t)[0] + rng.normal(0, sigma, len(t))
+        out.append((t, s, t_on, t_st, v0 / (t_st - t_on), v0, D))
+    return out
+
+
+@pytest.mark.parametrize("law", ["step", "build_up"])
+def test_pooled_phase_limits_have_no_lean(law):
+    """16 stops of one law with 0.05 m noise, pooled (profile -> population -> posterior):
+    the signed mean error of the mean deceleration is within 0.05 m/s^2 and the median onset
+    and standstill errors within 0.08 s, for steps and for build-ups at 3-8 m/s^3 alike
+    (threshold crossings of a smoothed series lean by +0.1 s at the onset and -0.2 s at the
+    stop; selection by information criterion leans early on steps and late on build-ups)."""
+    rng = np.random.default_rng(11 if law == "step" else 12)
+    laws = {"step": lambda r: {}, "build_up": lambda r: {"J": r.uniform(3, 8)}}
+    data = _stops(rng, 16, laws[law], 0.05)
+    profs = [phase.profile(t, s, 0.05, init={"v0": v0 + 0.3, "t_on": t_on + 0.15, "D": D})
+             for t, s, t_on, t_st, dm, v0, D in data]
+    w = phase.population(profs)
+    err, don, dst = [], [], []
+    for p, (t, s, t_on, t_st, dm, v0, D) in zip(profs, data):
+        q, sd, _ = phase.posterior(p, w)
+        err.append(q["mean_decel_ms2"] - dm)
+        don.append(q["t_onset_s"] - t_on)
+        dst.append(q["t_stop_s"] - t_st)
+    assert abs(np.mean(err)) < 0.05, err
+    assert abs(np.median(don)) < 0.08 and abs(np.median(dst)) < 0.08, (don, dst)
+    assert np.sqrt(np.mean(np.square(err))) < 0.1
+
+
+def test_single_fit_sd_is_honest_on_steps():
+    """One stop at a time (fit_phase, step variant): the stated sd of the mean deceleration
+    matches the scatter of the errors over 30 draws (normalised errors' sd 0.6-1.6)."""
+    rng = np.random.default_rng(13)
+    z = []
+    for t, s, t_on, t_st, dm, v0, D in _stops(rng, 30, lambda r: {}, 0.15):
+        f = phase.fit_phase(t, s, 0.15, init={"v0": v0 + 0.3, "t_on": t_on + 0.15, "D": D},
+                            variants=("step",))
+        z.append((f.quantities()["mean_decel_ms2"] - dm) / f.sd["mean_decel_ms2"])
+    assert 0.6 < np.std(z) < 1.6
+
+
+def test_fit_reports_too_few_samples():
+    f = phase.fit_phase(np.arange(5.0), np.arange(5.0))
+    assert not f.ok and "need 8" in f.message
