@@ -9,6 +9,7 @@
 # read as a Snakemake `params:` value, so that editing, say, trajectory.smoother reruns only
 # the trajectory stage and what depends on it (rerun trigger "params").
 import json
+import shlex
 from pathlib import Path
 
 from snakemake.utils import validate
@@ -18,9 +19,10 @@ from lib import paths
 
 validate(config, "workflow/config.schema.json")
 _cr = config.get("crossings", ["demo"])
-CROSSINGS = [c.strip() for c in (_cr.split(",") if isinstance(_cr, str) else _cr) if c.strip()]
+CROSSINGS = [paths.check_name(c.strip()) for c in (_cr.split(",") if isinstance(_cr, str) else _cr)
+             if c.strip()]
 PARAMS = {c: P.load(paths.params_file(c)) for c in CROSSINGS}
-PY = sys.executable
+PY = shlex.quote(sys.executable)
 
 
 def rel(p):
@@ -41,8 +43,8 @@ def nb(c, stage, clip=None):
 
 
 def stage_cmd(stage, clip=False, extra=""):
-    c = "--clip {wildcards.clip}" if clip else ""
-    return (f"{PY} -m lib.pipeline {stage} {{wildcards.c}} {c} {extra} > {{log}} 2>&1")
+    c = "--clip {wildcards.clip:q}" if clip else ""
+    return (f"{PY} -m lib.pipeline {stage} {{wildcards.c:q}} {c} {extra} > {{log:q}} 2>&1")
 
 
 wildcard_constraints:
@@ -90,7 +92,7 @@ for _c in CROSSINGS:
             params:
                 spec=rel(paths.params_file(_c)),
             shell:
-                f"{PY} -m lib.simulate {{params.spec}} --out {{output}} > {{log}} 2>&1"
+                f"{PY} -m lib.simulate {{params.spec:q}} --out {{output:q}} > {{log:q}} 2>&1"
 
 
 def raw(c, p):
@@ -327,4 +329,4 @@ rule report:
     params:
         section=section("report"),
     shell:
-        stage_cmd("90-report", extra="--no-input --html {output.report}")
+        stage_cmd("90-report", extra="--no-input --html {output.report:q}")

@@ -1,4 +1,4 @@
-"""Throughput of the smoothers (issue 5, acceptance 4).
+"""Throughput of the smoothers.
 
 Smooths ``--tracks`` (10,000) synthetic 2-D tracks of ``--samples`` (300) samples with each
 smoother in one batched call (``t`` shape (m, n), ``x`` shape (m, n, 2)) and prints tracks per

@@ -15,7 +15,7 @@ from the truth boxes (``truth/<clip>.csv`` rows with visibility >= 0.3), runs th
 trajectory stage (calibration.json + params) and the events detector in memory (nothing is
 written), and checks those events instead of ``events.csv``.
 
-Exit status 0 when every acceptance criterion of issue 7 (1) holds, 1 otherwise, 2 when an
+Exit status 0 when every criterion above holds, 1 otherwise, 2 when an
 input is missing. Evaluation only: the pipeline never reads truth or scene.yaml.
 """
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Acceptance run of issue 6 (synthetic): GNSS clock offset, association and video-vs-GNSS
+"""Synthetic GNSS clock offset, association and video-vs-GNSS
 agreement on a simulated scene with a GNSS-equipped car.
 
 For the scene (``params/sim-gnss-60.yaml`` when present, else the built-in spec below: a GNSS car
@@ -51,7 +51,7 @@ OFFSET_S = 2.37
 BUILTIN = {
     "crossing": "bench-gnss-30",
     "clips": ["cam1"],
-    "description": "issue 6 acceptance: GNSS car among 9 vehicles, yaw 30, clock offset 2.37 s",
+    "description": "GNSS benchmark: GNSS car among 9 vehicles, yaw 30, clock offset 2.37 s",
     "scene": {
         "name": "bench-gnss-30", "seed": 11, "duration_s": 16, "fps": 25,
         "resolution": [1280, 720],

@@ -1,4 +1,4 @@
-"""Pipeline checks of issue 7 (acceptance 3 and 4) for one crossing, measured end to end.
+"""Pipeline checks (raw immutability, resumability) for one crossing, measured end to end.
 
 1. raw immutability: SHA-256 of every file under ``data/raw/<c>`` after the raw folder exists
    (rendered first with the simulate rule when absent) and again after every later Snakemake

@@ -1,4 +1,4 @@
-"""Acceptance run of issue 5: the reference study's simulation table on the 12 scenes.
+"""The reference study's simulation table on the 12 scenes.
 
 For every validation-matrix scene (``params/sim-<profile>-<yaw>.yaml``) this script
 

@@ -151,8 +151,31 @@ def load(path: str | os.PathLike) -> dict:
     ParamsError
         When the file is missing, is not YAML, or fails validation.
     """
-    return validate(read_yaml(paths.resolve(path), ParamsError, "params file", name=path),
-                    source=path)
+    data = read_yaml(paths.resolve(path), ParamsError, "params file", name=path)
+    check_name(data, path)
+    return validate(data, source=path)
+
+
+def check_name(data: Any, path: str | os.PathLike) -> None:
+    """A crossing's name is the file name of its params: ``params/<crossing>.yaml``.
+
+    A copied params file that still names the crossing it was copied from would run every stage
+    on the other crossing's folders (and overwrite them), so a ``crossing:`` key that differs
+    from the file's stem is an error naming both.
+
+    Raises
+    ------
+    ParamsError
+        When ``data['crossing']`` is given and differs from ``Path(path).stem``.
+    """
+    if not isinstance(data, dict) or "crossing" not in data:
+        return
+    stem = Path(path).stem
+    if str(data["crossing"]) != stem:
+        raise ParamsError(
+            f"{path}: crossing: '{data['crossing']}' differs from the file name '{stem}' "
+            f"(a crossing's name is the name of its params file): set 'crossing: {stem}' in "
+            f"{path}, or rename the file to params/{data['crossing']}.yaml")
 
 
 def read_yaml(path: str | os.PathLike, error: type[Exception] = ParamsError,
@@ -194,5 +217,6 @@ def for_notebook(params_file: str | os.PathLike, **overrides: Any) -> dict:
     data = read_yaml(paths.resolve(params_file), ParamsError, "params file", name=params_file)
     if not isinstance(data, dict):
         raise ParamsError(f"{params_file}: expected a mapping of keys at the top level")
+    check_name(data, params_file)
     ov = {k: v for k, v in overrides.items() if v not in (None, {}, [])}
     return validate(deep_merge(data, ov), source=params_file)

@@ -17,10 +17,35 @@ Layout (``<c>`` = crossing or scene name, ``<clip>`` = video clip stem)::
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 #: Root of the repository (the folder holding ``lib/``, ``params/``, ``data/``).
 ROOT: Path = Path(os.environ.get("WORKBENCH_ROOT", Path(__file__).resolve().parents[1]))
+
+
+#: Crossing and clip names: letters, digits, ``_ . -``, starting with a letter or digit. A name
+#: becomes a folder and a file name and is passed to Snakemake rules, so nothing else (no ``/``,
+#: ``..``, spaces or shell characters) is accepted.
+NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]*$"
+
+
+class InvalidName(ValueError):
+    """A crossing or clip name that does not match :data:`NAME_PATTERN`."""
+
+
+def check_name(name: str, what: str = "crossing") -> str:
+    """``name`` when it is a valid crossing / clip name (:data:`NAME_PATTERN`, no ``..``).
+
+    Raises
+    ------
+    InvalidName
+        Naming the value and the allowed characters.
+    """
+    if not isinstance(name, str) or not re.match(NAME_PATTERN, name) or ".." in name:
+        raise InvalidName(f"{what} name {name!r} is not allowed: use letters, digits, '_', '.' and "
+                          "'-' only, starting with a letter or digit (it becomes a folder name)")
+    return name
 
 
 def data_dir() -> Path:
@@ -30,7 +55,7 @@ def data_dir() -> Path:
 
 def params_file(crossing: str) -> Path:
     """``params/<crossing>.yaml``."""
-    return ROOT / "params" / f"{crossing}.yaml"
+    return ROOT / "params" / f"{check_name(crossing)}.yaml"
 
 
 def resolve(path: str | os.PathLike) -> Path:
@@ -41,17 +66,17 @@ def resolve(path: str | os.PathLike) -> Path:
 
 def raw_dir(crossing: str) -> Path:
     """``data/raw/<crossing>``: immutable inputs; no stage writes here."""
-    return data_dir() / "raw" / crossing
+    return data_dir() / "raw" / check_name(crossing)
 
 
 def interim_dir(crossing: str) -> Path:
     """``data/interim/<crossing>``."""
-    return data_dir() / "interim" / crossing
+    return data_dir() / "interim" / check_name(crossing)
 
 
 def processed_dir(crossing: str) -> Path:
     """``data/processed/<crossing>``."""
-    return data_dir() / "processed" / crossing
+    return data_dir() / "processed" / check_name(crossing)
 
 
 def notebooks_out_dir(crossing: str) -> Path:
@@ -68,12 +93,12 @@ def figures_dir(crossing: str) -> Path:
 
 def video_file(crossing: str, clip: str) -> Path:
     """``data/raw/<c>/videos/<clip>.mp4``."""
-    return raw_dir(crossing) / "videos" / f"{clip}.mp4"
+    return raw_dir(crossing) / "videos" / f"{check_name(clip, 'clip')}.mp4"
 
 
 def timestamps_file(crossing: str, clip: str) -> Path:
     """``data/raw/<c>/videos/<clip>.timestamps.csv`` (columns ``frame,t``; optional)."""
-    return raw_dir(crossing) / "videos" / f"{clip}.timestamps.csv"
+    return raw_dir(crossing) / "videos" / f"{check_name(clip, 'clip')}.timestamps.csv"
 
 
 def points_file(crossing: str, name: str = "points.csv") -> Path:
@@ -88,7 +113,7 @@ def gnss_dir(crossing: str) -> Path:
 
 def truth_file(crossing: str, clip: str) -> Path:
     """``data/raw/<c>/truth/<clip>.csv``: simulator ground truth (synthetic scenes only)."""
-    return raw_dir(crossing) / "truth" / f"{clip}.csv"
+    return raw_dir(crossing) / "truth" / f"{check_name(clip, 'clip')}.csv"
 
 
 def scene_file(crossing: str) -> Path:
@@ -105,17 +130,17 @@ def calibration_file(crossing: str) -> Path:
 
 def detections_file(crossing: str, clip: str) -> Path:
     """``data/interim/<c>/<clip>.detections.parquet``."""
-    return interim_dir(crossing) / f"{clip}.detections.parquet"
+    return interim_dir(crossing) / f"{check_name(clip, 'clip')}.detections.parquet"
 
 
 def tracks_file(crossing: str, clip: str) -> Path:
     """``data/interim/<c>/<clip>.tracks.parquet``."""
-    return interim_dir(crossing) / f"{clip}.tracks.parquet"
+    return interim_dir(crossing) / f"{check_name(clip, 'clip')}.tracks.parquet"
 
 
 def kinematics_file(crossing: str, clip: str) -> Path:
     """``data/processed/<c>/<clip>.kinematics.parquet``."""
-    return processed_dir(crossing) / f"{clip}.kinematics.parquet"
+    return processed_dir(crossing) / f"{check_name(clip, 'clip')}.kinematics.parquet"
 
 
 def processed_file(crossing: str, name: str) -> Path:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -25,7 +26,11 @@ from .provenance import atomic_path, write_text
 
 
 def notebook_source(stage: str) -> Path:
-    """``notebooks/<stage>.ipynb``; raises ``FileNotFoundError`` naming it when absent."""
+    """``notebooks/<stage>.ipynb``; raises ``FileNotFoundError`` naming it when absent (or when
+    ``stage`` is not a plain notebook stem such as ``40-trajectories``)."""
+    if not re.match(r"^[0-9]{2}-[A-Za-z0-9-]+$", str(stage)):
+        raise FileNotFoundError(f"{stage!r}: not a stage notebook name (NN-name, e.g. "
+                                f"40-trajectories; see notebooks/)")
     nb = paths.ROOT / "notebooks" / f"{stage}.ipynb"
     if not nb.is_file():
         raise FileNotFoundError(f"{nb}: no such stage notebook")
@@ -112,12 +117,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--log-output", action="store_true", help="stream cell output to the log")
     a = ap.parse_args(argv)
     try:
+        paths.check_name(a.crossing)
+        if a.clip is not None:
+            paths.check_name(a.clip, "clip")
         run_stage(a.stage, a.crossing, a.clip, a.params, Path(a.html) if a.html else None,
                   a.no_input, a.log_output)
-    except params_mod.ParamsError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except FileNotFoundError as exc:
+    except (params_mod.ParamsError, paths.InvalidName, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     return 0

@@ -7,8 +7,10 @@ crossing's processing.
 """
 from __future__ import annotations
 
+import html
 import json
 import math
+import re
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
@@ -25,6 +27,33 @@ STAGES = [
     ("60", "validate-simulation", False), ("70", "braking-events", False),
     ("80", "braking-statistics", False),
 ]
+
+
+def plain(text: Any) -> str:
+    """``text`` made safe to put into Markdown or HTML: shown exactly as typed, never run.
+
+    Free text from ``params/<crossing>.yaml`` (``description``, ``report.title``,
+    ``report.author``) reaches the rendered ``report.html`` through Markdown, which passes raw
+    HTML through; a ``<script>`` there would run when a reviewer opens the report. HTML special
+    characters are escaped (``html.escape``) and Markdown's inline markup characters are
+    backslash-escaped, so the reader sees the literal text.
+    """
+    s = html.escape("" if text is None else str(text), quote=False)
+    return re.sub(r"([\\`*_{}\[\]()#+!|~])", r"\\\1", s)
+
+
+def header_markdown(title: str, description: str, author: str, clips: Sequence[str],
+                    commit: str) -> str:
+    """Markdown of the report's heading: title, description, analyst, clips and git commit.
+
+    Every text from params goes through :func:`plain`.
+    """
+    out = f"## {plain(title)}\n\n"
+    if description:
+        out += f"{plain(description)}\n\n"
+    if author:
+        out += f"Analyst: {plain(author)}\n\n"
+    return out + f"Clips: {plain(', '.join(clips))}. Git commit: `{commit}`."
 
 
 def load_json(path: str | Path) -> dict | None:

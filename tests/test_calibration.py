@@ -1,4 +1,4 @@
-"""lib.calibration: fitting, validation, uncertainty, IO, picking helpers (issue 2)."""
+"""lib.calibration: fitting, validation, uncertainty, IO, picking helpers."""
 from __future__ import annotations
 
 import importlib.util
@@ -169,13 +169,13 @@ def test_params_key_errors(tmp_path):
     p.write_text("clips: [cam1]\ncalibration:\n  click_sigma_px: 0.5\n")
     with pytest.raises(P.ParamsError, match=r"bad.yaml.*missing required key.*crossing"):
         P.load(p)
-    p.write_text("crossing: x\ncalibration:\n  click_sigma: 0.5\n")
+    p.write_text("crossing: bad\ncalibration:\n  click_sigma: 0.5\n")
     with pytest.raises(P.ParamsError, match=r"bad.yaml: calibration.*click_sigma"):
         P.load(p)
-    p.write_text("crossing: x\ncalibration:\n  ransac_reproj_threshold_m: -1\n")
+    p.write_text("crossing: bad\ncalibration:\n  ransac_reproj_threshold_m: -1\n")
     with pytest.raises(P.ParamsError, match=r"calibration.ransac_reproj_threshold_m"):
         P.load(p)
-    p.write_text("crossing: x\n")
+    p.write_text("crossing: bad\n")
     d = P.load(p)["calibration"]
     assert d["click_sigma_px"] == 0.5 and d["methods"] == list(C.METHODS)
     assert set(d) == set(C.DEFAULTS)                     # schema and lib defaults agree

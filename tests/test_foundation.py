@@ -168,3 +168,13 @@ def test_stale_temp_of_a_killed_writer_is_removed(tmp_path):
     stale2.write_text("half")
     provenance.write_json(tmp_path / "a.json", {"x": 1})
     assert not stale2.exists()
+
+
+def test_a_copied_params_file_naming_another_crossing_is_an_error(tmp_path):
+    """params/B.yaml that still says ``crossing: A`` must not run on A's folders."""
+    f = write_yaml(tmp_path / "B.yaml", {"crossing": "A"})
+    for load in (params.load, params.for_notebook):
+        with pytest.raises(params.ParamsError) as ei:
+            load(f)
+        msg = str(ei.value)
+        assert "B.yaml" in msg and "'A'" in msg and "crossing: B" in msg

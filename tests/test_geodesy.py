@@ -1,4 +1,4 @@
-"""lib.geodesy: WGS84 / projected CRS <-> local frame (acceptance 3 of issue 2)."""
+"""lib.geodesy: WGS84 / projected CRS <-> local frame."""
 from __future__ import annotations
 
 import numpy as np

@@ -89,3 +89,31 @@ def test_slurm_profile_dry_run():
                         "--config", "crossings=demo"],
                        cwd=paths.ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+@pytest.mark.parametrize("name", ["../../tmp/x", "$(touch pwned)", "a b", "x;rm -rf y", "..", ""])
+def test_crossing_names_that_could_escape_data_or_reach_a_shell_are_refused(fake_root, name, capsys):
+    _stage_notebook(fake_root / "notebooks" / "00-echo.ipynb", "1")
+    assert pipeline.main(["00-echo", name]) == 2
+    assert "not allowed" in capsys.readouterr().err
+    assert not (fake_root / "pwned").exists() and not (fake_root / "data").exists()
+    with pytest.raises(paths.InvalidName):
+        paths.processed_dir(name)
+    assert pipeline.main(["00-echo", "x", "--clip", name]) == 2
+
+
+def test_stage_names_cannot_point_outside_notebooks(fake_root, capsys):
+    assert pipeline.main(["../../etc/x", "x"]) == 2
+    assert "not a stage notebook name" in capsys.readouterr().err
+
+
+def test_snakefile_refuses_a_crossing_name_with_shell_characters(tmp_path):
+    exe = shutil.which("snakemake", path=str(paths.ROOT / ".venv" / "bin")) or shutil.which("snakemake")
+    if exe is None:
+        pytest.skip("snakemake not installed")
+    marker = tmp_path / "pwned"
+    r = subprocess.run([exe, "--dry-run", "--nolock", "--quiet", "--cores", "1", "--config",
+                        f"crossings=$(touch {marker})"],
+                       cwd=paths.ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0 and "not allowed" in r.stdout + r.stderr
+    assert not marker.exists()

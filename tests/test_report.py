@@ -49,3 +49,15 @@ def test_report_summary_cli(data_root, capsys):
     assert report_summary.main(["x"]) == 0
     out = capsys.readouterr().out
     assert "mean_decel_ms2" in out and "report.html" in out and "not rendered yet" in out
+
+
+def test_params_text_is_escaped_in_the_report_heading():
+    import mistune
+
+    evil = 'Crossing <script>alert("x")</script> & *bold* [link](javascript:alert(1))'
+    md = R.header_markdown(evil, evil, "<img src=x onerror=alert(1)>", ["cam1"], "abc123")
+    rendered = mistune.html(md)
+    assert "<script" not in rendered and "<img" not in rendered and "<a " not in rendered
+    assert "<em>" not in rendered and "<strong>" not in rendered
+    # the reader sees the literal text
+    assert "&lt;script&gt;" in rendered and "*bold*" in rendered and "Analyst:" in rendered

@@ -1,5 +1,5 @@
-"""Tests of the synthetic crossing generator (lib.simulate), issue 3 acceptance 1-4 and 6,
-on small scenes (320x180, a few seconds)."""
+"""Tests of the synthetic crossing generator (lib.simulate), scene spec, render,
+truth and determinism on small scenes (320x180, a few seconds)."""
 from __future__ import annotations
 
 import copy
@@ -381,12 +381,12 @@ def test_bare_spec_writes_params_file(tmp_path):
     spec["duration_s"] = 0.4
     f = tmp_path / "t-bare.yaml"
     f.write_text(yaml.safe_dump(spec))
-    pf = tmp_path / "params" / "t-bare.yaml"
+    pf = tmp_path / "params" / f"{spec['name']}.yaml"
     simulate.simulate(f, tmp_path / "raw" / "t-bare", write_params=pf)
     from lib import params
 
     p = params.load(pf)
-    assert p["crossing"] == "t-small" or p["crossing"] == spec["name"]
+    assert p["crossing"] == spec["name"]
     assert p["clips"] == ["cam1"] and p["scene"]["seed"] == 5
     assert p["calibration"]["points_file"] == "calibration/points.csv"
 

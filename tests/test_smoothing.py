@@ -1,4 +1,4 @@
-"""Unit tests of lib.smoothing (issue 5, acceptance 3 and 5)."""
+"""Unit tests of lib.smoothing: every smoother against reference implementations and known signals."""
 from __future__ import annotations
 
 import warnings

@@ -1,4 +1,4 @@
-"""Unit tests of lib.trajectory and lib.validation (issue 5)."""
+"""Unit tests of lib.trajectory and lib.validation."""
 from __future__ import annotations
 
 import json
