@@ -469,3 +469,38 @@ def test_ml_more_accurate_than_world_error_fit_on_far_points():
             w, _ = C.apply_h(H, uv_true)
             err[m].append(np.sqrt(np.mean(np.sum((w - g) ** 2, axis=1))))
     assert np.mean(err["ml"]) < 0.95 * np.mean(err["lsq"])
+
+
+def test_swapped_lat_lon_is_an_error_not_a_wrong_scale():
+    """lat and lon exchanged fit exactly (8 free parameters) but mirror and stretch the road."""
+    df, _ = _synthetic()
+    f = LocalFrame.enu(50.0341, 15.7733, 220.0)
+    lat, lon, h = f.to_wgs84(df["x"], df["y"], 0.0)
+    good = C.validate_points(df[["point_id", "u", "v"]].assign(lat=lat, lon=lon, h=h), {})
+    chk = C.pinhole_check(C.fit(good, FAST).H, good[["u", "v"]].to_numpy(float))
+    assert not chk["mirrored"] and not chk["horizon_below"] and chk["anisotropy"] < 0.05
+    swapped = C.validate_points(df[["point_id", "u", "v"]].assign(lat=lon, lon=lat, h=h), {})
+    with pytest.raises(C.CalibrationError, match="mirrored.*swapped"):
+        C.fit(swapped, FAST)
+
+
+def test_stretched_or_upside_down_world_is_not_a_pinhole_camera():
+    df, _ = _synthetic()
+    uv = df[["u", "v"]].to_numpy(float)
+    # a local x/y frame may be left-handed (allowed) ...
+    mirrored = C.validate_points(df.assign(x=df["y"], y=df["x"]), {})
+    assert C.pinhole_check(C.fit(mirrored, FAST).H, uv)["mirrored"]
+    # ... but a road stretched 1.6 times along an oblique axis is no camera (a stretch along
+    # or across the viewing direction is another focal length and tilt, not detectable)
+    c, s = np.cos(np.pi / 4), np.sin(np.pi / 4)
+    a = df["x"] * c + df["y"] * s
+    b = -df["x"] * s + df["y"] * c
+    stretched = C.validate_points(df.assign(x=1.6 * a * c - b * s, y=1.6 * a * s + b * c), {})
+    chk = C.pinhole_check(C.fit(stretched, dict(FAST, max_anisotropy=0)).H, uv)
+    assert chk["anisotropy"] > 0.2
+    with pytest.raises(C.CalibrationError, match="stretches the road"):
+        C.fit(stretched, FAST)
+    # points given in reverse order against their clicks: the world seen upside down
+    flipped = C.validate_points(df.assign(u=df["u"].to_numpy()[::-1], v=df["v"].to_numpy()[::-1]), {})
+    with pytest.raises(C.CalibrationError):
+        C.fit(flipped, FAST)
