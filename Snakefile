@@ -44,7 +44,10 @@ def nb(c, stage, clip=None):
 
 def stage_cmd(stage, clip=False, extra=""):
     c = "--clip {wildcards.clip:q}" if clip else ""
-    return (f"{PY} -m lib.pipeline {stage} {{wildcards.c:q}} {c} {extra} > {{log:q}} 2>&1")
+    # the full output goes to the log; on failure the console gets the one-line cause (the
+    # log's last line, written by lib.pipeline) and the log's path
+    return (f"{PY} -m lib.pipeline {stage} {{wildcards.c:q}} {c} {extra} > {{log:q}} 2>&1 || "
+            f"{{{{ tail -n 1 {{log:q}} >&2; echo 'full log: '{{log:q}} >&2; exit 1; }}}}")
 
 
 wildcard_constraints:

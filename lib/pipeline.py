@@ -125,7 +125,26 @@ def main(argv: list[str] | None = None) -> int:
     except (params_mod.ParamsError, paths.InvalidName, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except Exception as exc:  # a failing cell: its exception is the one-line cause
+        import traceback
+
+        traceback.print_exc()
+        print(f"error: {failure_line(a.stage, a.crossing, a.clip, exc)}", file=sys.stderr)
+        return 1
     return 0
+
+
+def failure_line(stage: str, crossing: str, clip: str | None, exc: BaseException) -> str:
+    """One line saying which stage failed and why (the last line of the console message).
+
+    For a failing notebook cell (``papermill.PapermillExecutionError``) the cause is the cell's
+    exception (``ename: evalue``), e.g. ``CalibrationError: .../points.csv: ...``.
+    """
+    where = f"{stage} ({crossing}{'/' + clip if clip else ''})"
+    ename, evalue = getattr(exc, "ename", None), getattr(exc, "evalue", None)
+    cause = f"{ename}: {evalue}" if ename else f"{type(exc).__name__}: {exc}"
+    cause = " ".join(str(cause).split())
+    return f"{where} failed: {cause}"
 
 
 if __name__ == "__main__":

@@ -117,3 +117,12 @@ def test_snakefile_refuses_a_crossing_name_with_shell_characters(tmp_path):
                        cwd=paths.ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode != 0 and "not allowed" in r.stdout + r.stderr
     assert not marker.exists()
+
+
+def test_a_failing_stage_ends_with_its_one_line_cause(fake_root, capsys):
+    """The Snakefile shows the log's last line on the console when a stage fails."""
+    _stage_notebook(fake_root / "notebooks" / "00-fail.ipynb",
+                    "raise ValueError('points.csv: row 3: u is not a number')")
+    assert pipeline.main(["00-fail", "x", "--clip", "cam1"]) == 1
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last == "error: 00-fail (x/cam1) failed: ValueError: points.csv: row 3: u is not a number"
