@@ -26,7 +26,40 @@ PY = shlex.quote(sys.executable)
 
 
 def rel(p):
-    return str(Path(p).relative_to(paths.ROOT)) if Path(p).is_absolute() else str(p)
+    """A path for Snakemake: relative to the project root when inside it, else absolute (a
+    ``WORKBENCH_DATA`` elsewhere)."""
+    p = Path(p)
+    if not p.is_absolute():
+        return str(p)
+    try:
+        return str(p.relative_to(paths.ROOT))
+    except ValueError:
+        return str(p)
+
+
+# Path patterns of the DAG: every one comes from lib.paths (so WORKBENCH_DATA moves them all).
+C, CLIP = "{c}", "{clip}"
+
+
+def processed(name, c=C):
+    return rel(paths.processed_file(c, name))
+
+
+def interim_clip(kind, c=C, clip=CLIP):
+    return rel({"detections": paths.detections_file, "tracks": paths.tracks_file,
+                "kinematics": paths.kinematics_file}[kind](c, clip))
+
+
+def calibration(c=C):
+    return rel(paths.calibration_file(c))
+
+
+def nbout(stage, ext, clip=None, c=C):
+    return rel(paths.stage_notebook(c, stage, clip).with_suffix(ext))
+
+
+def logf(stage, clip=None, c=C):
+    return rel(paths.log_file(c, stage, clip))
 
 
 def section(name):
@@ -39,7 +72,7 @@ def clips(c):
 
 
 def nb(c, stage, clip=None):
-    return rel(paths.notebooks_out_dir(c) / (f"{stage}.{clip}.ipynb" if clip else f"{stage}.ipynb"))
+    return rel(paths.stage_notebook(c, stage, clip))
 
 
 def stage_cmd(stage, clip=False, extra=""):
@@ -71,7 +104,7 @@ def has_gnss(c):
 
 
 def final_targets(c):
-    out = [f"data/processed/{c}/report.html"]
+    out = [processed("report.html", c)]
     return out
 
 
@@ -91,7 +124,7 @@ for _c in CROSSINGS:
             output:
                 directory(rel(paths.raw_dir(_c))),
             log:
-                f"logs/{_c}/05-simulate-scene.log",
+                logf("05-simulate-scene", c=_c),
             params:
                 spec=rel(paths.params_file(_c)),
             shell:
@@ -114,10 +147,10 @@ rule simulate_scene_notebook:
         raw=lambda w: raw(w.c, paths.scene_file(w.c)),
         notebook="notebooks/05-simulate-scene.ipynb",
     output:
-        notebook="data/processed/{c}/notebooks/05-simulate-scene.ipynb",
-        html="data/processed/{c}/notebooks/05-simulate-scene.html",
+        notebook=nbout("05-simulate-scene", ".ipynb"),
+        html=nbout("05-simulate-scene", ".html"),
     log:
-        "logs/{c}/05-simulate-scene.notebook.log",
+        logf("05-simulate-scene.notebook"),
     params:
         scene=section("scene"),
     shell:
@@ -130,11 +163,11 @@ rule calibrate_camera:
         points=lambda w: raw(w.c, paths.raw_dir(w.c) / PARAMS[w.c]["calibration"]["points_file"]),
         notebook="notebooks/10-calibrate-camera.ipynb",
     output:
-        calibration="data/interim/{c}/calibration.json",
-        notebook="data/processed/{c}/notebooks/10-calibrate-camera.ipynb",
-        html="data/processed/{c}/notebooks/10-calibrate-camera.html",
+        calibration=calibration(),
+        notebook=nbout("10-calibrate-camera", ".ipynb"),
+        html=nbout("10-calibrate-camera", ".html"),
     log:
-        "logs/{c}/10-calibrate-camera.log",
+        logf("10-calibrate-camera"),
     params:
         section=section("calibration"),
     shell:
@@ -147,11 +180,11 @@ rule detect_vehicles:
         video=lambda w: raw(w.c, paths.video_file(w.c, w.clip)),
         notebook="notebooks/20-detect-vehicles.ipynb",
     output:
-        detections="data/interim/{c}/{clip}.detections.parquet",
-        notebook="data/processed/{c}/notebooks/20-detect-vehicles.{clip}.ipynb",
-        html="data/processed/{c}/notebooks/20-detect-vehicles.{clip}.html",
+        detections=interim_clip("detections"),
+        notebook=nbout("20-detect-vehicles", ".ipynb", CLIP),
+        html=nbout("20-detect-vehicles", ".html", CLIP),
     log:
-        "logs/{c}/20-detect-vehicles.{clip}.log",
+        logf("20-detect-vehicles", CLIP),
     params:
         section=section("detection"),
     threads: 2
@@ -162,15 +195,15 @@ rule detect_vehicles:
 # ---- 30 track-vehicles (per clip) ------------------------------------------------------------
 rule track_vehicles:
     input:
-        detections="data/interim/{c}/{clip}.detections.parquet",
+        detections=interim_clip("detections"),
         video=lambda w: raw(w.c, paths.video_file(w.c, w.clip)),
         notebook="notebooks/30-track-vehicles.ipynb",
     output:
-        tracks="data/interim/{c}/{clip}.tracks.parquet",
-        notebook="data/processed/{c}/notebooks/30-track-vehicles.{clip}.ipynb",
-        html="data/processed/{c}/notebooks/30-track-vehicles.{clip}.html",
+        tracks=interim_clip("tracks"),
+        notebook=nbout("30-track-vehicles", ".ipynb", CLIP),
+        html=nbout("30-track-vehicles", ".html", CLIP),
     log:
-        "logs/{c}/30-track-vehicles.{clip}.log",
+        logf("30-track-vehicles", CLIP),
     params:
         section=section("tracking"),
     threads: 2
@@ -181,15 +214,15 @@ rule track_vehicles:
 # ---- 40 trajectories (per clip) --------------------------------------------------------------
 rule trajectories:
     input:
-        calibration="data/interim/{c}/calibration.json",
-        tracks="data/interim/{c}/{clip}.tracks.parquet",
+        calibration=calibration(),
+        tracks=interim_clip("tracks"),
         notebook="notebooks/40-trajectories.ipynb",
     output:
-        kinematics="data/processed/{c}/{clip}.kinematics.parquet",
-        notebook="data/processed/{c}/notebooks/40-trajectories.{clip}.ipynb",
-        html="data/processed/{c}/notebooks/40-trajectories.{clip}.html",
+        kinematics=interim_clip("kinematics"),
+        notebook=nbout("40-trajectories", ".ipynb", CLIP),
+        html=nbout("40-trajectories", ".html", CLIP),
     log:
-        "logs/{c}/40-trajectories.{clip}.log",
+        logf("40-trajectories", CLIP),
     params:
         section=section("trajectory"),
     shell:
@@ -197,24 +230,24 @@ rule trajectories:
 
 
 def kinematics(w):
-    return [f"data/processed/{w.c}/{clip}.kinematics.parquet" for clip in clips(w.c)]
+    return [interim_clip("kinematics", w.c, clip) for clip in clips(w.c)]
 
 
 # ---- 45 smoothing-sweep (crossings with truth) -----------------------------------------------
 rule smoothing_sweep:
     input:
         kinematics=kinematics,
-        calibration="data/interim/{c}/calibration.json",
-        tracks=lambda w: [f"data/interim/{w.c}/{clip}.tracks.parquet" for clip in clips(w.c)],
+        calibration=calibration(),
+        tracks=lambda w: [interim_clip("tracks", w.c, clip) for clip in clips(w.c)],
         truth=lambda w: [raw(w.c, paths.truth_file(w.c, clip)) for clip in clips(w.c)],
         notebook="notebooks/45-smoothing-sweep.ipynb",
     output:
-        sweep="data/processed/{c}/smoothing_sweep.csv",
-        recommended="data/processed/{c}/smoothing.recommended.yaml",
-        notebook="data/processed/{c}/notebooks/45-smoothing-sweep.ipynb",
-        html="data/processed/{c}/notebooks/45-smoothing-sweep.html",
+        sweep=processed("smoothing_sweep.csv"),
+        recommended=processed("smoothing.recommended.yaml"),
+        notebook=nbout("45-smoothing-sweep", ".ipynb"),
+        html=nbout("45-smoothing-sweep", ".html"),
     log:
-        "logs/{c}/45-smoothing-sweep.log",
+        logf("45-smoothing-sweep"),
     params:
         section=section("sweep"),
         trajectory=section("trajectory"),
@@ -226,16 +259,16 @@ rule smoothing_sweep:
 # ---- 50 align-gnss (crossings with GNSS logs) ------------------------------------------------
 rule align_gnss:
     input:
-        calibration="data/interim/{c}/calibration.json",
+        calibration=calibration(),
         kinematics=kinematics,
         gnss=lambda w: raw(w.c, paths.gnss_dir(w.c)),
         notebook="notebooks/50-align-gnss.ipynb",
     output:
-        alignment="data/processed/{c}/gnss_alignment.json",
-        notebook="data/processed/{c}/notebooks/50-align-gnss.ipynb",
-        html="data/processed/{c}/notebooks/50-align-gnss.html",
+        alignment=processed("gnss_alignment.json"),
+        notebook=nbout("50-align-gnss", ".ipynb"),
+        html=nbout("50-align-gnss", ".html"),
     log:
-        "logs/{c}/50-align-gnss.log",
+        logf("50-align-gnss"),
     params:
         section=section("gnss"),
     shell:
@@ -246,16 +279,16 @@ rule align_gnss:
 rule validate_simulation:
     input:
         kinematics=kinematics,
-        calibration="data/interim/{c}/calibration.json",
-        tracks=lambda w: [f"data/interim/{w.c}/{clip}.tracks.parquet" for clip in clips(w.c)],
+        calibration=calibration(),
+        tracks=lambda w: [interim_clip("tracks", w.c, clip) for clip in clips(w.c)],
         truth=lambda w: [raw(w.c, paths.truth_file(w.c, clip)) for clip in clips(w.c)],
         notebook="notebooks/60-validate-simulation.ipynb",
     output:
-        validation="data/processed/{c}/validation.json",
-        notebook="data/processed/{c}/notebooks/60-validate-simulation.ipynb",
-        html="data/processed/{c}/notebooks/60-validate-simulation.html",
+        validation=processed("validation.json"),
+        notebook=nbout("60-validate-simulation", ".ipynb"),
+        html=nbout("60-validate-simulation", ".html"),
     log:
-        "logs/{c}/60-validate-simulation.log",
+        logf("60-validate-simulation"),
     params:
         section=section("validation"),
         trajectory=section("trajectory"),
@@ -267,16 +300,16 @@ rule validate_simulation:
 rule braking_events:
     input:
         kinematics=kinematics,
-        calibration="data/interim/{c}/calibration.json",
+        calibration=calibration(),
         notebook="notebooks/70-braking-events.ipynb",
     output:
-        events="data/processed/{c}/events.csv",
-        xlsx="data/processed/{c}/events.xlsx",
-        rejected="data/processed/{c}/events.rejected.csv",
-        notebook="data/processed/{c}/notebooks/70-braking-events.ipynb",
-        html="data/processed/{c}/notebooks/70-braking-events.html",
+        events=processed("events.csv"),
+        xlsx=processed("events.xlsx"),
+        rejected=processed("events.rejected.csv"),
+        notebook=nbout("70-braking-events", ".ipynb"),
+        html=nbout("70-braking-events", ".html"),
     log:
-        "logs/{c}/70-braking-events.log",
+        logf("70-braking-events"),
     params:
         section=section("events"),
     shell:
@@ -286,14 +319,14 @@ rule braking_events:
 # ---- 80 braking-statistics ---------------------------------------------------------------------
 rule braking_statistics:
     input:
-        events="data/processed/{c}/events.csv",
+        events=processed("events.csv"),
         notebook="notebooks/80-braking-statistics.ipynb",
     output:
-        summary="data/processed/{c}/summary.json",
-        notebook="data/processed/{c}/notebooks/80-braking-statistics.ipynb",
-        html="data/processed/{c}/notebooks/80-braking-statistics.html",
+        summary=processed("summary.json"),
+        notebook=nbout("80-braking-statistics", ".ipynb"),
+        html=nbout("80-braking-statistics", ".html"),
     log:
-        "logs/{c}/80-braking-statistics.log",
+        logf("80-braking-statistics"),
     params:
         section=section("stats"),
     shell:
@@ -304,20 +337,20 @@ rule braking_statistics:
 def report_inputs(w):
     c = w.c
     out = {
-        "calibration": f"data/interim/{c}/calibration.json",
-        "tracks": [f"data/interim/{c}/{clip}.tracks.parquet" for clip in clips(c)],
-        "events": f"data/processed/{c}/events.csv",
-        "summary": f"data/processed/{c}/summary.json",
+        "calibration": calibration(c),
+        "tracks": [interim_clip("tracks", c, clip) for clip in clips(c)],
+        "events": processed("events.csv", c),
+        "summary": processed("summary.json", c),
         "notebook": "notebooks/90-report.ipynb",
         "stages": [nb(c, "10-calibrate-camera")],
     }
     if PARAMS[c].get("scene"):
         out["simulate"] = nb(c, "05-simulate-scene")
     if has_truth(c):
-        out["validation"] = f"data/processed/{c}/validation.json"
-        out["sweep"] = f"data/processed/{c}/smoothing.recommended.yaml"
+        out["validation"] = processed("validation.json", c)
+        out["sweep"] = processed("smoothing.recommended.yaml", c)
     if has_gnss(c):
-        out["gnss"] = f"data/processed/{c}/gnss_alignment.json"
+        out["gnss"] = processed("gnss_alignment.json", c)
     return out
 
 
@@ -325,10 +358,10 @@ rule report:
     input:
         unpack(report_inputs),
     output:
-        report="data/processed/{c}/report.html",
-        notebook="data/processed/{c}/notebooks/90-report.ipynb",
+        report=processed("report.html"),
+        notebook=nbout("90-report", ".ipynb"),
     log:
-        "logs/{c}/90-report.log",
+        logf("90-report"),
     params:
         section=section("report"),
     shell:

@@ -30,6 +30,11 @@ ROOT: Path = Path(os.environ.get("WORKBENCH_ROOT", Path(__file__).resolve().pare
 NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]*$"
 
 
+#: Snakemake wildcards accepted in place of a name, so that the Snakefile builds its path patterns
+#: with these same functions (``paths.tracks_file("{c}", "{clip}")``).
+WILDCARDS = ("{c}", "{clip}")
+
+
 class InvalidName(ValueError):
     """A crossing or clip name that does not match :data:`NAME_PATTERN`."""
 
@@ -42,6 +47,8 @@ def check_name(name: str, what: str = "crossing") -> str:
     InvalidName
         Naming the value and the allowed characters.
     """
+    if name in WILDCARDS:
+        return name
     if not isinstance(name, str) or not re.match(NAME_PATTERN, name) or ".." in name:
         raise InvalidName(f"{what} name {name!r} is not allowed: use letters, digits, '_', '.' and "
                           "'-' only, starting with a letter or digit (it becomes a folder name)")
@@ -82,6 +89,21 @@ def processed_dir(crossing: str) -> Path:
 def notebooks_out_dir(crossing: str) -> Path:
     """``data/processed/<crossing>/notebooks``: executed and rendered stage notebooks."""
     return processed_dir(crossing) / "notebooks"
+
+
+def stage_notebook(crossing: str, stage: str, clip: str | None = None) -> Path:
+    """``data/processed/<crossing>/notebooks/<stage>[.<clip>].ipynb``: an executed stage
+    notebook (its HTML rendering is the same path with ``.html``)."""
+    name = f"{stage}.{check_name(clip, 'clip')}.ipynb" if clip else f"{stage}.ipynb"
+    return notebooks_out_dir(crossing) / name
+
+
+def log_file(crossing: str, stage: str, clip: str | None = None) -> Path:
+    """``logs/<crossing>/<stage>[.<clip>].log``: a stage's full output, under the project root
+    (or under ``$WORKBENCH_DATA/logs`` when the data live elsewhere)."""
+    name = f"{stage}.{check_name(clip, 'clip')}.log" if clip else f"{stage}.log"
+    base = ROOT / "logs" if data_dir() == ROOT / "data" else data_dir() / "logs"
+    return base / check_name(crossing) / name
 
 
 def figures_dir(crossing: str) -> Path:

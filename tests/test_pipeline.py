@@ -126,3 +126,22 @@ def test_a_failing_stage_ends_with_its_one_line_cause(fake_root, capsys):
     assert pipeline.main(["00-fail", "x", "--clip", "cam1"]) == 1
     last = capsys.readouterr().err.strip().splitlines()[-1]
     assert last == "error: 00-fail (x/cam1) failed: ValueError: points.csv: row 3: u is not a number"
+
+
+def test_workbench_data_moves_every_output_of_the_dag(tmp_path):
+    exe = shutil.which("snakemake", path=str(paths.ROOT / ".venv" / "bin")) or shutil.which("snakemake")
+    if exe is None:
+        pytest.skip("snakemake not installed")
+    import os
+
+    env = dict(os.environ, WORKBENCH_DATA=str(tmp_path))
+    r = subprocess.run([exe, "--dry-run", "--nolock", "--printshellcmds", "--cores", "1",
+                        "--config", "crossings=demo"],
+                       cwd=paths.ROOT, capture_output=True, text=True, timeout=120, env=env)
+    assert r.returncode == 0, r.stdout + r.stderr
+    outs = []
+    for line in r.stdout.splitlines():
+        if line.startswith(("    output:", "    log:")):
+            outs += [s.strip() for s in line.split(":", 1)[1].split(",")]
+    assert len(outs) > 30
+    assert all(o.startswith(str(tmp_path)) for o in outs), [o for o in outs if not o.startswith(str(tmp_path))]
