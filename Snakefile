@@ -10,6 +10,7 @@
 # the trajectory stage and what depends on it (rerun trigger "params").
 import json
 import shlex
+from types import SimpleNamespace
 from pathlib import Path
 
 from snakemake.utils import validate
@@ -77,10 +78,11 @@ def nb(c, stage, clip=None):
 
 def stage_cmd(stage, clip=False, extra=""):
     c = "--clip {wildcards.clip:q}" if clip else ""
-    # the full output goes to the log; on failure the console gets the one-line cause (the
-    # log's last line, written by lib.pipeline) and the log's path
-    return (f"{PY} -m lib.pipeline {stage} {{wildcards.c:q}} {c} {extra} > {{log:q}} 2>&1 || "
-            f"{{{{ tail -n 1 {{log:q}} >&2; echo 'full log: '{{log:q}} >&2; exit 1; }}}}")
+    return f"{PY} -m lib.pipeline {stage} {{wildcards.c:q}} {c} {extra} > {{log:q}} 2>&1" + ON_FAILURE
+
+
+# a failed job: the console gets the one-line cause (the log's last line) and the log's path
+ON_FAILURE = " || {{ tail -n 1 {log:q} >&2; echo 'full log: '{log:q} >&2; exit 1; }}"
 
 
 wildcard_constraints:
@@ -99,22 +101,47 @@ def has_gnss(c):
     scene = PARAMS[c].get("scene") or {}
     if any(v.get("gnss") for v in scene.get("vehicles", []) or []):
         return True
-    g = paths.gnss_dir(c)
-    return g.is_dir() and any(g.iterdir())
+    g = paths.gnss_dir(c)  # dotfiles (Snakemake's .snakemake_timestamp) are not logs
+    return g.is_dir() and any(f.is_file() and not f.name.startswith(".") for f in g.iterdir())
 
 
 def final_targets(c):
-    out = [processed("report.html", c)]
-    return out
+    """The report and every artefact it shows, all requested: Snakemake does not rebuild a
+    missing intermediate file when what is built from it is up to date, so a deleted
+    ``summary.json`` is rebuilt (and the report after it) only because it is a target."""
+    shown = []
+    for v in report_inputs(SimpleNamespace(c=c)).values():
+        shown += v if isinstance(v, list) else [v]
+    return [processed("report.html", c)] + [f for f in shown if not f.startswith("notebooks/")]
 
 
 rule all:
     input:
-        [final_targets(c) for c in CROSSINGS],
+        lambda w: [f for c in CROSSINGS for f in final_targets(c)],
 
 
 # ---- 05 simulate: only for synthetic crossings whose raw folder does not exist yet -------
 # data/raw/<c> is never written again once it exists (the rule is not even defined then).
+def raw_outputs(c):
+    """The raw files of a crossing that the stages read, each a declared input (an edited
+    ``points.csv`` reruns calibration and what follows): scene.yaml (synthetic), the control
+    points, and per clip the video, its timestamps (always for a synthetic crossing, else when
+    present) and the truth (synthetic). For a synthetic crossing they are the simulate rule's
+    outputs: the same set whether the folder exists yet or not."""
+    synthetic = bool(PARAMS[c].get("scene"))
+    out = {"points": paths.raw_dir(c) / PARAMS[c]["calibration"]["points_file"]}
+    if synthetic:
+        out["scene"] = paths.scene_file(c)
+    for clip in clips(c):
+        out[f"video:{clip}"] = paths.video_file(c, clip)
+        ts = paths.timestamps_file(c, clip)
+        if synthetic or ts.is_file():
+            out[f"timestamps:{clip}"] = ts
+        if synthetic:
+            out[f"truth:{clip}"] = paths.truth_file(c, clip)
+    return {k: rel(v) for k, v in out.items()}
+
+
 for _c in CROSSINGS:
     if PARAMS[_c].get("scene") and not paths.raw_dir(_c).exists():
 
@@ -122,29 +149,35 @@ for _c in CROSSINGS:
             name:
                 f"simulate_{_c.replace('-', '_').replace('.', '_')}"
             output:
-                directory(rel(paths.raw_dir(_c))),
+                *raw_outputs(_c).values(),
+                directory(rel(paths.gnss_dir(_c))),
             log:
                 logf("05-simulate-scene", c=_c),
             params:
                 spec=rel(paths.params_file(_c)),
+                out=rel(paths.raw_dir(_c)),
             shell:
-                f"{PY} -m lib.simulate {{params.spec:q}} --out {{output:q}} > {{log:q}} 2>&1"
+                (f"{PY} -m lib.simulate {{params.spec:q}} --out {{params.out:q}} > {{log:q}} 2>&1"
+                 + ON_FAILURE)
 
 
-def raw(c, p):
-    """A raw input path. For a synthetic crossing always the raw folder itself (the simulate
-    rule's output), whether it exists yet or not, so that the set of input files a job records
-    does not change between the run that renders the scene and later runs (otherwise a second
-    run would redo every stage: "set of input files has changed")."""
-    if PARAMS[c].get("scene"):
-        return rel(paths.raw_dir(c))
-    return rel(p)
+def raw(c, key):
+    """A raw input of the crossing (a key of :func:`raw_outputs`; ``gnss``: the GNSS folder)."""
+    if key == "gnss":
+        return rel(paths.gnss_dir(c))
+    return raw_outputs(c)[key]
+
+
+def clip_raw(w):
+    """Input function: the clip's video and, where declared, its timestamps."""
+    r = raw_outputs(w.c)
+    return [r[k] for k in (f"video:{w.clip}", f"timestamps:{w.clip}") if k in r]
 
 
 # ---- 05 simulate-scene notebook: a rendered frame, contact sheet and truth plots ----------
 rule simulate_scene_notebook:
     input:
-        raw=lambda w: raw(w.c, paths.scene_file(w.c)),
+        raw=lambda w: raw(w.c, "scene"),
         notebook="notebooks/05-simulate-scene.ipynb",
     output:
         notebook=nbout("05-simulate-scene", ".ipynb"),
@@ -160,7 +193,7 @@ rule simulate_scene_notebook:
 # ---- 10 calibrate-camera -------------------------------------------------------------------
 rule calibrate_camera:
     input:
-        points=lambda w: raw(w.c, paths.raw_dir(w.c) / PARAMS[w.c]["calibration"]["points_file"]),
+        points=lambda w: raw(w.c, "points"),
         notebook="notebooks/10-calibrate-camera.ipynb",
     output:
         calibration=calibration(),
@@ -177,7 +210,7 @@ rule calibrate_camera:
 # ---- 20 detect-vehicles (per clip) -----------------------------------------------------------
 rule detect_vehicles:
     input:
-        video=lambda w: raw(w.c, paths.video_file(w.c, w.clip)),
+        video=clip_raw,
         notebook="notebooks/20-detect-vehicles.ipynb",
     output:
         detections=interim_clip("detections"),
@@ -196,7 +229,7 @@ rule detect_vehicles:
 rule track_vehicles:
     input:
         detections=interim_clip("detections"),
-        video=lambda w: raw(w.c, paths.video_file(w.c, w.clip)),
+        video=clip_raw,
         notebook="notebooks/30-track-vehicles.ipynb",
     output:
         tracks=interim_clip("tracks"),
@@ -239,7 +272,7 @@ rule smoothing_sweep:
         kinematics=kinematics,
         calibration=calibration(),
         tracks=lambda w: [interim_clip("tracks", w.c, clip) for clip in clips(w.c)],
-        truth=lambda w: [raw(w.c, paths.truth_file(w.c, clip)) for clip in clips(w.c)],
+        truth=lambda w: [raw(w.c, f"truth:{clip}") for clip in clips(w.c)],
         notebook="notebooks/45-smoothing-sweep.ipynb",
     output:
         sweep=processed("smoothing_sweep.csv"),
@@ -261,7 +294,7 @@ rule align_gnss:
     input:
         calibration=calibration(),
         kinematics=kinematics,
-        gnss=lambda w: raw(w.c, paths.gnss_dir(w.c)),
+        gnss=lambda w: raw(w.c, "gnss"),
         notebook="notebooks/50-align-gnss.ipynb",
     output:
         alignment=processed("gnss_alignment.json"),
@@ -281,7 +314,7 @@ rule validate_simulation:
         kinematics=kinematics,
         calibration=calibration(),
         tracks=lambda w: [interim_clip("tracks", w.c, clip) for clip in clips(w.c)],
-        truth=lambda w: [raw(w.c, paths.truth_file(w.c, clip)) for clip in clips(w.c)],
+        truth=lambda w: [raw(w.c, f"truth:{clip}") for clip in clips(w.c)],
         notebook="notebooks/60-validate-simulation.ipynb",
     output:
         validation=processed("validation.json"),

@@ -375,8 +375,10 @@ def simulate(spec: dict | str | os.PathLike, out: str | os.PathLike | None = Non
     name = sc.spec["name"]
     raw_spec["name"] = name
     out = Path(out) if out is not None else paths.raw_dir(name)
-    if out.is_dir() and not any(out.iterdir()):
-        out.rmdir()  # an empty folder (e.g. pre-created by a workflow) holds no raw data
+    if out.is_dir() and not any(f.is_file() or f.is_symlink() for f in out.rglob("*")):
+        # a folder holding no file (e.g. the output folders Snakemake creates before the
+        # simulate rule runs) holds no raw data
+        shutil.rmtree(out)
     if out.exists() and not force:
         raise FileExistsError(f"{out}: raw folder exists; raw data is immutable (use --force "
                               "to replace it)")
