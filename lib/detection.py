@@ -307,24 +307,37 @@ def merge_contained(boxes: np.ndarray, scores: np.ndarray, frac: float
     return b[alive], sc[alive]
 
 
-def modal_background(frames: np.ndarray, tol: float = 12.0, block: int = 64) -> np.ndarray:
+def modal_background(frames: np.ndarray, tol: float = 12.0, block: int = 64,
+                     early_weight: float = 1.0) -> np.ndarray:
     """Per-pixel most frequent appearance of a stack of frames: the background where vehicles
     stand for a large share of the time.
 
-    For each pixel the sample with the most other samples within ``tol`` levels of it in every
-    colour channel is the mode; the background is the mean colour of the samples within
-    ``tol`` of it. A road pixel shows the same grey whenever it is free; the vehicles
-    standing on it one after another (a queue at a stop line) differ from each other, so the
-    road is the mode even when it is covered most of the time, where the median takes a car.
+    For each pixel the sample ``i`` with the largest weighted count of samples within ``tol``
+    levels of it in every colour channel,
+
+    .. math::  i^* = \\arg\\max_i \\sum_j w_j [\\max_c |f_{ic} - f_{jc}| \\le tol],
+               \\qquad w_j = e + (1 - e) \\frac{j}{N - 1},                              (1)
+
+    is the mode (``e`` = ``early_weight``: the first frame counts ``e`` times the last); the
+    background is the mean colour of the samples within ``tol`` of it. A road pixel shows the
+    same grey whenever it is free; the vehicles standing on it one after another (a queue at a
+    stop line) differ from each other, so the road is the mode even when it is covered most of
+    the time, where the median takes a car. One vehicle that arrives and then stands for the
+    rest of a short window covers its pixels as long as the road did before it; ``e > 1``
+    settles that tie for what was there first (with ``e = 2`` the road wins while the vehicle
+    stands for less than about 58 % of the window).
 
     Parameters
     ----------
     frames : (N, H, W, 3) uint8 array
+        In time order.
     tol : float
         Per-channel tolerance (8-bit levels) of "the same appearance"; raising it merges a
         vehicle whose colour is close to the road's into the road.
     block : int
         Rows processed at once (memory: N^2 x block x W comparisons).
+    early_weight : float
+        Weight of the first frame relative to the last, ``e >= 1`` (linear in between).
 
     Returns
     -------
@@ -332,6 +345,7 @@ def modal_background(frames: np.ndarray, tol: float = 12.0, block: int = 64) -> 
     """
     f = np.asarray(frames)
     n, h, w = f.shape[:3]
+    wt = np.linspace(float(early_weight), 1.0, n) if n > 1 else np.ones(1)
     fi = f.astype(np.int16)
     out = np.empty((h, w, 3), np.uint8)
     for r0 in range(0, h, block):
@@ -339,7 +353,7 @@ def modal_background(frames: np.ndarray, tol: float = 12.0, block: int = 64) -> 
         near = np.ones((n, n) + g.shape[1:3], dtype=bool)             # (N, N, b, W)
         for c in range(3):
             near &= np.abs(g[:, None, ..., c] - g[None, :, ..., c]) <= tol
-        best = near.sum(axis=1).argmax(axis=0)                        # (b, W)
+        best = np.tensordot(wt, near, axes=([0], [1])).argmax(axis=0)  # (b, W), eq. (1)
         sel = np.take_along_axis(near, best[None, None], axis=0)[0]   # (N, b, W)
         col = f[:, r0:r0 + block].astype(np.float32)
         cnt = np.maximum(sel.sum(axis=0), 1)[..., None]
@@ -415,7 +429,8 @@ class Mog2Detector(Detector):
                                  f"the median background, got {len(prepared)}")
         stack = np.stack(prepared)
         if self.m["init_background_method"] == "mode":
-            med = modal_background(stack, float(self.m["init_background_tol"]))
+            med = modal_background(stack, float(self.m["init_background_tol"]),
+                                   early_weight=float(self.m["init_background_early_weight"]))
         else:
             med = np.median(stack, axis=0).astype(np.uint8)
         hist = int(self.m.get("history", 200))

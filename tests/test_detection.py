@@ -431,3 +431,27 @@ def test_modal_background_takes_the_road_under_a_queue():
     assert np.abs(mode.astype(float) - 95).max() < 6           # the mode is road everywhere
     det = detection.make_detector({"backend": "mog2", "mog2": {"max_width_px": 0}})
     assert det.m["init_background_method"] == "mode"
+
+
+def test_modal_background_keeps_a_car_that_arrives_and_stands_foreground():
+    """One car arrives at 45 % of the window and stands to its end: the plain mode takes the
+    car (it covers its pixels as long as the road did), the early-weighted mode the road."""
+    import numpy as np
+    from lib import detection
+
+    rng = np.random.default_rng(5)
+    h, w, n = 30, 40, 40
+    road = np.full((h, w, 3), 95, np.uint8)
+    frames = []
+    for k in range(n):
+        img = road.copy()
+        if k >= 18:
+            img[8:22, 10:30] = (40, 40, 190)
+        frames.append(np.clip(img + rng.normal(0, 2, img.shape), 0, 255).astype(np.uint8))
+    stack = np.stack(frames)
+    flat = detection.modal_background(stack, tol=12)
+    early = detection.modal_background(stack, tol=12, early_weight=2.0)
+    assert np.abs(flat[15, 20].astype(float) - (40, 40, 190)).max() < 6      # the car
+    assert np.abs(early.astype(float) - 95).max() < 6                          # the road
+    det = detection.make_detector({"backend": "mog2", "mog2": {"max_width_px": 0}})
+    assert det.m["init_background_early_weight"] == 2.0
