@@ -86,8 +86,8 @@ ON_FAILURE = " || {{ tail -n 1 {log:q} >&2; echo 'full log: '{log:q} >&2; exit 1
 
 
 wildcard_constraints:
-    c=r"[A-Za-z0-9_.-]+",
-    clip=r"[A-Za-z0-9_-]+",
+    c=paths.NAME_PATTERN.strip("^$"),
+    clip=paths.CLIP_PATTERN.strip("^$"),
 
 
 def has_truth(c):
@@ -137,8 +137,9 @@ def raw_outputs(c):
         ts = paths.timestamps_file(c, clip)
         if synthetic or ts.is_file():
             out[f"timestamps:{clip}"] = ts
-        if synthetic:
-            out[f"truth:{clip}"] = paths.truth_file(c, clip)
+        tr = paths.truth_file(c, clip)
+        if synthetic or tr.is_file():
+            out[f"truth:{clip}"] = tr
     return {k: rel(v) for k, v in out.items()}
 
 
@@ -165,6 +166,8 @@ def raw(c, key):
     """A raw input of the crossing (a key of :func:`raw_outputs`; ``gnss``: the GNSS folder)."""
     if key == "gnss":
         return rel(paths.gnss_dir(c))
+    if key.startswith("truth:") and key not in raw_outputs(c):
+        return rel(paths.truth_file(c, key.split(":", 1)[1]))  # missing: Snakemake names it
     return raw_outputs(c)[key]
 
 
@@ -397,5 +400,6 @@ rule report:
         logf("90-report"),
     params:
         section=section("report"),
+        description=lambda w: PARAMS[w.c].get("description", ""),
     shell:
         stage_cmd("90-report", extra="--no-input --html {output.report:q}")

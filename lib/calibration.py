@@ -1092,7 +1092,7 @@ class Calibration:
 
     # -- IO -------------------------------------------------------------------------------
     def to_dict(self) -> dict:
-        """The ``calibration.json`` content (contract in DESIGN/contract)."""
+        """The ``calibration.json`` content (contract in docs/architecture.md)."""
         unc = dict(self.uncertainty)
         if self.H_samples is not None:
             unc["H_samples"] = self.H_samples.reshape(len(self.H_samples), 9).tolist()

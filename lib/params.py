@@ -47,9 +47,9 @@ def section_schema(name: str) -> dict:
 def schema() -> dict:
     """The full params schema: top-level keys plus every section schema."""
     props: dict[str, Any] = {
-        "crossing": {"type": "string", "pattern": r"^[A-Za-z0-9_.-]+$",
+        "crossing": {"type": "string", "pattern": paths.NAME_PATTERN,
                      "description": "crossing / scene name; selects data/raw/<crossing>"},
-        "clips": {"type": "array", "items": {"type": "string", "pattern": r"^[A-Za-z0-9_.-]+$"},
+        "clips": {"type": "array", "items": {"type": "string", "pattern": paths.CLIP_PATTERN},
                   "default": ["cam1"],
                   "description": "video clip stems under data/raw/<crossing>/videos"},
         "description": {"type": "string", "default": ""},

@@ -1,7 +1,7 @@
 """Project root and the location of every artefact of a crossing.
 
 All other modules and notebooks build artefact paths through these functions, never by
-string concatenation, so that the file contracts of ``DESIGN.md`` live in one place.
+string concatenation, so that the file contracts of ``docs/architecture.md`` live in one place.
 
 Layout (``<c>`` = crossing or scene name, ``<clip>`` = video clip stem)::
 
@@ -28,6 +28,8 @@ ROOT: Path = Path(os.environ.get("WORKBENCH_ROOT", Path(__file__).resolve().pare
 #: becomes a folder and a file name and is passed to Snakemake rules, so nothing else (no ``/``,
 #: ``..``, spaces or shell characters) is accepted.
 NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]*$"
+#: Clip names: the same without ``.`` (a clip stem sits between dots in ``<stage>.<clip>.ipynb``).
+CLIP_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_-]*$"
 
 
 #: Snakemake wildcards accepted in place of a name, so that the Snakefile builds its path patterns
@@ -49,9 +51,11 @@ def check_name(name: str, what: str = "crossing") -> str:
     """
     if name in WILDCARDS:
         return name
-    if not isinstance(name, str) or not re.match(NAME_PATTERN, name) or ".." in name:
-        raise InvalidName(f"{what} name {name!r} is not allowed: use letters, digits, '_', '.' and "
-                          "'-' only, starting with a letter or digit (it becomes a folder name)")
+    pattern = CLIP_PATTERN if what == "clip" else NAME_PATTERN
+    if not isinstance(name, str) or not re.match(pattern, name) or ".." in name:
+        allowed = "'_' and '-'" if what == "clip" else "'_', '.' and '-'"
+        raise InvalidName(f"{what} name {name!r} is not allowed: use letters, digits, {allowed} "
+                          "only, starting with a letter or digit (it becomes a folder name)")
     return name
 
 
