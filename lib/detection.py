@@ -324,8 +324,12 @@ def modal_background(frames: np.ndarray, tol: float = 12.0, block: int = 64,
     stop line) differ from each other, so the road is the mode even when it is covered most of
     the time, where the median takes a car. One vehicle that arrives and then stands for the
     rest of a short window covers its pixels as long as the road did before it; ``e > 1``
-    settles that tie for what was there first (with ``e = 2`` the road wins while the vehicle
-    stands for less than about 58 % of the window).
+    settles that tie for what was there first: the road wins while the vehicle stands for less
+    than a share ``1 - q`` of the window, ``q`` the root of ``(e - 1) q^2 - 2 e q + (e + 1) / 2 = 0``
+    in (0, 1) (58 % at ``e = 2``, 64 % at ``e = 4``, where the road is free all the time before).
+    Road time lost to other passing vehicles lowers that share; the price is symmetric: a
+    vehicle standing at the window's start for more than ``q`` of it (36 % at ``e = 4``)
+    becomes background (a ghost once it leaves).
 
     Parameters
     ----------

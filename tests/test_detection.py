@@ -454,4 +454,4 @@ def test_modal_background_keeps_a_car_that_arrives_and_stands_foreground():
     assert np.abs(flat[15, 20].astype(float) - (40, 40, 190)).max() < 6      # the car
     assert np.abs(early.astype(float) - 95).max() < 6                          # the road
     det = detection.make_detector({"backend": "mog2", "mog2": {"max_width_px": 0}})
-    assert det.m["init_background_early_weight"] == 2.0
+    assert det.m["init_background_early_weight"] == 4.0
