@@ -5,7 +5,7 @@ clip stems under ``data/raw/<crossing>/videos``), an optional ``scene`` (simulat
 synthetic crossings only) and one section per stage (``calibration``, ``detection``, ...).
 
 Each section's JSON Schema lives in ``lib/schemas/<section>.json`` (owned by the stage's module);
-:data:`SECTIONS` lists them. Validation reports every problem with its key path and the file,
+:func:`available_sections` lists them. Validation reports every problem with its key path and the file,
 e.g. ``params/demo.yaml: calibration.click_sigma_px: -1 is less than the minimum of 0``; unknown
 keys are errors (``additionalProperties: false``), missing optional keys take the schema
 ``default``.

@@ -16,7 +16,8 @@ Parameters that mean time are in seconds (``max_age_s``, ``n_init_s``) and are c
 frames with the clip's real median frame interval.
 
 Stored rows (``<clip>.tracks.parquet``: ``frame, t, track_id, class, score, x1, y1, x2, y2,
-matched, split``):
+matched, split, edges``; ``edges`` is the bitmask of box edges that were measured, not cut by
+the frame border or a split: x1 = 1, y1 = 2, x2 = 4, y2 = 8, see :func:`edges_mask`):
 
 * ``matched=True``: the box is the *detection* matched to the track at that frame (exactly the
   detector's box; later stages measure from it). Frames a track spent tentative, before it was

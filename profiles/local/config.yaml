@@ -1,4 +1,5 @@
-# Default local profile: resume interrupted runs, keep going on independent crossings.
+# Default local profile: resume interrupted runs; stop at the first failed job (keep-going: true
+# would go on with the independent crossings).
 cores: 2
 rerun-incomplete: true
 keep-going: false
