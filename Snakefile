@@ -72,10 +72,6 @@ def clips(c):
     return PARAMS[c]["clips"]
 
 
-def nb(c, stage, clip=None):
-    return rel(paths.stage_notebook(c, stage, clip))
-
-
 def stage_cmd(stage, clip=False, extra=""):
     c = "--clip {wildcards.clip:q}" if clip else ""
     return f"{PY} -m lib.pipeline {stage} {{wildcards.c:q}} {c} {extra} > {{log:q}} 2>&1" + ON_FAILURE
@@ -378,10 +374,10 @@ def report_inputs(w):
         "events": processed("events.csv", c),
         "summary": processed("summary.json", c),
         "notebook": "notebooks/90-report.ipynb",
-        "stages": [nb(c, "10-calibrate-camera")],
+        "stages": [nbout("10-calibrate-camera", ".ipynb", c=c)],
     }
     if PARAMS[c].get("scene"):
-        out["simulate"] = nb(c, "05-simulate-scene")
+        out["simulate"] = nbout("05-simulate-scene", ".ipynb", c=c)
     if has_truth(c):
         out["validation"] = processed("validation.json", c)
         out["sweep"] = processed("smoothing.recommended.yaml", c)

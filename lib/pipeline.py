@@ -39,8 +39,7 @@ def notebook_source(stage: str) -> Path:
 
 def executed_notebook(crossing: str, stage: str, clip: str | None = None) -> Path:
     """Where the executed copy of a stage notebook goes."""
-    name = f"{stage}.{clip}.ipynb" if clip else f"{stage}.ipynb"
-    return paths.notebooks_out_dir(crossing) / name
+    return paths.stage_notebook(crossing, stage, clip)
 
 
 def injected_parameters(crossing: str, clip: str | None = None,

@@ -286,15 +286,13 @@ def provenance_tables(crossing: str, clips: Sequence[str], hash_raw: bool = True
 
 def stage_notebooks(crossing: str, clips: Sequence[str]) -> pd.DataFrame:
     """The executed stage notebooks of the crossing (``.ipynb`` / ``.html``) that exist."""
-    d = paths.notebooks_out_dir(crossing)
     rows = []
     for nn, name, per_clip in STAGES:
-        stems = [f"{nn}-{name}.{c}" for c in clips] if per_clip else [f"{nn}-{name}"]
-        for s in stems:
-            for ext in (".html", ".ipynb"):
-                p = d / f"{s}{ext}"
+        for clip in (clips if per_clip else [None]):
+            nb = paths.stage_notebook(crossing, f"{nn}-{name}", clip)
+            for p in (nb.with_suffix(".html"), nb):
                 if p.is_file():
-                    rows.append({"stage": s, "file": rel(p)})
+                    rows.append({"stage": nb.stem, "file": rel(p)})
     return pd.DataFrame(rows, columns=["stage", "file"])
 
 
