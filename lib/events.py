@@ -308,7 +308,7 @@ def analyse_candidate(g: Mapping[str, np.ndarray], i_high: int, i_stop: int, w0:
     row, fails, k = _threshold_limits(g, i_high, i_stop, w0, prm)
     if fails and fails[0][0] == "no_onset":
         return row, fails
-    method = (prm.get("phase") or {}).get("method", "fit")
+    method = prm["phase"]["method"]
     if method == "fit":
         fit_fail = _fit_limits(g, row, w0, i_stop, prm, sigma)
         if fit_fail:
@@ -427,13 +427,13 @@ def fit_window(g, t_on0: float, t_stop0: float, w0: int, prm: Mapping) -> np.nda
     estimate (not before sample ``w0``) to ``phase.post_s`` after the first standstill
     estimate, ending ``phase.go_margin_s`` before the smoothed speed rises above ``v_stop_ms``
     again (the vehicle drives off: the model has no departure)."""
-    ph = prm.get("phase") or {}
+    ph = prm["phase"]
     t, v = g["t"], g["v"]
-    t_a = max(float(t[w0]), t_on0 - float(ph.get("pre_s", 2.0)))
-    t_b = t_stop0 + float(ph.get("post_s", 1.5))
+    t_a = max(float(t[w0]), t_on0 - float(ph["pre_s"]))
+    t_b = t_stop0 + float(ph["post_s"])
     after = np.flatnonzero((t > t_stop0) & (v > float(prm["v_stop_ms"])))
     if after.size:
-        t_b = min(t_b, max(float(t[after[0]]) - float(ph.get("go_margin_s", 0.3)),
+        t_b = min(t_b, max(float(t[after[0]]) - float(ph["go_margin_s"]),
                            t_stop0 + 0.1))
     m = (t >= t_a - 1e-9) & (t <= t_b + 1e-9)
     if "matched" in g:
@@ -444,15 +444,15 @@ def fit_window(g, t_on0: float, t_stop0: float, w0: int, prm: Mapping) -> np.nda
 def phase_problem(g, row, w0, prm, sigma) -> tuple[dict | None, tuple[str, str] | None]:
     """The data of one candidate's phase-model fit: raw along-track positions, their sigmas
     and starting values over :func:`fit_window`, or a failed check (``fit``)."""
-    ph = prm.get("phase") or {}
+    ph = prm["phase"]
     t, v = g["t"], g["v"]
     d0 = float(row.get("developed_decel_ms2") or 3.0)
     t_on0 = float(row["t_onset_s"])
     t_stop0 = float(row["t_stop_s"]) + float(prm["v_stop_ms"]) / max(d0, 0.5)
     m = fit_window(g, t_on0, t_stop0, w0, prm)
-    if m.sum() < int(ph.get("min_samples", 12)):
+    if m.sum() < int(ph["min_samples"]):
         return None, ("fit", f"{int(m.sum())} raw samples between {t_on0 - 2:.2f} and "
-                      f"{t_stop0:.2f} s (phase.min_samples = {ph.get('min_samples', 12)})")
+                      f"{t_stop0:.2f} s (phase.min_samples = {ph['min_samples']})")
     sraw = along_track_raw(g)
     return {"t": t[m], "s": sraw[m], "sigma": None if sigma is None else sigma[m],
             "init": {"v0": _interp(t_on0 - 0.3, t, v), "t_on": t_on0, "D": max(d0, 0.5)},
@@ -462,16 +462,16 @@ def phase_problem(g, row, w0, prm, sigma) -> tuple[dict | None, tuple[str, str] 
 def _standstill_check(prob: dict, t_stop: float, prm) -> tuple[str, str] | None:
     """The model stands still after ``t_stop``: the raw positions there must not keep
     moving (slope's lower 2-sigma bound below ``phase.max_creep_ms``)."""
-    ph = prm.get("phase") or {}
+    ph = prm["phase"]
     after = prob["t"] > t_stop + 0.1
     if after.sum() < 5:
         return None
     slope, cov = np.polyfit(prob["t"][after], prob["s"][after], 1, cov=True)
     creep = float(slope[0]) - 2.0 * float(np.sqrt(max(cov[0, 0], 0.0)))
-    if creep > float(ph.get("max_creep_ms", 0.3)):
+    if creep > float(ph["max_creep_ms"]):
         return ("no_standstill", f"raw positions keep moving at {slope[0]:.2f} m/s after the "
                 f"fitted standstill at {t_stop:.2f} s (phase.max_creep_ms = "
-                f"{ph.get('max_creep_ms', 0.3)})")
+                f"{ph['max_creep_ms']})")
     return None
 
 
@@ -479,15 +479,15 @@ def _consistency_check(row: Mapping, q: Mapping, prm) -> tuple[str, str] | None:
     """The model's limits must agree with the threshold limits of the smoothed series to
     within ``phase.max_shift_s`` (or a third of the braking phase): a model far from them fits
     a different manoeuvre (two vehicles in one track, a window cut by a gap)."""
-    ph = prm.get("phase") or {}
+    ph = prm["phase"]
     d0 = float(row["t_stop_s"]) - float(row["t_onset_s"])
-    tol = max(float(ph.get("max_shift_s", 1.0)), d0 / 3)
+    tol = max(float(ph["max_shift_s"]), d0 / 3)
     t_stop0 = float(row["t_stop_s"]) + float(prm["v_stop_ms"]) / max(
         float(row.get("developed_decel_ms2") or 3.0), 0.5)
     for name, a, b in (("onset", q["t_onset_s"], row["t_onset_s"]), ("stop", q["t_stop_s"], t_stop0)):
         if not abs(float(a) - float(b)) <= tol:
             return ("fit", f"phase model {name} {float(a):.2f} s is {float(a) - float(b):+.2f} s "
-                    f"from the smoothed series' (phase.max_shift_s = {ph.get('max_shift_s', 1.0)})")
+                    f"from the smoothed series' (phase.max_shift_s = {ph['max_shift_s']})")
     return None
 
 
@@ -514,13 +514,13 @@ def _fit_limits(g, row, w0, i_stop, prm, sigma) -> tuple[str, str] | None:
     into ``row``. Returns a failed check (``fit``, ``no_standstill``) or None."""
     from . import phase
 
-    ph = prm.get("phase") or {}
+    ph = prm["phase"]
     prob, fail = phase_problem(g, row, w0, prm, sigma)
     if fail:
         return fail
     f = phase.fit_phase(prob["t"], prob["s"], prob["sigma"], prob["init"],
-                        variants=tuple(ph.get("variants", phase.VARIANTS)),
-                        penalty=float(ph.get("penalty", 2.0)))
+                        variants=tuple(ph["variants"]),
+                        penalty=float(ph["penalty"]))
     if not f.ok:
         return ("fit", f"phase model: {f.message}")
     q = f.quantities()
@@ -544,7 +544,7 @@ def _pooled_limits(items: list, prm: Mapping) -> None:
         it["prof"] = phase.profile(it["prob"]["t"], it["prob"]["s"], it["prob"]["sigma"],
                                    it["prob"]["init"])
     w = phase.population([it["prof"] for it in items],
-                         alpha_step=float((prm.get("phase") or {}).get("step_prior", 1.0)))
+                         alpha_step=float(prm["phase"]["step_prior"]))
     for it in items:
         pr = it["prof"]
         if not pr.ok:
@@ -720,7 +720,7 @@ def detect_events(kin: pd.DataFrame, prm: Mapping | None = None, region: np.ndar
                 f"(samples span x {np.nanmin(xy[:, 0]):.1f}..{np.nanmax(xy[:, 0]):.1f}, "
                 f"y {np.nanmin(xy[:, 1]):.1f}..{np.nanmax(xy[:, 1]):.1f} m)")
     events, rejected, items = [], [], []
-    pooled = p["phase"]["method"] == "fit" and bool(p["phase"].get("pooled", True))
+    pooled = p["phase"]["method"] == "fit" and bool(p["phase"]["pooled"])
     for tid, df in kin.groupby("track_id", sort=True):
         df = df.sort_values("t", kind="stable")
         g = {c: df[c].to_numpy() for c in df.columns if c in
