@@ -5,18 +5,21 @@
 #   snakemake --cores 2 --config crossings=demo               # one crossing
 #   snakemake --cores 4 --config crossings=demo,sim-brake4-60 # several, in parallel
 #
-# Rules do not take params/<c>.yaml as a file input: they take the params *section* they
-# read as a Snakemake `params:` value, so that editing, say, trajectory.smoother reruns only
-# the trajectory stage and what depends on it (rerun trigger "params").
+# Each rule's named input and output files come from lib.stages (every path from lib.paths, so
+# WORKBENCH_DATA moves the whole DAG); the rule hands its {input} / {output} to lib.pipeline,
+# which injects them, with the crossing name and the stage's validated sections, into the
+# notebook. Rules do not take params/<c>.yaml as a file input: they take the params *sections*
+# their stage reads as a Snakemake `params:` value, so that editing, say,
+# trajectory.smoother reruns only the trajectory stage and what depends on it (rerun trigger
+# "params").
 import json
 import shlex
-from types import SimpleNamespace
 from pathlib import Path
 
 from snakemake.utils import validate
 
 from lib import params as P
-from lib import paths
+from lib import paths, stages
 
 validate(config, "workflow/config.schema.json")
 _cr = config.get("crossings", ["demo"])
@@ -38,43 +41,43 @@ def rel(p):
         return str(p)
 
 
-# Path patterns of the DAG: every one comes from lib.paths (so WORKBENCH_DATA moves them all).
 C, CLIP = "{c}", "{clip}"
 
 
-def processed(name, c=C):
-    return rel(paths.processed_file(c, name))
+def rel_any(v):
+    return [rel(p) for p in v] if isinstance(v, (list, tuple)) else rel(v)
 
 
-def interim_clip(kind, c=C, clip=CLIP):
-    return rel({"detections": paths.detections_file, "tracks": paths.tracks_file,
-                "kinematics": paths.kinematics_file}[kind](c, clip))
+def stage_in(stage):
+    """Input function: the stage's named inputs for the wildcards (lib.stages.inputs)."""
+    return lambda w: {k: rel_any(v) for k, v in
+                      stages.inputs(stage, w.c, w.get("clip"), PARAMS[w.c]).items()}
 
 
-def calibration(c=C):
-    return rel(paths.calibration_file(c))
-
-
-def nbout(stage, ext, clip=None, c=C):
-    return rel(paths.stage_notebook(c, stage, clip).with_suffix(ext))
+def stage_out(stage):
+    """The stage's named output patterns (lib.stages.outputs with the wildcards as names)."""
+    return {k: rel(v) for k, v in
+            stages.outputs(stage, C, CLIP if stages.stage(stage).per_clip else None).items()}
 
 
 def logf(stage, clip=None, c=C):
     return rel(paths.log_file(c, stage, clip))
 
 
-def section(name):
-    """Snakemake params value: the JSON of one params section of the crossing."""
-    return lambda w: json.dumps(PARAMS[w.c].get(name), sort_keys=True)
+def sections(stage):
+    """Snakemake params value: the JSON of the params sections (and keys) the stage reads."""
+    return lambda w: json.dumps(stages.stage(stage).reads(PARAMS[w.c]), sort_keys=True)
 
 
-def clips(c):
-    return PARAMS[c]["clips"]
+def io_json(w, input, output):
+    """Snakemake params value: the rule's named files, handed to the notebook."""
+    return json.dumps({"input": dict(input.items()), "output": dict(output.items())})
 
 
-def stage_cmd(stage, clip=False, extra=""):
-    c = "--clip {wildcards.clip:q}" if clip else ""
-    return f"{PY} -m lib.pipeline {stage} {{wildcards.c:q}} {c} {extra} > {{log:q}} 2>&1" + ON_FAILURE
+def stage_cmd(stage, extra=""):
+    c = "--clip {wildcards.clip:q}" if stages.stage(stage).per_clip else ""
+    return (f"{PY} -m lib.pipeline {stage} {{wildcards.c:q}} {c} --io {{params.io:q}} {extra} "
+            "> {log:q} 2>&1" + ON_FAILURE)
 
 
 # a failed job: the console gets the one-line cause (the log's last line) and the log's path
@@ -86,29 +89,14 @@ wildcard_constraints:
     clip=paths.CLIP_PATTERN.strip("^$"),
 
 
-def has_truth(c):
-    """Synthetic crossings (and any crossing whose raw folder has truth/) get the sweep and
-    the simulation validation."""
-    return bool(PARAMS[c].get("scene")) or (paths.raw_dir(c) / "truth").is_dir()
-
-
-def has_gnss(c):
-    """A crossing with GNSS logs (simulated GNSS vehicles, or files in raw/<c>/gnss)."""
-    scene = PARAMS[c].get("scene") or {}
-    if any(v.get("gnss") for v in scene.get("vehicles", []) or []):
-        return True
-    g = paths.gnss_dir(c)  # dotfiles (Snakemake's .snakemake_timestamp) are not logs
-    return g.is_dir() and any(f.is_file() and not f.name.startswith(".") for f in g.iterdir())
-
-
 def final_targets(c):
     """The report and every artefact it shows, all requested: Snakemake does not rebuild a
     missing intermediate file when what is built from it is up to date, so a deleted
     ``summary.json`` is rebuilt (and the report after it) only because it is a target."""
-    shown = []
-    for v in report_inputs(SimpleNamespace(c=c)).values():
-        shown += v if isinstance(v, list) else [v]
-    return [processed("report.html", c)] + [f for f in shown if not f.startswith("notebooks/")]
+    shown = stages.inputs("90-report", c, None, PARAMS[c])
+    shown.pop("notebook")
+    return [rel(stages.outputs("90-report", c)["report"])] + [
+        f for v in shown.values() for f in (rel_any(v) if isinstance(v, list) else [rel(v)])]
 
 
 rule all:
@@ -118,27 +106,6 @@ rule all:
 
 # ---- 05 simulate: only for synthetic crossings whose raw folder does not exist yet -------
 # data/raw/<c> is never written again once it exists (the rule is not even defined then).
-def raw_outputs(c):
-    """The raw files of a crossing that the stages read, each a declared input (an edited
-    ``points.csv`` reruns calibration and what follows): scene.yaml (synthetic), the control
-    points, and per clip the video, its timestamps (always for a synthetic crossing, else when
-    present) and the truth (synthetic). For a synthetic crossing they are the simulate rule's
-    outputs: the same set whether the folder exists yet or not."""
-    synthetic = bool(PARAMS[c].get("scene"))
-    out = {"points": paths.raw_dir(c) / PARAMS[c]["calibration"]["points_file"]}
-    if synthetic:
-        out["scene"] = paths.scene_file(c)
-    for clip in clips(c):
-        out[f"video:{clip}"] = paths.video_file(c, clip)
-        ts = paths.timestamps_file(c, clip)
-        if synthetic or ts.is_file():
-            out[f"timestamps:{clip}"] = ts
-        tr = paths.truth_file(c, clip)
-        if synthetic or tr.is_file():
-            out[f"truth:{clip}"] = tr
-    return {k: rel(v) for k, v in out.items()}
-
-
 for _c in CROSSINGS:
     if PARAMS[_c].get("scene") and not paths.raw_dir(_c).exists():
 
@@ -146,7 +113,7 @@ for _c in CROSSINGS:
             name:
                 f"simulate_{_c.replace('-', '_').replace('.', '_')}"
             output:
-                *raw_outputs(_c).values(),
+                *[rel(p) for p in stages.raw_files(_c, PARAMS[_c]).values()],
                 directory(rel(paths.gnss_dir(_c))),
             log:
                 logf("05-simulate-scene", c=_c),
@@ -158,33 +125,17 @@ for _c in CROSSINGS:
                  + ON_FAILURE)
 
 
-def raw(c, key):
-    """A raw input of the crossing (a key of :func:`raw_outputs`; ``gnss``: the GNSS folder)."""
-    if key == "gnss":
-        return rel(paths.gnss_dir(c))
-    if key.startswith("truth:") and key not in raw_outputs(c):
-        return rel(paths.truth_file(c, key.split(":", 1)[1]))  # missing: Snakemake names it
-    return raw_outputs(c)[key]
-
-
-def clip_raw(w):
-    """Input function: the clip's video and, where declared, its timestamps."""
-    r = raw_outputs(w.c)
-    return [r[k] for k in (f"video:{w.clip}", f"timestamps:{w.clip}") if k in r]
-
-
 # ---- 05 simulate-scene notebook: a rendered frame, contact sheet and truth plots ----------
 rule simulate_scene_notebook:
     input:
-        raw=lambda w: raw(w.c, "scene"),
-        notebook="notebooks/05-simulate-scene.ipynb",
+        unpack(stage_in("05-simulate-scene")),
     output:
-        notebook=nbout("05-simulate-scene", ".ipynb"),
-        html=nbout("05-simulate-scene", ".html"),
+        **stage_out("05-simulate-scene"),
     log:
         logf("05-simulate-scene.notebook"),
     params:
-        scene=section("scene"),
+        sections=sections("05-simulate-scene"),
+        io=io_json,
     shell:
         stage_cmd("05-simulate-scene")
 
@@ -192,16 +143,14 @@ rule simulate_scene_notebook:
 # ---- 10 calibrate-camera -------------------------------------------------------------------
 rule calibrate_camera:
     input:
-        points=lambda w: raw(w.c, "points"),
-        notebook="notebooks/10-calibrate-camera.ipynb",
+        unpack(stage_in("10-calibrate-camera")),
     output:
-        calibration=calibration(),
-        notebook=nbout("10-calibrate-camera", ".ipynb"),
-        html=nbout("10-calibrate-camera", ".html"),
+        **stage_out("10-calibrate-camera"),
     log:
         logf("10-calibrate-camera"),
     params:
-        section=section("calibration"),
+        sections=sections("10-calibrate-camera"),
+        io=io_json,
     shell:
         stage_cmd("10-calibrate-camera")
 
@@ -209,81 +158,61 @@ rule calibrate_camera:
 # ---- 20 detect-vehicles (per clip) -----------------------------------------------------------
 rule detect_vehicles:
     input:
-        video=clip_raw,
-        notebook="notebooks/20-detect-vehicles.ipynb",
+        unpack(stage_in("20-detect-vehicles")),
     output:
-        detections=interim_clip("detections"),
-        notebook=nbout("20-detect-vehicles", ".ipynb", CLIP),
-        html=nbout("20-detect-vehicles", ".html", CLIP),
+        **stage_out("20-detect-vehicles"),
     log:
         logf("20-detect-vehicles", CLIP),
     params:
-        section=section("detection"),
+        sections=sections("20-detect-vehicles"),
+        io=io_json,
     threads: 2
     shell:
-        stage_cmd("20-detect-vehicles", clip=True)
+        stage_cmd("20-detect-vehicles")
 
 
 # ---- 30 track-vehicles (per clip) ------------------------------------------------------------
 rule track_vehicles:
     input:
-        detections=interim_clip("detections"),
-        video=clip_raw,
-        notebook="notebooks/30-track-vehicles.ipynb",
+        unpack(stage_in("30-track-vehicles")),
     output:
-        tracks=interim_clip("tracks"),
-        notebook=nbout("30-track-vehicles", ".ipynb", CLIP),
-        html=nbout("30-track-vehicles", ".html", CLIP),
+        **stage_out("30-track-vehicles"),
     log:
         logf("30-track-vehicles", CLIP),
     params:
-        section=section("tracking"),
+        sections=sections("30-track-vehicles"),
+        io=io_json,
     threads: 2
     shell:
-        stage_cmd("30-track-vehicles", clip=True)
+        stage_cmd("30-track-vehicles")
 
 
 # ---- 40 trajectories (per clip) --------------------------------------------------------------
 rule trajectories:
     input:
-        calibration=calibration(),
-        tracks=interim_clip("tracks"),
-        notebook="notebooks/40-trajectories.ipynb",
+        unpack(stage_in("40-trajectories")),
     output:
-        kinematics=interim_clip("kinematics"),
-        notebook=nbout("40-trajectories", ".ipynb", CLIP),
-        html=nbout("40-trajectories", ".html", CLIP),
+        **stage_out("40-trajectories"),
     log:
         logf("40-trajectories", CLIP),
     params:
-        section=section("trajectory"),
+        sections=sections("40-trajectories"),
+        io=io_json,
     shell:
-        stage_cmd("40-trajectories", clip=True)
-
-
-def kinematics(w):
-    return [interim_clip("kinematics", w.c, clip) for clip in clips(w.c)]
+        stage_cmd("40-trajectories")
 
 
 # ---- 45 smoothing-sweep (crossings with truth) -----------------------------------------------
 rule smoothing_sweep:
     input:
-        kinematics=kinematics,
-        calibration=calibration(),
-        tracks=lambda w: [interim_clip("tracks", w.c, clip) for clip in clips(w.c)],
-        truth=lambda w: [raw(w.c, f"truth:{clip}") for clip in clips(w.c)],
-        notebook="notebooks/45-smoothing-sweep.ipynb",
+        unpack(stage_in("45-smoothing-sweep")),
     output:
-        sweep=processed("smoothing_sweep.csv"),
-        recommended=processed("smoothing.recommended.yaml"),
-        notebook=nbout("45-smoothing-sweep", ".ipynb"),
-        html=nbout("45-smoothing-sweep", ".html"),
+        **stage_out("45-smoothing-sweep"),
     log:
         logf("45-smoothing-sweep"),
     params:
-        section=section("sweep"),
-        trajectory=section("trajectory"),
-        validation=section("validation"),
+        sections=sections("45-smoothing-sweep"),
+        io=io_json,
     shell:
         stage_cmd("45-smoothing-sweep")
 
@@ -291,18 +220,14 @@ rule smoothing_sweep:
 # ---- 50 align-gnss (crossings with GNSS logs) ------------------------------------------------
 rule align_gnss:
     input:
-        calibration=calibration(),
-        kinematics=kinematics,
-        gnss=lambda w: raw(w.c, "gnss"),
-        notebook="notebooks/50-align-gnss.ipynb",
+        unpack(stage_in("50-align-gnss")),
     output:
-        alignment=processed("gnss_alignment.json"),
-        notebook=nbout("50-align-gnss", ".ipynb"),
-        html=nbout("50-align-gnss", ".html"),
+        **stage_out("50-align-gnss"),
     log:
         logf("50-align-gnss"),
     params:
-        section=section("gnss"),
+        sections=sections("50-align-gnss"),
+        io=io_json,
     shell:
         stage_cmd("50-align-gnss")
 
@@ -310,20 +235,14 @@ rule align_gnss:
 # ---- 60 validate-simulation (crossings with truth) -------------------------------------------
 rule validate_simulation:
     input:
-        kinematics=kinematics,
-        calibration=calibration(),
-        tracks=lambda w: [interim_clip("tracks", w.c, clip) for clip in clips(w.c)],
-        truth=lambda w: [raw(w.c, f"truth:{clip}") for clip in clips(w.c)],
-        notebook="notebooks/60-validate-simulation.ipynb",
+        unpack(stage_in("60-validate-simulation")),
     output:
-        validation=processed("validation.json"),
-        notebook=nbout("60-validate-simulation", ".ipynb"),
-        html=nbout("60-validate-simulation", ".html"),
+        **stage_out("60-validate-simulation"),
     log:
         logf("60-validate-simulation"),
     params:
-        section=section("validation"),
-        trajectory=section("trajectory"),
+        sections=sections("60-validate-simulation"),
+        io=io_json,
     shell:
         stage_cmd("60-validate-simulation")
 
@@ -331,19 +250,14 @@ rule validate_simulation:
 # ---- 70 braking-events -------------------------------------------------------------------------
 rule braking_events:
     input:
-        kinematics=kinematics,
-        calibration=calibration(),
-        notebook="notebooks/70-braking-events.ipynb",
+        unpack(stage_in("70-braking-events")),
     output:
-        events=processed("events.csv"),
-        xlsx=processed("events.xlsx"),
-        rejected=processed("events.rejected.csv"),
-        notebook=nbout("70-braking-events", ".ipynb"),
-        html=nbout("70-braking-events", ".html"),
+        **stage_out("70-braking-events"),
     log:
         logf("70-braking-events"),
     params:
-        section=section("events"),
+        sections=sections("70-braking-events"),
+        io=io_json,
     shell:
         stage_cmd("70-braking-events")
 
@@ -351,51 +265,28 @@ rule braking_events:
 # ---- 80 braking-statistics ---------------------------------------------------------------------
 rule braking_statistics:
     input:
-        events=processed("events.csv"),
-        notebook="notebooks/80-braking-statistics.ipynb",
+        unpack(stage_in("80-braking-statistics")),
     output:
-        summary=processed("summary.json"),
-        notebook=nbout("80-braking-statistics", ".ipynb"),
-        html=nbout("80-braking-statistics", ".html"),
+        **stage_out("80-braking-statistics"),
     log:
         logf("80-braking-statistics"),
     params:
-        section=section("stats"),
+        sections=sections("80-braking-statistics"),
+        io=io_json,
     shell:
         stage_cmd("80-braking-statistics")
 
 
 # ---- 90 report ---------------------------------------------------------------------------------
-def report_inputs(w):
-    c = w.c
-    out = {
-        "calibration": calibration(c),
-        "tracks": [interim_clip("tracks", c, clip) for clip in clips(c)],
-        "events": processed("events.csv", c),
-        "summary": processed("summary.json", c),
-        "notebook": "notebooks/90-report.ipynb",
-        "stages": [nbout("10-calibrate-camera", ".ipynb", c=c)],
-    }
-    if PARAMS[c].get("scene"):
-        out["simulate"] = nbout("05-simulate-scene", ".ipynb", c=c)
-    if has_truth(c):
-        out["validation"] = processed("validation.json", c)
-        out["sweep"] = processed("smoothing.recommended.yaml", c)
-    if has_gnss(c):
-        out["gnss"] = processed("gnss_alignment.json", c)
-    return out
-
-
 rule report:
     input:
-        unpack(report_inputs),
+        unpack(stage_in("90-report")),
     output:
-        report=processed("report.html"),
-        notebook=nbout("90-report", ".ipynb"),
+        **stage_out("90-report"),
     log:
         logf("90-report"),
     params:
-        section=section("report"),
-        description=lambda w: PARAMS[w.c].get("description", ""),
+        sections=sections("90-report"),
+        io=io_json,
     shell:
         stage_cmd("90-report", extra="--no-input --html {output.report:q}")

@@ -77,7 +77,7 @@ def check(crossing: str, quantity: str = "mean_decel_ms2", truth_boxes: bool = F
             raise FileNotFoundError(f"{paths.params_file(crossing)}: params needed for --truth-boxes")
         ev = truth_box_events(crossing, P)
     else:
-        ev = E.read_events(crossing)
+        ev = E.read_events(paths.processed_file(crossing, "events.csv"))
     scene_f = paths.scene_file(crossing)
     if not scene_f.is_file():
         raise FileNotFoundError(f"{scene_f}: scene.yaml not found (synthetic crossings only)")

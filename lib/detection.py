@@ -900,16 +900,30 @@ def write_detections(path: str | os.PathLike, df: pd.DataFrame, params: Mapping[
     return write_parquet(path, df, provenance=record("20-detect-vehicles", dict(params), inputs))
 
 
+def run_stage(inputs: Mapping[str, Any], outputs: Mapping[str, Any], params: Mapping[str, Any],
+              progress: bool = False) -> pd.DataFrame:
+    """Stage 20 on named files: detect on ``inputs["video"]`` and write
+    ``outputs["detections"]``; returns the table. Nothing is written when detection fails.
+
+    ``inputs["video"]`` is the clip's video, or ``[video, timestamps.csv]`` (the frame times
+    beside the video are read by :mod:`lib.video`; listed here for the provenance record).
+    ``params`` is the ``detection`` section.
+    """
+    vids = [Path(p) for p in _as_list(inputs["video"])]
+    df = detect_video(vids[0], params, progress=progress)
+    write_detections(outputs["detections"], df, params, vids)
+    return df
+
+
 def run_clip(crossing: str, clip: str, params: Mapping[str, Any], progress: bool = False
              ) -> pd.DataFrame:
-    """Detect on ``data/raw/<crossing>/videos/<clip>.mp4`` and write
-    ``data/interim/<crossing>/<clip>.detections.parquet``; returns the table. Nothing is
-    written when detection fails."""
-    from . import paths
+    """:func:`run_stage` on the clip's files as the DAG names them (:mod:`lib.stages`):
+    ``data/raw/<crossing>/videos/<clip>.mp4`` -> ``data/interim/<crossing>/<clip>.detections.parquet``."""
+    from . import stages
 
-    vp = paths.video_file(crossing, clip)
-    df = detect_video(vp, params, progress=progress)
-    inputs = [vp] + ([paths.timestamps_file(crossing, clip)]
-                     if paths.timestamps_file(crossing, clip).is_file() else [])
-    write_detections(paths.detections_file(crossing, clip), df, params, inputs)
-    return df
+    ins, outs = stages.files("20-detect-vehicles", crossing, clip)
+    return run_stage(ins, outs, params, progress=progress)
+
+
+def _as_list(v) -> list:
+    return list(v) if isinstance(v, (list, tuple)) else [v]

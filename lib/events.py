@@ -88,6 +88,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
@@ -810,11 +811,11 @@ def _raw_sigma(g: Mapping[str, np.ndarray], noise: Mapping | None) -> np.ndarray
     return np.sqrt(sig ** 2 + float(noise.get("meas_sigma_m", 0.0)) ** 2)
 
 
-def noise_model(crossing: str, P: Mapping) -> dict | None:
-    """The raw-position noise model of a crossing for :func:`detect_events`: its
-    calibration's homography and the ``trajectory`` section's pixel sigmas (None without a
-    calibration)."""
-    cal = paths.calibration_file(crossing)
+def noise_model(calibration: str | os.PathLike, P: Mapping) -> dict | None:
+    """The raw-position noise model of a crossing for :func:`detect_events`: the homography
+    of its ``calibration.json`` and the ``trajectory`` section's pixel sigmas of ``P`` (None
+    without a calibration)."""
+    cal = Path(calibration)
     if not cal.is_file():
         return None
     with open(cal, encoding="utf-8") as f:
@@ -828,22 +829,38 @@ def noise_model(crossing: str, P: Mapping) -> dict | None:
             "meas_sigma_m": float(rts.get("meas_sigma_m", 0.02))}
 
 
-def detect_crossing(crossing: str, P: Mapping, clips: Sequence[str] | None = None
-                    ) -> tuple[pd.DataFrame, pd.DataFrame, dict]:
-    """Run :func:`detect_events` on every clip of a crossing.
+def run_stage(inputs: Mapping[str, Any], params: Mapping, trajectory: Mapping | None,
+              clips: Sequence[str], source: str = "params") -> tuple[pd.DataFrame, pd.DataFrame, dict]:
+    """Stage 70 on named files: :func:`detect_events` on every clip's kinematics.
+
+    Parameters
+    ----------
+    inputs : mapping
+        ``kinematics``: one ``<clip>.kinematics.parquet`` per clip (in the order of ``clips``);
+        ``calibration``: ``calibration.json`` (the measurement region's default and the noise
+        model; optional).
+    params : mapping
+        The ``events`` section.
+    trajectory : mapping or None
+        The ``trajectory`` section (pixel sigmas of the noise model).
+    clips : sequence of str
+        Clip stems, one per kinematics file.
+    source : str
+        Where ``params`` came from, for error messages (e.g. ``params/demo.yaml``).
 
     Returns ``(events, rejected, info)``; ``info`` holds the region used, its origin and the
     input files. Raises :class:`EventsError` when a kinematics file is missing.
     """
-    prm = P.get("events", {})
-    src = f"params/{crossing}.yaml"
-    cal = paths.calibration_file(crossing)
-    region, region_note = resolve_region(prm, cal, src)
-    clips = list(clips if clips is not None else P.get("clips", ["cam1"]))
-    noise = noise_model(crossing, P)
-    evs, rjs, inputs = [], [], []
-    for clip in clips:
-        f = paths.kinematics_file(crossing, clip)
+    prm = params or {}
+    cal = Path(inputs["calibration"])
+    region, region_note = resolve_region(prm, cal, source)
+    clips = list(clips)
+    kfiles = [Path(f) for f in inputs["kinematics"]]
+    if len(kfiles) != len(clips):
+        raise EventsError(f"{len(kfiles)} kinematics files for {len(clips)} clips {clips}")
+    noise = noise_model(cal, {"trajectory": trajectory or {}})
+    evs, rjs, used = [], [], []
+    for clip, f in zip(clips, kfiles):
         if not f.is_file():
             raise EventsError(f"{f}: kinematics file not found (run the trajectories stage for "
                               f"clip {clip!r} first)")
@@ -856,28 +873,36 @@ def detect_crossing(crossing: str, P: Mapping, clips: Sequence[str] | None = Non
             raise
         evs.append(e)
         rjs.append(r)
-        inputs.append(f)
+        used.append(f)
     if cal.is_file():
-        inputs.append(cal)
+        used.append(cal)
     ev = pd.concat(evs, ignore_index=True) if evs else detect_events(
         pd.DataFrame(columns=REQUIRED_KINEMATICS), prm)[0]
     rj = pd.concat(rjs, ignore_index=True) if rjs else pd.DataFrame(columns=REJECTED_COLUMNS)
     info = {"region": None if region is None else region.tolist(), "region_source": region_note,
-            "inputs": [str(i) for i in inputs], "clips": clips}
+            "inputs": [str(i) for i in used], "clips": clips}
     return ev, rj, info
 
 
-def write_events(crossing: str, events: pd.DataFrame, rejected: pd.DataFrame,
+def detect_crossing(crossing: str, P: Mapping, clips: Sequence[str] | None = None
+                    ) -> tuple[pd.DataFrame, pd.DataFrame, dict]:
+    """:func:`run_stage` on the crossing's files as the DAG names them (:mod:`lib.stages`);
+    ``P``: the validated params, ``clips``: a subset of its clips (default all)."""
+    from . import stages
+
+    clips = list(clips if clips is not None else P["clips"])
+    ins, _ = stages.files("70-braking-events", crossing, None, {**P, "clips": clips})
+    return run_stage(ins, P.get("events", {}), P.get("trajectory"), clips,
+                     f"params/{crossing}.yaml")
+
+
+def write_events(outputs: Mapping[str, Any], events: pd.DataFrame, rejected: pd.DataFrame,
                  prov: Mapping) -> dict[str, Path]:
-    """Write ``events.csv``, ``events.xlsx`` (sheets events, rejected, provenance) and
-    ``events.rejected.csv`` atomically; the provenance record goes to
-    ``events.provenance.json`` and into the workbook."""
-    out = {
-        "events_csv": paths.processed_file(crossing, "events.csv"),
-        "rejected_csv": paths.processed_file(crossing, "events.rejected.csv"),
-        "xlsx": paths.processed_file(crossing, "events.xlsx"),
-        "provenance": paths.processed_file(crossing, "events.provenance.json"),
-    }
+    """Write ``outputs["events"]`` (``events.csv``), ``outputs["xlsx"]`` (sheets events,
+    rejected, units, provenance) and ``outputs["rejected"]`` atomically; the provenance record
+    goes into the workbook and to ``outputs["provenance"]`` (``events.provenance.json``)."""
+    out = {"events_csv": Path(outputs["events"]), "rejected_csv": Path(outputs["rejected"]),
+           "xlsx": Path(outputs["xlsx"]), "provenance": Path(outputs["provenance"])}
     provenance.write_csv(out["events_csv"], events, float_format="%.6g")
     provenance.write_csv(out["rejected_csv"], rejected, float_format="%.6g")
     prov_rows = pd.DataFrame(
@@ -908,9 +933,9 @@ def _unit(col: str) -> str:
     return ""
 
 
-def read_events(crossing: str) -> pd.DataFrame:
-    """``events.csv`` of a crossing (raises :class:`EventsError` naming the file if absent)."""
-    f = paths.processed_file(crossing, "events.csv")
+def read_events(path: str | os.PathLike) -> pd.DataFrame:
+    """An ``events.csv`` (raises :class:`EventsError` naming the file if absent)."""
+    f = Path(path)
     if not f.is_file():
         raise EventsError(f"{f}: events table not found (run notebooks/70-braking-events first)")
     return pd.read_csv(f)

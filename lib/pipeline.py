@@ -4,10 +4,13 @@ Used by the Snakefile (one rule per stage) and usable by hand::
 
     python -m lib.pipeline 40-trajectories demo --clip cam1
 
-executes ``notebooks/40-trajectories.ipynb`` with the keys of ``params/demo.yaml`` injected
-(as ``papermill -f params/demo.yaml`` does) plus ``params_file``, ``crossing`` and ``clip``,
-writes ``data/processed/demo/notebooks/40-trajectories.cam1.ipynb`` and renders the ``.html``
-beside it. Both files are written atomically (temp file + rename), so an interrupted run leaves
+loads and validates ``params/demo.yaml`` once and executes ``notebooks/40-trajectories.ipynb``
+with only what that stage is given (:func:`lib.stages.parameters`): ``crossing``, ``clip`` (or
+``clips``), the stage's own validated sections (here ``trajectory``) and its named ``inputs``
+and ``outputs`` — the rule's ``{input}`` / ``{output}`` when the Snakefile passes them with
+``--io``, else the same files from :mod:`lib.stages`. It writes
+``data/processed/demo/notebooks/40-trajectories.cam1.ipynb`` and renders the ``.html`` beside
+it. Both files are written atomically (temp file + rename), so an interrupted run leaves
 no half-written notebook under the final name.
 """
 from __future__ import annotations
@@ -18,10 +21,10 @@ import re
 import sys
 from pathlib import Path
 
-import yaml
+import json
 
 from . import params as params_mod
-from . import paths
+from . import paths, stages
 from .provenance import atomic_path, write_text
 
 
@@ -42,20 +45,25 @@ def executed_notebook(crossing: str, stage: str, clip: str | None = None) -> Pat
     return paths.stage_notebook(crossing, stage, clip)
 
 
-def injected_parameters(crossing: str, clip: str | None = None,
-                        params_file: str | os.PathLike | None = None) -> dict:
-    """The papermill parameters of a stage run: every top-level key of the (validated) params
-    file, as ``papermill -f`` would inject them, plus ``params_file``, ``crossing``, ``clip``."""
-    pf = Path(params_file) if params_file else paths.params_file(crossing)
-    params_mod.load(pf)  # validate first: a bad params file fails here with key paths
-    with open(paths.resolve(pf), encoding="utf-8") as f:
-        raw = yaml.safe_load(f) or {}
+def injected_parameters(stage: str, crossing: str, clip: str | None = None,
+                        io: dict | None = None) -> dict:
+    """The papermill parameters of a stage run.
+
+    The crossing's params file is loaded and validated here, once. A DAG stage
+    (:data:`lib.stages.STAGES`) gets :func:`lib.stages.parameters`: ``crossing``, ``clip`` or
+    ``clips``, its own sections, ``inputs`` and ``outputs`` (``io``: the rule's
+    ``{"input": ..., "output": ...}``). A notebook outside the DAG gets ``crossing``, ``clip``
+    (when given) and ``params_file`` (relative to the project root).
+    """
+    pf = paths.params_file(crossing)
+    P = params_mod.load(pf)  # validate first: a bad params file fails here with key paths
+    if stage in stages.STAGES:
+        return stages.parameters(stage, crossing, clip, P, io)
     try:
         rel = str(paths.resolve(pf).relative_to(paths.ROOT))
     except ValueError:
         rel = str(pf)
-    out = dict(raw)
-    out.update(params_file=rel, crossing=crossing)
+    out = {"params_file": rel, "crossing": crossing}
     if clip is not None:
         out["clip"] = clip
     return out
@@ -76,11 +84,11 @@ def render_html(ipynb: Path, html: Path, no_input: bool = False) -> Path:
     return write_text(html, body)
 
 
-def run_stage(stage: str, crossing: str, clip: str | None = None,
-              params_file: str | os.PathLike | None = None, html: Path | None = None,
-              no_input: bool = False, log_output: bool = False) -> Path:
+def run_stage(stage: str, crossing: str, clip: str | None = None, io: dict | None = None,
+              html: Path | None = None, no_input: bool = False, log_output: bool = False) -> Path:
     """Execute a stage notebook with papermill and render it to HTML.
 
+    ``io`` is the rule's ``{"input": {...}, "output": {...}}`` (see :func:`injected_parameters`).
     Returns the path of the executed notebook. Raises ``papermill.PapermillExecutionError``
     (with the failing cell's traceback) when a cell fails; the failed notebook is kept beside
     the target as ``<name>.failed.ipynb`` for inspection.
@@ -89,7 +97,7 @@ def run_stage(stage: str, crossing: str, clip: str | None = None,
 
     src = notebook_source(stage)
     out = executed_notebook(crossing, stage, clip)
-    parameters = injected_parameters(crossing, clip, params_file)
+    parameters = injected_parameters(stage, crossing, clip, io)
     out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(out) as tmp:
         try:
@@ -110,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("stage", help="notebook stem, e.g. 10-calibrate-camera")
     ap.add_argument("crossing", help="crossing name (params/<crossing>.yaml)")
     ap.add_argument("--clip", default=None, help="clip stem for per-clip stages")
-    ap.add_argument("--params", default=None, help="params file (default params/<crossing>.yaml)")
+    ap.add_argument("--io", default=None, help='the rule\'s files as JSON: {"input": {...}, '
+                    '"output": {...}} (default: the stage\'s files from lib.stages)')
     ap.add_argument("--html", default=None, help="HTML output (default beside the notebook)")
     ap.add_argument("--no-input", action="store_true", help="hide code cells in the HTML")
     ap.add_argument("--log-output", action="store_true", help="stream cell output to the log")
@@ -119,7 +128,8 @@ def main(argv: list[str] | None = None) -> int:
         paths.check_name(a.crossing)
         if a.clip is not None:
             paths.check_name(a.clip, "clip")
-        run_stage(a.stage, a.crossing, a.clip, a.params, Path(a.html) if a.html else None,
+        io = json.loads(a.io) if a.io else None
+        run_stage(a.stage, a.crossing, a.clip, io, Path(a.html) if a.html else None,
                   a.no_input, a.log_output)
     except (params_mod.ParamsError, paths.InvalidName, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)

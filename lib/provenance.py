@@ -211,6 +211,25 @@ def write_text(path: str | os.PathLike, text: str) -> Path:
     return Path(path)
 
 
+def save_figure(fig, path: str | os.PathLike, dpi: int = 110, tight: bool = True) -> Path:
+    """Write a Matplotlib figure atomically (temp file + rename; the format from the suffix).
+
+    Parameters
+    ----------
+    fig : matplotlib.figure.Figure
+    path : path-like
+        Target file, e.g. ``paths.figures_dir(c) / "kinematics.cam1.png"``; its folder is
+        created.
+    dpi : int
+        Resolution, dots per inch (raising it makes larger, sharper PNGs).
+    tight : bool
+        Crop to the drawn content (``bbox_inches="tight"``).
+    """
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=dpi, bbox_inches="tight" if tight else None)
+    return Path(path)
+
+
 def write_csv(path: str | os.PathLike, df, **kwargs) -> Path:
     """Write a DataFrame as CSV atomically (``index=False`` unless given)."""
     kwargs.setdefault("index", False)

@@ -17,16 +17,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
-from . import paths, provenance
-
-#: Stage notebooks rendered per crossing (``notebooks/<NN-stage>[.<clip>].html``).
-STAGES = [
-    ("05", "simulate-scene", False), ("10", "calibrate-camera", False),
-    ("20", "detect-vehicles", True), ("30", "track-vehicles", True),
-    ("40", "trajectories", True), ("45", "smoothing-sweep", False), ("50", "align-gnss", False),
-    ("60", "validate-simulation", False), ("70", "braking-events", False),
-    ("80", "braking-statistics", False),
-]
+from . import paths, provenance, stages
 
 
 def plain(text: Any) -> str:
@@ -74,34 +65,25 @@ def rel(path: str | Path) -> str:
         return str(p)
 
 
-def artefacts(crossing: str, clips: Sequence[str]) -> dict[str, Path]:
-    """Every artefact the report may use, by name (existing or not)."""
-    a: dict[str, Path] = {
-        "params": paths.params_file(crossing),
-        "scene": paths.scene_file(crossing),
-        "calibration": paths.calibration_file(crossing),
-        "smoothing_sweep": paths.processed_file(crossing, "smoothing_sweep.csv"),
-        "smoothing_recommended": paths.processed_file(crossing, "smoothing.recommended.yaml"),
-        "gnss_alignment": paths.processed_file(crossing, "gnss_alignment.json"),
-        "validation": paths.processed_file(crossing, "validation.json"),
-        "events": paths.processed_file(crossing, "events.csv"),
-        "events_xlsx": paths.processed_file(crossing, "events.xlsx"),
-        "events_rejected": paths.processed_file(crossing, "events.rejected.csv"),
-        "summary": paths.processed_file(crossing, "summary.json"),
-    }
-    for c in clips:
-        a[f"video:{c}"] = paths.video_file(crossing, c)
-        a[f"truth:{c}"] = paths.truth_file(crossing, c)
-        a[f"detections:{c}"] = paths.detections_file(crossing, c)
-        a[f"tracks:{c}"] = paths.tracks_file(crossing, c)
-        a[f"kinematics:{c}"] = paths.kinematics_file(crossing, c)
+def artefacts(crossing: str, P: Mapping) -> dict[str, Path]:
+    """Every file of the crossing that the report may show, by name (existing or not): the raw
+    files the stages read (:func:`lib.stages.raw_files`: ``points``, ``scene``, ``video:<clip>``,
+    ``timestamps:<clip>``, ``truth:<clip>``) and every stage's outputs (:func:`lib.stages.outputs`,
+    per-clip ones as ``<name>:<clip>``, e.g. ``tracks:cam1``; ``recommended``, ``alignment``,
+    ``summary``, ...), without the executed notebooks. ``P``: the crossing's validated params."""
+    a: dict[str, Path] = dict(stages.raw_files(crossing, P))
+    for st in stages.STAGES.values():
+        for clip in (P["clips"] if st.per_clip else [None]):
+            for name, p in st.outputs(crossing, clip).items():
+                a[f"{name}:{clip}" if clip else name] = Path(p)
     return a
 
 
-def inventory(crossing: str, clips: Sequence[str]) -> pd.DataFrame:
-    """Table of the artefacts: name, path, present, size (kB)."""
+def inventory(A: Mapping[str, Path]) -> pd.DataFrame:
+    """Table of the artefacts ``A`` (:func:`artefacts`): name, path, present, size (kB)."""
     rows = []
-    for name, p in artefacts(crossing, clips).items():
+    for name, p in A.items():
+        p = Path(p)
         rows.append({"artefact": name, "path": rel(p), "present": p.is_file(),
                      "size_kB": round(p.stat().st_size / 1024, 1) if p.is_file() else None})
     return pd.DataFrame(rows)
@@ -118,12 +100,12 @@ def missing_note(what: str, path: str | Path, stage: str = "") -> str:
 # calibration
 # --------------------------------------------------------------------------------------------
 
-def calibration_summary(crossing: str) -> dict | None:
-    """Key calibration-quality figures of ``calibration.json`` (``None`` if absent).
+def calibration_summary(path: str | Path) -> dict | None:
+    """Key calibration-quality figures of a ``calibration.json`` (``None`` if absent).
 
     Returns ``{"headline": DataFrame, "methods": DataFrame, "residuals": DataFrame}``.
     """
-    cal = load_json(paths.calibration_file(crossing))
+    cal = load_json(path)
     if cal is None:
         return None
     wf = cal.get("world_frame") or {}
@@ -160,16 +142,17 @@ def _fmt(v: Any) -> str:
 # tracking
 # --------------------------------------------------------------------------------------------
 
-def tracking_summary(crossing: str, clips: Sequence[str]) -> pd.DataFrame | None:
+def tracking_summary(A: Mapping[str, Path], clips: Sequence[str]) -> pd.DataFrame | None:
     """Per clip: detections, tracks, median track duration, share of matched (detector-backed)
-    track samples, frames with at least one track; ``None`` when no tracks file exists."""
+    track samples, frames with at least one track, from the artefacts ``A``
+    (``tracks:<clip>``, ``detections:<clip>``); ``None`` when no tracks file exists."""
     rows = []
     for c in clips:
-        tf = paths.tracks_file(crossing, c)
+        tf = Path(A[f"tracks:{c}"])
         if not tf.is_file():
             continue
         tr = pd.read_parquet(tf)
-        df = paths.detections_file(crossing, c)
+        df = Path(A[f"detections:{c}"])
         n_det = len(pd.read_parquet(df, columns=["frame"])) if df.is_file() else None
         dur = tr.groupby("track_id")["t"].agg(lambda t: t.max() - t.min()) if len(tr) else \
             pd.Series(dtype=float)
@@ -249,8 +232,8 @@ def _artefact_provenance(p: Path) -> dict | None:
     return None
 
 
-def provenance_tables(crossing: str, clips: Sequence[str], hash_raw: bool = True) -> dict:
-    """Provenance of the report.
+def provenance_tables(A: Mapping[str, Path], raw_dir: str | Path, hash_raw: bool = True) -> dict:
+    """Provenance of the report: the artefacts ``A`` (:func:`artefacts`) and the raw folder.
 
     Returns
     -------
@@ -260,8 +243,10 @@ def provenance_tables(crossing: str, clips: Sequence[str], hash_raw: bool = True
         ``hash_raw``); ``versions``: DataFrame of package versions; ``git``: dict.
     """
     rows = []
-    for name, p in artefacts(crossing, clips).items():
-        if not p.is_file() or name.startswith(("video:", "truth:")) or name == "scene":
+    for name, p in A.items():
+        p = Path(p)
+        if not p.is_file() or name.startswith(("video:", "truth:", "timestamps:")) \
+                or name in ("scene", "points"):
             continue
         pr = _artefact_provenance(p) or {}
         rows.append({"artefact": rel(p), "sha256": provenance.sha256(p)[:16] + "…",
@@ -269,7 +254,7 @@ def provenance_tables(crossing: str, clips: Sequence[str], hash_raw: bool = True
                      "git commit": ((pr.get("git") or {}).get("commit") or "—")[:10],
                      "inputs hashed": len(pr.get("inputs") or {})})
     raw = []
-    rd = paths.raw_dir(crossing)
+    rd = Path(raw_dir)
     if hash_raw and rd.is_dir():
         for f in sorted(rd.rglob("*")):
             if f.is_file():
@@ -287,9 +272,11 @@ def provenance_tables(crossing: str, clips: Sequence[str], hash_raw: bool = True
 def stage_notebooks(crossing: str, clips: Sequence[str]) -> pd.DataFrame:
     """The executed stage notebooks of the crossing (``.ipynb`` / ``.html``) that exist."""
     rows = []
-    for nn, name, per_clip in STAGES:
-        for clip in (clips if per_clip else [None]):
-            nb = paths.stage_notebook(crossing, f"{nn}-{name}", clip)
+    for name, st in stages.STAGES.items():
+        if name == "90-report":
+            continue
+        for clip in (clips if st.per_clip else [None]):
+            nb = paths.stage_notebook(crossing, name, clip)
             for p in (nb.with_suffix(".html"), nb):
                 if p.is_file():
                     rows.append({"stage": nb.stem, "file": rel(p)})

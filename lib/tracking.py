@@ -857,21 +857,30 @@ def write_tracks(path: str | os.PathLike, df: pd.DataFrame, params: Mapping[str,
     return write_parquet(path, df, provenance=record("30-track-vehicles", dict(params), inputs))
 
 
-def run_clip(crossing: str, clip: str, params: Mapping[str, Any], progress: bool = False
-             ) -> pd.DataFrame:
-    """Track ``<clip>.detections.parquet`` and write ``<clip>.tracks.parquet``."""
-    from . import paths
-
-    dp = paths.detections_file(crossing, clip)
+def run_stage(inputs: Mapping[str, Any], outputs: Mapping[str, Any], params: Mapping[str, Any],
+              progress: bool = False) -> pd.DataFrame:
+    """Stage 30 on named files: track ``inputs["detections"]`` (with frames from
+    ``inputs["video"]``: the video or ``[video, timestamps.csv]``) and write
+    ``outputs["tracks"]``; returns the table. ``params`` is the ``tracking`` section."""
+    dp = Path(inputs["detections"])
     if not dp.is_file():
         raise TrackingError(f"{dp}: detections file not found (run 20-detect-vehicles first)")
     det = pd.read_parquet(dp)
-    vp = paths.video_file(crossing, clip)
-    df = track_video(vp, det, params, progress=progress)
-    inputs = [vp, dp] + ([paths.timestamps_file(crossing, clip)]
-                         if paths.timestamps_file(crossing, clip).is_file() else [])
-    write_tracks(paths.tracks_file(crossing, clip), df, params, inputs)
+    vids = [Path(p) for p in (inputs["video"] if isinstance(inputs["video"], (list, tuple))
+                              else [inputs["video"]])]
+    df = track_video(vids[0], det, params, progress=progress)
+    write_tracks(outputs["tracks"], df, params, [vids[0], dp] + vids[1:])
     return df
+
+
+def run_clip(crossing: str, clip: str, params: Mapping[str, Any], progress: bool = False
+             ) -> pd.DataFrame:
+    """:func:`run_stage` on the clip's files as the DAG names them (:mod:`lib.stages`):
+    ``<clip>.detections.parquet`` -> ``<clip>.tracks.parquet``."""
+    from . import stages
+
+    ins, outs = stages.files("30-track-vehicles", crossing, clip)
+    return run_stage(ins, outs, params, progress=progress)
 
 
 # ---------------------------------------------------------------------------------------------

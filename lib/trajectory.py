@@ -50,8 +50,10 @@ from the homography's Jacobian at the box reference point. ``heading`` is
 from __future__ import annotations
 
 import json
+import os
 import warnings
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
@@ -885,51 +887,58 @@ def with_smoother(params: Mapping | None, method: str, values: Mapping | None = 
 STAGE = "40-trajectories"
 
 
-def load_calibration(crossing: str):
-    """:class:`lib.calibration.Calibration` of a crossing (``data/interim/<c>/calibration.json``)."""
-    from . import paths
+def load_calibration(path: str | os.PathLike):
+    """:class:`lib.calibration.Calibration` from ``calibration.json`` (the error names the file
+    when missing)."""
     from .calibration import Calibration
 
-    path = paths.calibration_file(crossing)
+    path = Path(path)
     if not path.is_file():
         raise TrajectoryError(f"{path}: calibration file not found (run 10-calibrate-camera)")
     return Calibration.load(path)
 
 
-def load_tracks(crossing: str, clip: str) -> pd.DataFrame:
-    """Tracks table of a clip; the error names the file when missing."""
-    from . import paths
-
-    path = paths.tracks_file(crossing, clip)
+def load_tracks(path: str | os.PathLike) -> pd.DataFrame:
+    """Tracks table of a clip (``<clip>.tracks.parquet``); the error names the file when missing."""
+    path = Path(path)
     if not path.is_file():
         raise TrajectoryError(f"{path}: tracks file not found (run 30-track-vehicles)")
     return pd.read_parquet(path)
 
 
-def run_clip(crossing: str, clip: str, params: Mapping, params_file=None
-             ) -> tuple[pd.DataFrame, list[str]]:
-    """Stage 40 for one clip: tracks + calibration -> ``<clip>.kinematics.parquet``.
+def run_stage(inputs: Mapping, outputs: Mapping, params: Mapping, crossing: str = "",
+              clip: str = "") -> tuple[pd.DataFrame, list[str]]:
+    """Stage 40 for one clip on named files: ``inputs["tracks"]`` + ``inputs["calibration"]``
+    -> ``outputs["kinematics"]``.
 
+    ``params`` is the ``trajectory`` section (missing keys take the schema defaults).
     Returns the kinematics table and the warning messages raised on the way (skipped tracks
     and segments, dropped rows). The parquet carries a provenance record (params, input hashes).
     """
-    from . import paths, provenance
+    from . import provenance
 
     P = section(params)
-    cal = load_calibration(crossing)
-    tracks = load_tracks(crossing, clip)
+    cal = load_calibration(inputs["calibration"])
+    tracks = load_tracks(inputs["tracks"])
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         kin = build_kinematics(tracks, cal, P)
     msgs = [str(w.message) for w in caught if issubclass(w.category, (TrajectoryWarning,
                                                                         smoothing.SegmentSkipped))]
-    inputs = [paths.calibration_file(crossing), paths.tracks_file(crossing, clip)]
-    if params_file:
-        inputs.append(paths.resolve(params_file))
-    rec = provenance.record(STAGE, {"crossing": crossing, "clip": clip, "trajectory": P}, inputs)
+    rec = provenance.record(STAGE, {"crossing": crossing, "clip": clip, "trajectory": P},
+                            [inputs["calibration"], inputs["tracks"]])
     rec["warnings"] = msgs
-    provenance.write_parquet(paths.kinematics_file(crossing, clip), kin, provenance=rec)
+    provenance.write_parquet(outputs["kinematics"], kin, provenance=rec)
     return kin, msgs
+
+
+def run_clip(crossing: str, clip: str, params: Mapping) -> tuple[pd.DataFrame, list[str]]:
+    """:func:`run_stage` on the clip's files as the DAG names them (:mod:`lib.stages`);
+    ``params`` is the full params or the ``trajectory`` section."""
+    from . import stages
+
+    ins, outs = stages.files("40-trajectories", crossing, clip)
+    return run_stage(ins, outs, params, crossing, clip)
 
 
 def track_summary(kin: pd.DataFrame) -> pd.DataFrame:

@@ -559,7 +559,7 @@ def sweep_crossing(crossing: str, params: Mapping, params_file=None) -> tuple[pd
     S = section(params, "sweep", SWEEP_DEFAULTS)
     TP = traj.section(params)
     try:
-        cal = traj.load_calibration(crossing)
+        cal = traj.load_calibration(paths.calibration_file(crossing))
     except traj.TrajectoryError:
         cal = None
     pos, tru, asc, inputs = {}, {}, {}, []
@@ -598,7 +598,7 @@ def validate_crossing(crossing: str, params: Mapping, params_file=None) -> tuple
     V = section(params)
     TP = traj.section(params)
     case = study_case(params)
-    cal = traj.load_calibration(crossing)
+    cal = traj.load_calibration(paths.calibration_file(crossing))
     clips_out, joined, inputs = {}, {}, [paths.calibration_file(crossing)]
     for clip in params.get("clips", ["cam1"]):
         kin, truth, tracks = _clip_inputs(crossing, clip, need_tracks=True)

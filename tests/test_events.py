@@ -185,7 +185,10 @@ def test_no_candidates_gives_empty_tables_with_columns():
 def test_write_events_round_trip(data_root):
     k = make_track(1, 0.0, 12.0, 14.0, 3.0, 3.0, rng=np.random.default_rng(1))
     ev, rj = E.detect_events(k, PRM)
-    out = E.write_events("x", ev, rj, {"stage": "70-braking-events", "inputs": {}, "params": {}})
+    from lib import stages
+
+    out = E.write_events(stages.outputs("70-braking-events", "x"), ev, rj,
+                         {"stage": "70-braking-events", "inputs": {}, "params": {}})
     assert pd.read_csv(out["events_csv"]).shape[0] == 1
     xl = pd.read_excel(out["xlsx"], sheet_name=None)
     assert set(xl) == {"events", "rejected", "units", "provenance"}

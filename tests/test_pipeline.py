@@ -1,5 +1,5 @@
-"""lib.pipeline runs a stage notebook with papermill (params injected like ``-f``), renders
-HTML, and leaves no half-written notebook when a cell fails."""
+"""lib.pipeline runs a stage notebook with papermill (given only its own params sections and
+files), renders HTML, and leaves no half-written notebook when a cell fails."""
 from __future__ import annotations
 
 import json
@@ -39,13 +39,33 @@ def test_run_stage_injects_params_and_renders_html(fake_root):
     _stage_notebook(fake_root / "notebooks" / "00-echo.ipynb",
                     "import json, pathlib\n"
                     "pathlib.Path('echo.json').write_text(json.dumps("
-                    "{'crossing': crossing, 'description': description, 'params_file': params_file, 'clip': clip}))")
+                    "{'crossing': crossing, 'params_file': params_file, 'clip': clip}))")
     out = pipeline.run_stage("00-echo", "x", clip="cam1")
     assert out == fake_root / "data" / "processed" / "x" / "notebooks" / "00-echo.cam1.ipynb"
     assert out.with_suffix(".html").read_text().lstrip().lower().startswith("<!doctype html")
     echo = json.loads((fake_root / "echo.json").read_text())  # cwd is the project root
-    assert echo == {"crossing": "x", "description": "from file", "params_file": "params/x.yaml",
-                    "clip": "cam1"}
+    assert echo == {"crossing": "x", "params_file": "params/x.yaml", "clip": "cam1"}
+
+
+def test_a_stage_is_given_only_its_sections_and_files(fake_root):
+    """A DAG stage gets the crossing, its clip, its own validated section (schema defaults
+    filled) and the rule's files, nothing else of the params file."""
+    from lib import params
+
+    got = pipeline.injected_parameters("40-trajectories", "x", "cam1")
+    assert set(got) == {"crossing", "clip", "trajectory", "inputs", "outputs"}
+    assert got["trajectory"] == params.load(fake_root / "params" / "x.yaml")["trajectory"]
+    assert got["inputs"] == {"calibration": str(paths.calibration_file("x")),
+                             "tracks": str(paths.tracks_file("x", "cam1"))}
+    assert got["outputs"] == {"kinematics": str(paths.kinematics_file("x", "cam1"))}
+    io = {"input": {"tracks": "a.parquet", "calibration": "c.json", "notebook": "nb.ipynb"},
+          "output": {"kinematics": "k.parquet", "notebook": "o.ipynb", "html": "o.html"}}
+    got = pipeline.injected_parameters("40-trajectories", "x", "cam1", io)
+    assert got["inputs"] == {"tracks": "a.parquet", "calibration": "c.json"}  # the rule's files
+    assert got["outputs"] == {"kinematics": "k.parquet"}
+    rep = pipeline.injected_parameters("90-report", "x")
+    assert set(rep) == {"crossing", "clips", "params", "inputs", "outputs"}
+    assert rep["params"]["description"] == "from file"
 
 
 def test_failing_cell_leaves_no_output_under_final_name(fake_root):
@@ -145,3 +165,37 @@ def test_workbench_data_moves_every_output_of_the_dag(tmp_path):
             outs += [s.strip() for s in line.split(":", 1)[1].split(",")]
     assert len(outs) > 30
     assert all(o.startswith(str(tmp_path)) for o in outs), [o for o in outs if not o.startswith(str(tmp_path))]
+
+
+def test_every_dag_notebook_declares_what_its_stage_is_given():
+    """The `parameters` cell of each DAG notebook names every parameter lib.pipeline injects
+    (papermill would otherwise add undeclared ones silently) and no ``params_file``: a stage
+    notebook never reads the params file itself."""
+    import ast
+
+    from lib import params, stages
+
+    P = params.load(paths.params_file("demo"))
+    for name, st in stages.STAGES.items():
+        nb = nbformat.read(paths.ROOT / "notebooks" / f"{name}.ipynb", as_version=4)
+        cell = [c for c in nb.cells if "parameters" in c.metadata.get("tags", [])]
+        assert len(cell) == 1, name
+        declared = {n.target.id for n in ast.parse(cell[0].source).body
+                    if isinstance(n, ast.AnnAssign)}
+        given = set(stages.parameters(name, "demo", "cam1" if st.per_clip else None, P))
+        assert given <= declared, (name, given - declared)
+        assert "params_file" not in declared, name
+        src = "\n".join(c.source for c in nb.cells if c.cell_type == "code")
+        assert "for_notebook" not in src and "params_file" not in src, name
+
+
+def test_stage_files_live_under_the_data_folders(tmp_path, monkeypatch):
+    from lib import params, stages
+
+    monkeypatch.setenv("WORKBENCH_DATA", str(tmp_path))
+    P = params.load(paths.params_file("demo"))
+    for name, st in stages.STAGES.items():
+        ins, outs = stages.files(name, "demo", "cam1" if st.per_clip else None, P)
+        for f in [*ins.values(), *outs.values()]:
+            for p in (f if isinstance(f, list) else [f]):
+                assert str(p).startswith(str(tmp_path)), (name, p)

@@ -10,13 +10,21 @@ from lib import report_summary
 from lib import stats as S
 
 
+def _artefacts(c):
+    from lib import params
+
+    return R.artefacts(c, params.validate({"crossing": c}))
+
+
 def test_missing_artefacts_give_none_not_errors(data_root):
-    assert R.calibration_summary("nowhere") is None
-    assert R.tracking_summary("nowhere", ["cam1"]) is None
+    A = _artefacts("nowhere")
+    assert R.calibration_summary(A["calibration"]) is None
+    assert R.tracking_summary(A, ["cam1"]) is None
     assert R.mot_metrics_files("nowhere", ["cam1"]) == []
-    inv = R.inventory("nowhere", ["cam1"])
+    inv = R.inventory(A)
     assert not inv["present"].any() and "events" in set(inv["artefact"])
-    pv = R.provenance_tables("nowhere", ["cam1"])
+    assert {"tracks:cam1", "summary", "recommended", "alignment", "points"} <= set(inv["artefact"])
+    pv = R.provenance_tables(A, paths.raw_dir("nowhere"))
     assert len(pv["artefacts"]) == 0 and len(pv["raw_inputs"]) == 0 and len(pv["versions"])
     assert "does not exist" in R.missing_note("Events", paths.processed_file("x", "events.csv"),
                                               "70-braking-events")
@@ -28,9 +36,10 @@ def test_tracking_summary_and_json_tables(data_root):
                        "x1": 0.0, "y1": 0.0, "x2": 1.0, "y2": 1.0,
                        "matched": np.r_[np.ones(45, bool), np.zeros(5, bool)]})
     provenance.write_parquet(paths.tracks_file("x", "cam1"), tr, {"stage": "30-track-vehicles"})
-    ts = R.tracking_summary("x", ["cam1"])
+    A = _artefacts("x")
+    ts = R.tracking_summary(A, ["cam1"])
     assert ts["tracks"][0] == 2 and ts["matched share [%]"][0] == 90.0
-    pv = R.provenance_tables("x", ["cam1"])
+    pv = R.provenance_tables(A, paths.raw_dir("x"))
     assert list(pv["artefacts"]["stage"]) == ["30-track-vehicles"]
     doc = {"rmse": 0.1, "rows": [{"yaw": 0, "v": 1.2}, {"yaw": 30, "v": 0.3}],
            "nested": {"a": 1, "provenance": {"x": 1}}, "provenance": {"stage": "s"}}

@@ -1,0 +1,256 @@
+"""The stages of a crossing: what each stage notebook reads and writes.
+
+One :class:`Stage` per notebook says which params sections it is given, whether it runs per clip,
+and its named input and output files, every path from :mod:`lib.paths` (so ``WORKBENCH_DATA``
+moves them all). The Snakefile builds each rule's ``input:`` / ``output:`` from here and hands
+the rule's ``{input}`` / ``{output}`` to :mod:`lib.pipeline`, which injects them, with the
+crossing name and the stage's own validated sections, as the notebook's papermill parameters::
+
+    >>> from lib import params, stages
+    >>> P = params.load("params/demo.yaml")
+    >>> stages.inputs("40-trajectories", "demo", "cam1", P)["tracks"]
+    PosixPath('data/interim/demo/cam1.tracks.parquet')
+
+Inputs depend on the crossing (its clips, whether it is synthetic, has truth or GNSS logs), so
+they take the validated params ``P``; outputs depend only on the crossing and clip, so that the
+Snakefile can call them with the wildcards ``{c}`` and ``{clip}`` as names.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+from . import paths
+
+Files = dict[str, Any]  # name -> Path or list of Paths
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One stage notebook of the DAG.
+
+    Attributes
+    ----------
+    name : str
+        Notebook stem, e.g. ``40-trajectories`` (``notebooks/<name>.ipynb``).
+    sections : tuple of str
+        Params sections the notebook is given (validated, schema defaults filled).
+    per_clip : bool
+        One run per clip (the notebook gets ``clip``) or one per crossing (it gets ``clips``).
+    inputs, outputs : callable
+        ``inputs(c, clip, P) -> {name: Path | [Path]}`` and ``outputs(c, clip) -> {name: Path}``,
+        the files the stage reads and writes (the executed notebook and its HTML are outputs
+        of every stage and are added by :func:`outputs`).
+    keys : tuple of str
+        Top-level params keys the notebook is given besides its sections (e.g. ``description``).
+    whole : bool
+        The notebook is given the whole validated params as ``params`` (the report, which
+        shows every setting), instead of sections.
+    """
+
+    name: str
+    sections: tuple[str, ...]
+    per_clip: bool
+    inputs: Callable[[str, str | None, Mapping], Files]
+    outputs: Callable[[str, str | None], Files]
+    keys: tuple[str, ...] = ()
+    whole: bool = False
+
+    def reads(self, P: Mapping) -> dict[str, Any]:
+        """The part of the validated params ``P`` this stage is given (its rerun trigger)."""
+        if self.whole:
+            return dict(P)
+        return {k: P.get(k) for k in self.sections + self.keys}
+
+
+def synthetic(P: Mapping) -> bool:
+    """A crossing rendered by the simulator (its params carry a ``scene``)."""
+    return bool(P.get("scene"))
+
+
+def raw_files(c: str, P: Mapping) -> dict[str, Path]:
+    """The raw files of crossing ``c`` that the stages read, each a declared input (an edited
+    ``points.csv`` reruns calibration and what follows).
+
+    Keys: ``points`` (the control points), ``scene`` (synthetic crossings), and per clip
+    ``video:<clip>``, ``timestamps:<clip>`` (always for a synthetic crossing, else when the file
+    exists) and ``truth:<clip>`` (likewise). For a synthetic crossing they are what the
+    simulator writes: the same set whether the folder exists yet or not.
+    """
+    syn = synthetic(P)
+    out = {"points": paths.raw_dir(c) / P["calibration"]["points_file"]}
+    if syn:
+        out["scene"] = paths.scene_file(c)
+    for clip in P["clips"]:
+        out[f"video:{clip}"] = paths.video_file(c, clip)
+        ts = paths.timestamps_file(c, clip)
+        if syn or ts.is_file():
+            out[f"timestamps:{clip}"] = ts
+        tr = paths.truth_file(c, clip)
+        if syn or tr.is_file():
+            out[f"truth:{clip}"] = tr
+    return out
+
+
+def has_truth(c: str, P: Mapping) -> bool:
+    """Synthetic crossings (and any crossing whose raw folder has ``truth/``) get the smoothing
+    sweep and the simulation validation."""
+    return synthetic(P) or (paths.raw_dir(c) / "truth").is_dir()
+
+
+def has_gnss(c: str, P: Mapping) -> bool:
+    """A crossing with GNSS logs: simulated GNSS vehicles, or files in ``raw/<c>/gnss``
+    (dotfiles such as Snakemake's ``.snakemake_timestamp`` are not logs)."""
+    scene = P.get("scene") or {}
+    if any(v.get("gnss") for v in scene.get("vehicles", []) or []):
+        return True
+    g = paths.gnss_dir(c)
+    return g.is_dir() and any(f.is_file() and not f.name.startswith(".") for f in g.iterdir())
+
+
+def _clip_video(c: str, clip: str, P: Mapping | None) -> Files:
+    """The clip's video and, where declared, its frame times (``P`` None: where the file is)."""
+    ts = paths.timestamps_file(c, clip)
+    with_ts = ts.is_file() if P is None else f"timestamps:{clip}" in raw_files(c, P)
+    return {"video": [paths.video_file(c, clip)] + ([ts] if with_ts else [])}
+
+
+def _per_clip(kind: str, c: str, P: Mapping) -> list[Path]:
+    fn = {"tracks": paths.tracks_file, "kinematics": paths.kinematics_file,
+          "truth": paths.truth_file}[kind]
+    return [fn(c, clip) for clip in P["clips"]]
+
+
+def _truth_inputs(c: str, clip: str | None, P: Mapping) -> Files:
+    return {"kinematics": _per_clip("kinematics", c, P), "calibration": paths.calibration_file(c),
+            "tracks": _per_clip("tracks", c, P), "truth": _per_clip("truth", c, P)}
+
+
+def _report_inputs(c: str, clip: str | None, P: Mapping) -> Files:
+    out: Files = {
+        "calibration": paths.calibration_file(c),
+        "tracks": _per_clip("tracks", c, P),
+        "events": paths.processed_file(c, "events.csv"),
+        "summary": paths.processed_file(c, "summary.json"),
+        "stages": [paths.stage_notebook(c, "10-calibrate-camera")],
+    }
+    if synthetic(P):
+        out["simulate"] = paths.stage_notebook(c, "05-simulate-scene")
+    if has_truth(c, P):
+        out["validation"] = paths.processed_file(c, "validation.json")
+        out["recommended"] = paths.processed_file(c, "smoothing.recommended.yaml")
+    if has_gnss(c, P):
+        out["alignment"] = paths.processed_file(c, "gnss_alignment.json")
+    return out
+
+
+STAGES: dict[str, Stage] = {s.name: s for s in [
+    Stage("05-simulate-scene", ("scene",), False,
+          lambda c, clip, P: {"scene": paths.scene_file(c)},
+          lambda c, clip: {}),
+    Stage("10-calibrate-camera", ("calibration",), False,
+          lambda c, clip, P: {"points": raw_files(c, P)["points"],
+                              "video": [raw_files(c, P)[f"video:{k}"] for k in P["clips"]]},
+          lambda c, clip: {"calibration": paths.calibration_file(c)}),
+    Stage("20-detect-vehicles", ("detection",), True,
+          lambda c, clip, P: _clip_video(c, clip, P),
+          lambda c, clip: {"detections": paths.detections_file(c, clip)}),
+    Stage("30-track-vehicles", ("tracking",), True,
+          lambda c, clip, P: {"detections": paths.detections_file(c, clip),
+                              **_clip_video(c, clip, P)},
+          lambda c, clip: {"tracks": paths.tracks_file(c, clip)}),
+    Stage("40-trajectories", ("trajectory",), True,
+          lambda c, clip, P: {"calibration": paths.calibration_file(c),
+                              "tracks": paths.tracks_file(c, clip)},
+          lambda c, clip: {"kinematics": paths.kinematics_file(c, clip)}),
+    Stage("45-smoothing-sweep", ("sweep", "trajectory", "validation"), False, _truth_inputs,
+          lambda c, clip: {"sweep": paths.processed_file(c, "smoothing_sweep.csv"),
+                           "recommended": paths.processed_file(c, "smoothing.recommended.yaml")}),
+    Stage("50-align-gnss", ("gnss",), False,
+          lambda c, clip, P: {"calibration": paths.calibration_file(c),
+                              "kinematics": _per_clip("kinematics", c, P),
+                              "gnss": paths.gnss_dir(c)},
+          lambda c, clip: {"alignment": paths.processed_file(c, "gnss_alignment.json")}),
+    Stage("60-validate-simulation", ("validation", "trajectory", "scene"), False, _truth_inputs,
+          lambda c, clip: {"validation": paths.processed_file(c, "validation.json")}),
+    Stage("70-braking-events", ("events", "trajectory"), False,
+          lambda c, clip, P: {"kinematics": _per_clip("kinematics", c, P),
+                              "calibration": paths.calibration_file(c)},
+          lambda c, clip: {"events": paths.processed_file(c, "events.csv"),
+                           "xlsx": paths.processed_file(c, "events.xlsx"),
+                           "rejected": paths.processed_file(c, "events.rejected.csv"),
+                           "provenance": paths.processed_file(c, "events.provenance.json")}),
+    Stage("80-braking-statistics", ("stats",), False,
+          lambda c, clip, P: {"events": paths.processed_file(c, "events.csv")},
+          lambda c, clip: {"summary": paths.processed_file(c, "summary.json")}),
+    Stage("90-report", (), False, _report_inputs,
+          lambda c, clip: {"report": paths.processed_file(c, "report.html")}, whole=True),
+]}
+
+
+def stage(name: str) -> Stage:
+    """The :class:`Stage` of a notebook stem; ``KeyError`` naming the known stages."""
+    try:
+        return STAGES[name]
+    except KeyError:
+        raise KeyError(f"{name!r}: not a DAG stage (one of {', '.join(STAGES)})") from None
+
+
+def inputs(name: str, c: str, clip: str | None, P: Mapping) -> Files:
+    """Named input files of stage ``name`` for crossing ``c`` (and ``clip``), plus the stage's
+    notebook source (``notebook``), so that editing the notebook reruns the stage."""
+    return {**stage(name).inputs(c, clip, P), "notebook": paths.ROOT / "notebooks" / f"{name}.ipynb"}
+
+
+def outputs(name: str, c: str, clip: str | None = None) -> Files:
+    """Named output files of stage ``name``: its data files, then ``notebook`` (the executed
+    copy, ``.ipynb``) and, except for the report (whose HTML *is* ``report``), ``html``."""
+    st = stage(name)
+    nb = paths.stage_notebook(c, name, clip if st.per_clip else None)
+    out = {**st.outputs(c, clip), "notebook": nb}
+    if name != "90-report":
+        out["html"] = nb.with_suffix(".html")
+    return out
+
+
+def files(name: str, c: str, clip: str | None = None, P: Mapping | None = None
+          ) -> tuple[Files, Files]:
+    """``(inputs, outputs)`` of one stage run, without the notebook entries: what a library
+    caller (a benchmark, a test) hands to a stage's ``run_stage``. ``P`` (validated params) is
+    needed by the per-crossing stages; the per-clip ones work without it (a clip's frame-time
+    file is then an input where it exists)."""
+    ins = stage(name).inputs(c, clip, P)
+    outs = stage(name).outputs(c, clip)
+    return ins, outs
+
+
+def parameters(name: str, c: str, clip: str | None, P: Mapping,
+               io: Mapping[str, Mapping] | None = None) -> dict[str, Any]:
+    """The papermill parameters of one stage run: ``crossing``, ``clip`` (per-clip stages) or
+    ``clips``, each of the stage's sections from the validated params ``P`` and its extra
+    top-level keys (or ``params``, the whole of ``P``, for a ``whole`` stage), and ``inputs`` / ``outputs`` as strings (``io`` — the Snakemake rule's
+    ``{"input": ..., "output": ...}`` — when given, else :func:`inputs` / :func:`outputs`),
+    without the ``notebook`` / ``html`` entries (the notebook's own files).
+    """
+    st = stage(name)
+    out: dict[str, Any] = {"crossing": c}
+    if st.per_clip:
+        out["clip"] = clip
+    else:
+        out["clips"] = list(P["clips"])
+    if st.whole:
+        out["params"] = st.reads(P)
+    else:
+        out.update(st.reads(P))
+    if io is None:
+        io = {"input": inputs(name, c, clip, P), "output": outputs(name, c, clip)}
+    own = {"notebook", "html"}  # the notebook's own source and rendering: not its business
+    out["inputs"] = _strings({k: v for k, v in (io.get("input") or {}).items() if k not in own})
+    out["outputs"] = _strings({k: v for k, v in (io.get("output") or {}).items() if k not in own})
+    return out
+
+
+def _strings(files: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: ([str(p) for p in v] if isinstance(v, (list, tuple)) else str(v))
+            for k, v in files.items()}
