@@ -467,24 +467,6 @@ def butterworth(t, x, cutoff_hz: float = 0.5, order: int = 2, padtype: str | Non
 # Rauch-Tung-Striebel, constant acceleration
 # ----------------------------------------------------------------------------------------------
 
-def _ca_matrices(dt: np.ndarray, q: float):
-    """Transition ``F (B,3,3)`` and process noise ``Q (B,3,3)`` for white-noise jerk ``q``."""
-    B = dt.shape[0]
-    F = np.zeros((B, 3, 3))
-    F[:, 0, 0] = F[:, 1, 1] = F[:, 2, 2] = 1.0
-    F[:, 0, 1] = F[:, 1, 2] = dt
-    F[:, 0, 2] = dt * dt / 2
-    d2, d3, d4, d5 = dt ** 2, dt ** 3, dt ** 4, dt ** 5
-    Q = np.empty((B, 3, 3))
-    Q[:, 0, 0] = d5 / 20
-    Q[:, 0, 1] = Q[:, 1, 0] = d4 / 8
-    Q[:, 0, 2] = Q[:, 2, 0] = d3 / 6
-    Q[:, 1, 1] = d3 / 3
-    Q[:, 1, 2] = Q[:, 2, 1] = d2 / 2
-    Q[:, 2, 2] = dt
-    return F, Q * q
-
-
 def rts(t, x, jerk_ms3: float = 3.0, meas_sigma_m=0.15, init_v_sigma: float = 30.0,
         init_a_sigma: float = 10.0, robust_jerk: float = 0.0, robust_meas: float = 0.0,
         robust_iter: int = 0, zupt_speed_ms: float = 0.3, zupt_window_s: float = 0.5,

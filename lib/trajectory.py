@@ -285,13 +285,6 @@ def vehicle_world_points(xy: np.ndarray, heading: np.ndarray, dims: np.ndarray,
     return np.stack([X, Y, loc[..., 2]], axis=-1)
 
 
-def cuboid_corners(xy: np.ndarray, heading: np.ndarray, dims: np.ndarray) -> np.ndarray:
-    """Eight corners ``(N, 8, 3)`` [m] of cuboids with footprint centre ``xy (N, 2)``,
-    heading ``(N,)`` [rad] and dimensions ``dims (N, 3)`` = length, width, height [m]."""
-    return vehicle_world_points(np.asarray(xy, float), np.asarray(heading, float),
-                                np.asarray(dims, float), "cuboid")
-
-
 def cuboid_boxes(camera: PinholeCamera, xy, heading, dims, shape: str = "cuboid") -> np.ndarray:
     """Image bounding boxes ``(N, 4)`` = x1, y1, x2, y2 [px] of vehicle models
     (``shape='cuboid'`` or ``'sedan'``, see :func:`model_points`)."""
