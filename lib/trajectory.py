@@ -16,9 +16,10 @@ Reference point of a box (params ``trajectory.ref_point``)
 ``footprint``
     Centre of the ground footprint, estimated by fitting a cuboid of the class's nominal
     dimensions (length, width, height; ``trajectory.vehicle_dims``) to the box: the camera
-    (intrinsics and pose) is recovered from the calibrated homography (:meth:`PinholeCamera.
-    from_homography`: square pixels, principal point at the image centre, focal length from
-    the orthogonality of the road-plane axes, or ``calibration.camera.K`` when given); the
+    (intrinsics and pose) is recovered from the calibrated homography
+    (:meth:`lib.camera.PinholeCamera.from_homography`: square pixels, principal point at the
+    image centre, focal length from the orthogonality of the road-plane axes, or
+    ``calibration.camera.K`` when given); the
     heading is that of the raw trajectory (bottom-centre path, then the fitted path); per box,
     Gauss-Newton on the footprint centre ``(X, Y)`` minimises the pixel differences between
     the cuboid's projected bounding box and the detected box on ``x1``, ``x2``, ``y2`` (and
@@ -51,13 +52,13 @@ from __future__ import annotations
 
 import json
 import warnings
-from dataclasses import dataclass
 from typing import Any, Mapping
 
 import numpy as np
 import pandas as pd
 
 from . import smoothing
+from .camera import CameraError, PinholeCamera
 
 REF_POINTS = ("center", "bottom_center", "footprint")
 
@@ -142,91 +143,8 @@ def section(params: Mapping | None) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------
-# camera from the homography, cuboid boxes, footprint fit
+# vehicle models, their image boxes, footprint fit (camera: lib.camera.PinholeCamera)
 # ----------------------------------------------------------------------------------------------
-
-@dataclass
-class PinholeCamera:
-    """Pinhole camera ``u ~ K (R X + t)`` (no distortion), world z up, road plane z = 0."""
-
-    K: np.ndarray
-    R: np.ndarray
-    t: np.ndarray
-
-    @property
-    def center(self) -> np.ndarray:
-        """Camera centre in world metres (3,)."""
-        return -self.R.T @ self.t
-
-    def project(self, X: np.ndarray) -> np.ndarray:
-        """World points ``(..., 3)`` [m] -> pixels ``(..., 2)``."""
-        Xc = X @ self.R.T + self.t
-        p = Xc @ self.K.T
-        return p[..., :2] / p[..., 2:3]
-
-    @classmethod
-    def from_homography(cls, H_image_to_world: np.ndarray, image_size=None, K=None,
-                        principal_point=None) -> "PinholeCamera":
-        """Recover ``K, R, t`` from the road-plane homography.
-
-        Parameters
-        ----------
-        H_image_to_world : ndarray (3, 3)
-            Image (undistorted px) -> road plane (m).
-        image_size : (w, h), optional
-            Gives the principal point ``(w/2, h/2)`` when ``K`` is not known.
-        K : ndarray (3, 3), optional
-            Known camera matrix (then only the pose is recovered).
-        principal_point : (cx, cy), optional
-            Overrides ``image_size``.
-
-        Raises
-        ------
-        TrajectoryError
-            When neither ``K`` nor a principal point is known, or the focal length is not
-            recoverable (degenerate geometry).
-        """
-        G = np.linalg.inv(np.asarray(H_image_to_world, float))      # world -> image
-        G = G / np.linalg.norm(G[:, :2])
-        if K is None:
-            if principal_point is None:
-                if image_size is None:
-                    raise TrajectoryError("footprint: calibration has neither camera.K nor "
-                                          "image_size; cannot recover the camera")
-                principal_point = (image_size[0] / 2.0, image_size[1] / 2.0)
-            cx, cy = map(float, principal_point)
-            A = np.array([[1, 0, -cx], [0, 1, -cy], [0, 0, 1.0]]) @ G
-            a1, a2 = A[:, 0], A[:, 1]
-            # unknown w = 1/f^2: w*c + d = 0 for orthogonality and equal norms
-            c1, d1 = a1[0] * a2[0] + a1[1] * a2[1], a1[2] * a2[2]
-            c2, d2 = (a1[0] ** 2 + a1[1] ** 2) - (a2[0] ** 2 + a2[1] ** 2), a1[2] ** 2 - a2[2] ** 2
-            # equations: w*c1 + d1 = 0 ; w*c2 + d2 = 0  (least squares)
-            den = c1 * c1 + c2 * c2
-            w = -(c1 * d1 + c2 * d2) / den if den > 0 else np.nan
-            if not np.isfinite(w) or w <= 0:
-                raise TrajectoryError("footprint: focal length not recoverable from the "
-                                      "homography (degenerate view); give calibration camera.K")
-            f = 1.0 / np.sqrt(w)
-            K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
-        K = np.asarray(K, float)
-        B = np.linalg.inv(K) @ G
-        lam = (np.linalg.norm(B[:, 0]) + np.linalg.norm(B[:, 1])) / 2
-        best = None
-        for sgn in (1.0, -1.0):
-            r1, r2, tt = sgn * B[:, 0] / lam, sgn * B[:, 1] / lam, sgn * B[:, 2] / lam
-            M = np.column_stack([r1, r2, np.cross(r1, r2)])
-            U, _, Vt = np.linalg.svd(M)
-            R = U @ Vt
-            if np.linalg.det(R) < 0:
-                continue
-            C = -R.T @ tt
-            if best is None or C[2] > 0:
-                best = (R, tt)
-                if C[2] > 0:
-                    break
-        R, tt = best
-        return cls(K, R, tt)
-
 
 def model_points(dims: np.ndarray, shape: str = "sedan") -> np.ndarray:
     """Local points ``(N, P, 3)`` (x forward, y left, z up; m) of a vehicle silhouette.
@@ -291,7 +209,7 @@ def cuboid_boxes(camera: PinholeCamera, xy, heading, dims, shape: str = "cuboid"
     xy = np.asarray(xy, float).reshape(-1, 2)
     heading = np.broadcast_to(np.asarray(heading, float), (len(xy),))
     dims = np.broadcast_to(np.asarray(dims, float), (len(xy), 3))
-    uv = camera.project(vehicle_world_points(xy, heading, dims, shape))
+    uv = camera.project_homogeneous(vehicle_world_points(xy, heading, dims, shape))
     return np.column_stack([uv[..., 0].min(1), uv[..., 1].min(1), uv[..., 0].max(1),
                             uv[..., 1].max(1)])
 
@@ -419,12 +337,21 @@ class HomographyCalibration:
 
 
 def camera_of(calibration) -> PinholeCamera:
-    """Pinhole camera of a calibration (``camera.K`` when known, else from ``H``)."""
+    """Pinhole camera of a calibration (``camera.K`` when known, else from ``H``).
+
+    Raises
+    ------
+    TrajectoryError
+        The camera cannot be recovered (:meth:`lib.camera.PinholeCamera.from_homography`).
+    """
     cam = getattr(calibration, "camera", None) or {}
     K = cam.get("K") if isinstance(cam, Mapping) else None
-    return PinholeCamera.from_homography(_h_image_to_world(calibration),
-                                         image_size=getattr(calibration, "image_size", None),
-                                         K=None if K is None else np.asarray(K, float))
+    try:
+        return PinholeCamera.from_homography(_h_image_to_world(calibration),
+                                             image_size=getattr(calibration, "image_size", None),
+                                             K=None if K is None else np.asarray(K, float))
+    except CameraError as exc:
+        raise TrajectoryError(f"footprint: {exc}") from exc
 
 
 def _undistort(calibration, uv: np.ndarray) -> np.ndarray:

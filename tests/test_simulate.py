@@ -94,7 +94,7 @@ def test_markers_project_exactly_and_homography_maps_footprints(raw):
 def test_camera_project_matches_homography_and_distortion():
     s = validate_spec({"camera": {"height_m": 10, "distance_m": 20, "yaw_deg": 30,
                                   "focal_px": 900, "k1": -0.1}, "resolution": [640, 360]})
-    cam = simulate.Camera.from_spec(s["camera"], s["resolution"])
+    cam = simulate.PinholeCamera.from_spec(s["camera"], s["resolution"])
     X = np.array([[0.0, 0, 0], [5, -3, 0], [-4, 2, 0]])
     H = cam.homography()
     q = np.column_stack([X[:, :2], np.ones(3)]) @ H.T
@@ -444,7 +444,7 @@ def test_braking_study_laws_and_lanes():
 def test_sweep_row_places_the_stop_as_asked():
     from lib import params as lp
     from lib.simulate import sweep
-    from lib.simulate.camera import Camera
+    from lib.camera import PinholeCamera
 
     table = yaml.safe_load(open("benchmarks/stop_sweep.yaml"))
     defaults = table["defaults"]
@@ -452,7 +452,7 @@ def test_sweep_row_places_the_stop_as_asked():
     p = sweep.scene_params(row, defaults)
     lp.validate(p, "sweep row")
     sc = p["scene"]
-    cam = Camera.from_spec(validate_spec(copy.deepcopy(sc))["camera"], sc["resolution"])
+    cam = PinholeCamera.from_spec(validate_spec(copy.deepcopy(sc))["camera"], sc["resolution"])
     x_stop = sc["road"]["stop_line_x_m"] - 1.0 - 2.3
     b = sweep.car_box(cam, np.array([x_stop]), -5.25)[0]
     assert abs((b[3] - b[1]) / row["stop_px"] - 1) <= 0.12

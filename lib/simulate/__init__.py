@@ -19,11 +19,12 @@ folder beside it, then renamed; an existing folder is refused unless ``--force``
                                   + vehicles (evaluation only)
 
 World frame: the local ENU frame at ``geodetic_origin`` (x = east = main-road axis, y = north,
-z up, metres); see :mod:`lib.simulate.scene` for lanes and :mod:`lib.simulate.camera` for the
-camera placement.
+z up, metres); see :mod:`lib.simulate.scene` for lanes and
+:meth:`lib.camera.PinholeCamera.from_spec` for the camera placement (the true pinhole camera,
+its projection and road-plane homography are :class:`lib.camera.PinholeCamera`).
 
-Submodules: ``spec`` (schema, validation, :class:`SpecError`), ``camera`` (true pinhole camera,
-projection, road-plane homography), ``kinematics`` (analytic profiles), ``scene`` (road, lanes,
+Submodules: ``spec`` (schema, validation, :class:`SpecError`), ``kinematics`` (analytic
+profiles), ``scene`` (road, lanes,
 vehicles, braking-study scheduling, markers), ``render`` (OpenCV renderer), ``nmea`` (GGA/RMC
 writer), ``preview`` (figures for notebook 05), ``shipped`` (writes the shipped params files),
 ``sweep`` (the camera-geometry sweep's scenes, evaluation only).
@@ -46,15 +47,15 @@ import pandas as pd
 import yaml
 
 from .. import paths
+from ..camera import PinholeCamera
 from ..geodesy import LocalFrame
 from . import kinematics, nmea
-from .camera import Camera
 from .render import Renderer
 from .scene import DIMS, Road, Vehicle, build_vehicles, choose_markers
 from .spec import SCENE_SCHEMA, SpecError, load_spec, validate_spec
 
 __all__ = ["SpecError", "SCENE_SCHEMA", "Scene", "build_scene", "load_spec", "validate_spec",
-           "simulate", "frame_times", "Camera", "kinematics", "TRUTH_COLUMNS", "CLIP",
+           "simulate", "frame_times", "PinholeCamera", "kinematics", "TRUTH_COLUMNS", "CLIP",
            "VideoWriter", "params_for", "gnss_section"]
 
 CLIP = "cam1"
@@ -84,7 +85,7 @@ class Scene:
     def __init__(self, spec: dict, source: str = "<spec>", prefix: str = ""):
         self.spec = spec
         self.source = source
-        self.camera = Camera.from_spec(spec["camera"], spec["resolution"])
+        self.camera = PinholeCamera.from_spec(spec["camera"], spec["resolution"])
         self.road = Road(spec["road"])
         self.vehicles: list[Vehicle] = build_vehicles(spec, self.road, source, prefix)
         o = spec["geodetic_origin"]

@@ -14,7 +14,7 @@ import math
 import cv2
 import numpy as np
 
-from .camera import Camera
+from ..camera import PinholeCamera
 from .scene import Road, Vehicle
 
 SHIFT = 4
@@ -52,25 +52,19 @@ def clip_near(P: np.ndarray, near: float = NEAR) -> np.ndarray:
     return np.array(out) if out else np.zeros((0, 3))
 
 
-def _proj_cam(cam: Camera, Xc: np.ndarray) -> np.ndarray:
-    K = cam.K
-    return np.column_stack([K[0, 0] * Xc[:, 0] / Xc[:, 2] + K[0, 2],
-                            K[1, 1] * Xc[:, 1] / Xc[:, 2] + K[1, 2]])
-
-
 def _to_draw(uv: np.ndarray) -> np.ndarray:
     """Pixel coordinates (corner convention) -> OpenCV fixed-point centre convention."""
     return np.round((uv - 0.5) * SCALE).astype(np.int32)
 
 
-def world_poly_to_image(cam: Camera, P: np.ndarray) -> np.ndarray | None:
+def world_poly_to_image(cam: PinholeCamera, P: np.ndarray) -> np.ndarray | None:
     """World polygon (N, 3) -> undistorted pixel polygon (M, 2), near-clipped (None if gone)."""
     Xc = cam.to_camera(P)
     if (Xc[:, 2] < NEAR).any():
         Xc = clip_near(Xc)
         if len(Xc) < 3:
             return None
-    return _proj_cam(cam, Xc)
+    return cam.camera_to_pixels(Xc)
 
 
 def fill_world(img, cam, P, color) -> None:
@@ -179,13 +173,13 @@ class Renderer:
     ----------
     spec : dict
         Validated scene spec.
-    camera : Camera
+    camera : lib.camera.PinholeCamera
     road : Road
     markers : (M, 2) ndarray
         Calibration-marker centres, m (drawn as white squares with a black cross).
     """
 
-    def __init__(self, spec: dict, camera: Camera, road: Road, markers: np.ndarray):
+    def __init__(self, spec: dict, camera: PinholeCamera, road: Road, markers: np.ndarray):
         self.spec = spec
         self.cam = camera
         self.road = road
@@ -413,7 +407,7 @@ class Renderer:
                 Xc = clip_near(Xc)
                 if len(Xc) < 3:
                     return None
-            return _proj_cam(cam, Xc)
+            return cam.camera_to_pixels(Xc)
 
         faces = mdl["faces"]
         n_body = 5
@@ -443,7 +437,7 @@ class Renderer:
         Gc = cam.to_camera(G)
         sh = None
         if (Gc[:, 2] >= NEAR).all():
-            sh = _proj_cam(cam, Gc)
+            sh = cam.camera_to_pixels(Gc)
         return polys, Xc, ok, sh
 
     # -- frame -----------------------------------------------------------------------------
@@ -551,14 +545,7 @@ class Renderer:
             inter, _ = cv2.intersectConvexConvex(hull, img_rect)
             frac_in = float(inter) / area if area > 0 else 0.0
             if self.cam.k1:
-                V = Xc[ok]
-                xn, yn = V[:, 0] / V[:, 2], V[:, 1] / V[:, 2]
-                r2 = xn * xn + yn * yn
-                g = 1 + self.cam.k1 * r2
-                K = self.cam.K
-                pts = np.column_stack([K[0, 0] * xn * g + K[0, 2], K[1, 1] * yn * g + K[1, 2]])
-                if self.cam.k1 < 0:
-                    pts = pts[r2 < 1.0 / (-3.0 * self.cam.k1)]
+                pts = self.cam.camera_to_distorted_pixels(Xc[ok])
                 if len(pts) == 0:
                     out.append(None)
                     continue

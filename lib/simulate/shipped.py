@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .camera import Camera
+from ..camera import PinholeCamera
 
 KMH = 1 / 3.6
 L = 400.0
@@ -44,7 +44,7 @@ def s0_for(x0):
 
 CAM = {"height_m": 20.0, "distance_m": 30.0, "pitch_deg": None, "focal_px": 800.0, "k1": 0.0}
 def span(yaw, y=-5.25):
-    cam = Camera.from_spec({**CAM, "yaw_deg": yaw}, (1920, 1080))
+    cam = PinholeCamera.from_spec({**CAM, "yaw_deg": yaw}, (1920, 1080))
     xs = np.arange(-100, 100, 0.5)
     uv = cam.project(np.column_stack([xs, np.full_like(xs, y), np.full_like(xs, 0.7)]))
     ok = np.isfinite(uv).all(1) & (uv[:, 0] > 40) & (uv[:, 0] < 1880) & (uv[:, 1] > 40) & (uv[:, 1] < 1040)
@@ -118,7 +118,7 @@ def write_all(out: Path) -> None:
     _dump(out, "sim-gnss-60", "GNSS alignment scene: 10 vehicles, GNSS car v01 (stop and go), GNSS clock offset 2.37 s, yaw 60 deg", gn)
 
     # occlusion scene: a tree between the camera and lane 0 hides v01 for about 3 s
-    cam60 = Camera.from_spec({**CAM, "yaw_deg": 60.0}, (1920, 1080))
+    cam60 = PinholeCamera.from_spec({**CAM, "yaw_deg": 60.0}, (1920, 1080))
     C = cam60.center
     target = np.array([10.0, -5.25, 0.8])
     u = (target - C) / np.linalg.norm(target - C)

@@ -31,7 +31,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .camera import Camera
+from ..camera import PinholeCamera
 from .scene import DIMS
 from .spec import SpecError
 
@@ -46,7 +46,7 @@ LAWS: dict[str, dict] = {
 }
 
 
-def car_box(cam: Camera, x: np.ndarray, y: float, heading: float = 0.0,
+def car_box(cam: PinholeCamera, x: np.ndarray, y: float, heading: float = 0.0,
             dims=DIMS["car"]) -> np.ndarray:
     """Image boxes ``(N, 4)`` (x1, y1, x2, y2 px) of a car cuboid with footprint centres
     ``(x[i], y)`` m and heading (rad); NaN where a corner is behind the camera."""
@@ -63,7 +63,7 @@ def car_box(cam: Camera, x: np.ndarray, y: float, heading: float = 0.0,
                             uv[..., 1].max(1)])
 
 
-def visible_approach(cam: Camera, x_stop: float, y: float, margin_px: float = 4.0,
+def visible_approach(cam: PinholeCamera, x_stop: float, y: float, margin_px: float = 4.0,
                      max_m: float = 200.0, step_m: float = 0.5) -> float:
     """Length (m) of lane before ``x_stop`` (travel +x) over which a car's box is entirely in
     the image (``margin_px`` from every edge), contiguous back from the stop; 0 when the car at
@@ -80,8 +80,8 @@ def visible_approach(cam: Camera, x_stop: float, y: float, margin_px: float = 4.
     return float((n - 1) * step_m)
 
 
-def _camera(row: Mapping, distance_m: float) -> Camera:
-    return Camera.from_spec({"height_m": float(row["height_m"]), "distance_m": float(distance_m),
+def _camera(row: Mapping, distance_m: float) -> PinholeCamera:
+    return PinholeCamera.from_spec({"height_m": float(row["height_m"]), "distance_m": float(distance_m),
                              "yaw_deg": float(row["yaw_deg"]), "pitch_deg": None,
                              "roll_deg": float(row.get("roll_deg", 0.0)),
                              "focal_px": float(row["focal_px"]), "k1": 0.0},
