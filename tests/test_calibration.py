@@ -383,7 +383,7 @@ def test_covariance_many_points_chunked(monkeypatch):
     cal = C.fit(C.validate_points(df, {}), {"n_monte_carlo": 50}, loo=False)
     uv = np.random.default_rng(0).uniform([400, 300], [1500, 1000], (3_000, 2))
     full = cal.covariance(uv, warn=False)
-    monkeypatch.setattr(C, "COV_CHUNK", 50 * 700)       # 700 points per block
+    monkeypatch.setattr(C.uncertainty, "COV_CHUNK", 50 * 700)       # 700 points per block
     cov = cal.covariance(uv, warn=False)
     assert cov.shape == (3_000, 2, 2) and np.isfinite(cov).all()
     assert np.allclose(cov, full, rtol=1e-12, atol=0)
