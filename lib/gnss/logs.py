@@ -1,0 +1,51 @@
+"""A crossing's GNSS logs: which files (params ``gnss.files`` or every ``*.nmea`` / ``*.csv``
+under ``raw/<c>/gnss``) and reading one by its suffix."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Mapping
+
+import pandas as pd
+
+from .csv_export import read_csv
+from .errors import GnssError
+from .fixes import ReadReport
+from .nmea import read_nmea
+
+
+def read_gnss(path: str | os.PathLike, gnss_params: Mapping[str, Any] | None = None, *,
+              strict: bool = True) -> tuple[pd.DataFrame, ReadReport]:
+    """Read an NMEA log or a CSV export (by suffix) with the params ``gnss`` section."""
+    g = dict(gnss_params or {})
+    p = Path(path)
+    if p.suffix.lower() == ".csv":
+        return read_csv(p, g.get("csv") or {}, strict=strict)
+    return read_nmea(p, fix_qualities=g.get("fix_qualities", (1, 2, 3, 4, 5)),
+                     min_satellites=g.get("min_satellites", 4), max_hdop=g.get("max_hdop"),
+                     date=g.get("date"), strict=strict)
+
+
+def gnss_files(crossing: str, gnss_params: Mapping[str, Any]) -> list[Path]:
+    """GNSS logs of a crossing: params ``gnss.files`` (names under ``raw/<c>/gnss`` or
+    ``raw/<c>``, or absolute) or all
+    ``*.nmea`` / ``*.csv`` files there, sorted."""
+    from .. import paths
+    d = paths.gnss_dir(crossing)
+    names = gnss_params.get("files") or []
+    if names:
+        def where(n):
+            q = Path(n)
+            if q.is_absolute():
+                return q
+            # names relative to raw/<c>/gnss, or to raw/<c> ("gnss/<id>.nmea")
+            return d / q if (d / q).is_file() or not (paths.raw_dir(crossing) / q).is_file() \
+                else paths.raw_dir(crossing) / q
+        out = [where(n) for n in names]
+        missing = [str(p) for p in out if not p.is_file()]
+        if missing:
+            raise GnssError(f"params gnss.files: file(s) not found: {missing}")
+        return out
+    if not d.is_dir():
+        return []
+    return sorted([p for p in d.iterdir() if p.suffix.lower() in (".nmea", ".csv")])

@@ -1,0 +1,169 @@
+"""The GNSS stage (``50-align-gnss``): one log against one clip (:func:`align_drive`), every log
+against every clip of a crossing (:func:`run_alignment`), and ``gnss_alignment.json``."""
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import pandas as pd
+
+from ..geodesy import LocalFrame
+from .association import associate
+from .clock import estimate_clock_offset
+from .comparison import compare, drive_table
+from .errors import AssociationError, GnssError
+from .fixes import to_local
+from .logs import gnss_files, read_gnss
+from .track import GnssTrack, smoothing_from_params
+from .utc import parse_utc, utc_iso
+
+
+def align_drive(path: str | os.PathLike, kin: pd.DataFrame, frame: LocalFrame | Mapping | None,
+                gnss_params: Mapping[str, Any], *, clip: str = "",
+                t_ref_utc: float | None = None) -> dict:
+    """The whole stage for one GNSS log and one clip: read, local frame, lever arm, smoothing,
+    association, clock offset, comparison.
+
+    Returns a JSON-serialisable dict (``status`` ``ok`` | ``no_match`` | ``ambiguous`` |
+    ``unreadable``; ``message``; ``read_report``; ``association`` table; ``clock_offset``;
+    ``metrics``) and, under the key ``_curves`` / ``_gtrack`` / ``_fixes``, the in-memory data for plots
+    (removed by :func:`jsonable`).
+    """
+    g = dict(gnss_params)
+    out: dict[str, Any] = {"gnss_file": Path(path).name, "clip": clip, "status": "ok", "message": ""}
+    try:
+        fixes, rep = read_gnss(path, g)
+    except GnssError as exc:
+        out.update(status="unreadable", message=str(exc),
+                   read_report=exc.report.to_dict() if exc.report else None)
+        return out
+    out["read_report"] = rep.to_dict()
+    fixes = to_local(fixes, frame)
+    t_ref = fixes["t_utc"].iloc[0] if t_ref_utc is None else t_ref_utc
+    out["t_ref_utc"] = utc_iso(t_ref)
+    la = g.get("lever_arm") or {}
+    sm = smoothing_from_params(g.get("smoothing"))
+    gtrack = GnssTrack(fixes["t_utc"].to_numpy() - t_ref, fixes["x"].to_numpy(), fixes["y"].to_numpy(),
+                       lever_arm=(la.get("along_m", 0.0), la.get("across_m", 0.0)), smoothing=sm,
+                       gap_alpha=g.get("gap_alpha", 5.0))
+    out["_gtrack"], out["_fixes"] = gtrack, fixes
+    ck = g.get("clock") or {}
+    ac = g.get("association") or {}
+    try:
+        if ac.get("track_id") is not None:
+            tid = int(ac["track_id"])
+            table = pd.DataFrame()
+        else:
+            tid, table = associate(kin, gtrack, initial_s=ck.get("initial_s", 0.0),
+                                   search_s=ck.get("search_s", 5.0),
+                                   max_rms_m=ac.get("max_rms_m", 2.0),
+                                   ambiguity_ratio=ac.get("ambiguity_ratio", 1.5),
+                                   min_overlap_s=ac.get("min_overlap_s", 2.0),
+                                   source=f"{Path(path).name} vs clip {clip}")
+    except AssociationError as exc:
+        out.update(status="ambiguous" if "ambiguous" in str(exc) else "no_match", message=str(exc),
+                   association=None if exc.table is None else exc.table.to_dict("records"))
+        return out
+    out["track_id"] = tid
+    out["association"] = table.to_dict("records")
+    track = kin[kin["track_id"] == tid]
+    co = estimate_clock_offset(track, gtrack, initial_s=ck.get("initial_s", 0.0),
+                               search_s=ck.get("search_s", 5.0),
+                               refine_window_s=ck.get("refine_window_s", 1.0),
+                               min_overlap_s=ac.get("min_overlap_s", 2.0),
+                               skip_first_s=g.get("skip_after_first_s", 1.0),
+                               robust=ck.get("robust", True),
+                               fit_bias=ck.get("fit_position_bias", True))
+    out["clock_offset"] = co
+    met, curves = compare(track, gtrack, co["offset_s"],
+                          skip_after_first_s=g.get("skip_after_first_s", 1.0))
+    out["metrics"] = met
+    out["_curves"] = curves
+    return out
+
+
+def run_alignment(crossing: str, P: Mapping[str, Any]) -> tuple[dict, list[dict]]:
+    """Stage 50 for a crossing: every GNSS log x every clip (params ``gnss.clips`` or ``clips``).
+
+    Inputs: ``data/interim/<c>/calibration.json`` (``world_frame``),
+    ``data/processed/<c>/<clip>.kinematics.parquet``, ``data/raw/<c>/gnss/*.nmea|*.csv``.
+
+    Returns
+    -------
+    doc : dict
+        The content of ``gnss_alignment.json`` (without provenance): ``crossing``,
+        ``t_ref_utc``, ``drives`` (one per file x clip, see :func:`align_drive`), ``table``
+        (rows of :func:`drive_table` for the drives with status ok), ``n_files``, ``note``.
+    drives : list of dict
+        The same drives with their in-memory curves for plotting.
+    """
+    from .. import paths
+    g = dict(P.get("gnss") or {})
+    files = gnss_files(crossing, g)
+    clips = g.get("clips") or P.get("clips") or ["cam1"]
+    doc: dict[str, Any] = {"crossing": crossing, "n_files": len(files), "drives": [], "table": [],
+                           "note": "", "t_ref_utc": None,
+                           "convention": "t_gnss = t_utc - t_ref_utc = t_video + clock_offset_s"}
+    if not files:
+        doc["note"] = (f"no GNSS log in {paths.gnss_dir(crossing)} (params gnss.files): nothing "
+                       "to align; this crossing has no GNSS reference drive")
+        return doc, []
+    cal = paths.calibration_file(crossing)
+    if not cal.is_file():
+        raise GnssError(f"{cal}: calibration.json not found; the GNSS stage needs its world_frame")
+    with open(cal, encoding="utf-8") as f:
+        wf = json.load(f).get("world_frame")
+    if not wf or wf.get("kind") == "local":
+        raise GnssError(f"{cal}: world_frame is {wf!r}: a geodetic reference (enu origin or "
+                        "projected crs + origin) is needed to place GNSS positions; set "
+                        "calibration.origin or calibration.crs in the params")
+    frame = LocalFrame.from_dict(wf)
+    t_ref = parse_utc(g.get("video_start_utc"))
+    drives = []
+    for fpath in files:
+        for clip in clips:
+            kf = paths.kinematics_file(crossing, clip)
+            if not kf.is_file():
+                raise GnssError(f"{kf}: kinematics of clip {clip!r} not found (stage 40)")
+            kin = pd.read_parquet(kf)
+            d = align_drive(fpath, kin, frame, g, clip=clip, t_ref_utc=t_ref)
+            drives.append(d)
+    doc["t_ref_utc"] = next((d.get("t_ref_utc") for d in drives if d.get("t_ref_utc")), None)
+    if t_ref is None:
+        doc["note"] = ("gnss.video_start_utc is null: offsets are relative to the first fix of "
+                       "each log, not to the video's nominal start time")
+    doc["drives"] = [jsonable(d) for d in drives]
+    ok = [d for d in drives if d.get("status") == "ok"]
+    doc["table"] = jsonable(drive_table(ok).to_dict("records")) if ok else []
+    return doc, drives
+
+
+def write_alignment(crossing: str, doc: Mapping[str, Any], P: Mapping[str, Any]) -> Path:
+    """Write ``data/processed/<c>/gnss_alignment.json`` with a provenance record."""
+    from .. import paths, provenance
+    g = dict(P.get("gnss") or {})
+    inputs = [paths.calibration_file(crossing)] + gnss_files(crossing, g) + \
+        [paths.kinematics_file(crossing, c) for c in (g.get("clips") or P.get("clips") or [])]
+    out = dict(doc)
+    out["provenance"] = provenance.record("50-align-gnss", {"gnss": g}, inputs)
+    return provenance.write_json(paths.processed_file(crossing, "gnss_alignment.json"), jsonable(out))
+
+
+def jsonable(obj: Any) -> Any:
+    """Drop private keys (``_...``), turn NaN/inf into None and numpy scalars into Python."""
+    if isinstance(obj, Mapping):
+        return {str(k): jsonable(v) for k, v in obj.items() if not str(k).startswith("_")}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        f = float(obj)
+        return f if math.isfinite(f) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj
