@@ -92,7 +92,7 @@ def read_nmea(path: str | os.PathLike, *, fix_qualities: Sequence[int] = (1, 2, 
     GnssError
         Missing file; with ``strict``: empty file, not an NMEA file, or no usable fix.
     """
-    import pynmea2
+    import pynmea2  # noqa: F401 - before any file check: a missing parser is reported first
 
     p = Path(path)
     rep = ReadReport(file=str(p), format="nmea")
@@ -108,21 +108,65 @@ def read_nmea(path: str | os.PathLike, *, fix_qualities: Sequence[int] = (1, 2, 
             raise GnssError(f"{p}: empty GNSS file (0 lines): nothing to read", rep)
         return _empty_fixes(), rep
 
+    epochs = _epochs(lines, rep)
+    if not epochs:
+        _report_no_epochs(p, lines, rep, strict)
+        return _empty_fixes(), rep
+    rep.n_epochs = len(epochs)
+    _date_epochs(epochs, date, rep, p)
+    rows = _fix_rows(epochs, rep, fix_qualities, min_satellites, max_hdop)
+    _note_drops(rep, min_satellites, max_hdop)
+    df = pd.DataFrame(rows, columns=FIX_COLUMNS)
+    _finish_report(df, rep)
+    if df.empty and strict:
+        raise GnssError(f"{p}: no usable fix ({rep.summary()})", rep)
+    return df, rep
+
+
+def _checked_sentence(ln: str, rep: ReadReport) -> str | None:
+    """The sentence of a log line (``$...*hh``, any logger prefix before ``$`` / ``!`` cut off)
+    when its checksum is right, else ``None`` (counted in ``rep.dropped`` as ``not_nmea`` or
+    ``bad_checksum``)."""
+    start = max(ln.find("$"), ln.find("!"))
+    if start < 0:
+        rep.dropped["not_nmea"] += 1
+        return None
+    ln = ln[start:]           # tolerate a logger prefix (e.g. arrival time) before '$'
+    star = ln.rfind("*")
+    if star < 0 or len(ln) < star + 3 or \
+            nmea_checksum(ln[1:star]) != ln[star + 1:star + 3].upper():
+        rep.dropped["bad_checksum"] += 1
+        return None
+    return ln[:star + 3]
+
+
+def _epochs(lines: Sequence[tuple[int, str]], rep: ReadReport) -> list[dict]:
+    """Group the valid GGA / RMC / VTG / GST sentences of a log into fix epochs.
+
+    Parameters
+    ----------
+    lines : sequence of (line number, text)
+        The log's non-blank lines (1-based numbers).
+    rep : ReadReport
+        Counts of valid sentences per type and of dropped lines, updated.
+
+    Returns
+    -------
+    list of dict
+        One dict per epoch (consecutive sentences with the same UTC time of day; VTG joins
+        the epoch before it): ``key`` (ms of the day), ``tod`` (s of the UTC day), ``line``,
+        ``types`` and the fields of :func:`_merge_fields`.
+    """
+    import pynmea2
+
     epochs: list[dict] = []
     cur: dict | None = None
     for lineno, ln in lines:
-        start = max(ln.find("$"), ln.find("!"))
-        if start < 0:
-            rep.dropped["not_nmea"] += 1
-            continue
-        ln = ln[start:]           # tolerate a logger prefix (e.g. arrival time) before '$'
-        star = ln.rfind("*")
-        if star < 0 or len(ln) < star + 3 or \
-                nmea_checksum(ln[1:star]) != ln[star + 1:star + 3].upper():
-            rep.dropped["bad_checksum"] += 1
+        sentence = _checked_sentence(ln, rep)
+        if sentence is None:
             continue
         try:
-            msg = pynmea2.parse(ln[:star + 3], check=True)
+            msg = pynmea2.parse(sentence, check=True)
         except pynmea2.ParseError:
             rep.dropped["unparseable"] += 1
             continue
@@ -149,54 +193,77 @@ def read_nmea(path: str | os.PathLike, *, fix_qualities: Sequence[int] = (1, 2, 
             rep.dropped["duplicate_time"] += 1
             continue
         cur["types"].add(st)
-        d = msg.data
-        if st == "GGA":
-            cur["gga"] = True
-            cur["lat"] = _deg(d[1], d[2], 2)
-            cur["lon"] = _deg(d[3], d[4], 3)
-            cur["quality"] = int(d[5]) if d[5].strip().isdigit() else 0
-            cur["n_sats"] = int(d[6]) if d[6].strip().isdigit() else -1
-            cur["hdop"] = _float(d[7])
-            alt, sep = _float(d[8]), _float(d[10]) if len(d) > 10 else float("nan")
-            cur["h"] = alt + (0.0 if math.isnan(sep) else sep)
-        elif st == "RMC":
-            cur["rmc_status"] = d[1].strip()
-            if "lat" not in cur or cur.get("lat") is None:
-                cur["rmc_lat"] = _deg(d[2], d[3], 2)
-                cur["rmc_lon"] = _deg(d[4], d[5], 3)
-            cur["rmc_kn"] = _float(d[6])
-            cur["course"] = _float(d[7])
-            ds = d[8].strip()
-            if re.fullmatch(r"\d{6}", ds):
-                yy = int(ds[4:6])
-                cur["date"] = _dt.date(2000 + yy if yy < 80 else 1900 + yy, int(ds[2:4]),
-                                       int(ds[0:2]))
-            if len(d) > 11 and d[11].strip() == "N":   # NMEA 2.3 mode indicator: not valid
-                cur["rmc_status"] = "V"
-        elif st == "GST":
-            cur["std_lat"] = _float(d[5]) if len(d) > 5 else float("nan")
-            cur["std_lon"] = _float(d[6]) if len(d) > 6 else float("nan")
-            cur["std_h"] = _float(d[7]) if len(d) > 7 else float("nan")
+        _merge_fields(cur, st, msg.data)
+    return epochs
 
-    if not epochs:
-        n_s = sum(rep.sentences.values())
-        if rep.dropped["not_nmea"] == rep.n_lines:
-            first = lines[0][1][:60]
-            rep.note(f"not an NMEA 0183 file: none of {rep.n_lines} lines is a '$' sentence "
-                     f"(first line: {first!r})")
-            if strict:
-                raise GnssError(f"{p}: not an NMEA 0183 file: none of its {rep.n_lines} lines "
-                                f"is a '$...*hh' sentence (first line: {first!r}); for CSV "
-                                "exports use a .csv name and params gnss.csv", rep)
-        else:
-            rep.note(f"no timed GGA/RMC/GST sentence among {rep.n_lines} lines "
-                     f"({n_s} valid sentences; dropped {rep.dropped})")
-            if strict:
-                raise GnssError(f"{p}: no usable GGA/RMC sentence ({rep.summary()})", rep)
-        return _empty_fixes(), rep
-    rep.n_epochs = len(epochs)
 
-    # ---- dates: RMC date, else neighbour's date with midnight roll-over -----------------
+def _merge_fields(cur: dict, st: str, d: Sequence[str]) -> None:
+    """Add the fields of one GGA, RMC or GST sentence (``d``: its data fields) to an epoch.
+
+    GGA: ``lat, lon`` (deg), ``quality``, ``n_sats``, ``hdop``, ``h`` (altitude + geoid
+    separation, m). RMC: ``rmc_status`` (``V`` also for the NMEA 2.3 mode ``N``), ``rmc_lat,
+    rmc_lon`` when the epoch has no GGA position, ``rmc_kn`` (knots), ``course`` (deg), ``date``.
+    GST: ``std_lat, std_lon, std_h`` (m).
+    """
+    if st == "GGA":
+        cur["gga"] = True
+        cur["lat"] = _deg(d[1], d[2], 2)
+        cur["lon"] = _deg(d[3], d[4], 3)
+        cur["quality"] = int(d[5]) if d[5].strip().isdigit() else 0
+        cur["n_sats"] = int(d[6]) if d[6].strip().isdigit() else -1
+        cur["hdop"] = _float(d[7])
+        alt, sep = _float(d[8]), _float(d[10]) if len(d) > 10 else float("nan")
+        cur["h"] = alt + (0.0 if math.isnan(sep) else sep)
+    elif st == "RMC":
+        cur["rmc_status"] = d[1].strip()
+        if "lat" not in cur or cur.get("lat") is None:
+            cur["rmc_lat"] = _deg(d[2], d[3], 2)
+            cur["rmc_lon"] = _deg(d[4], d[5], 3)
+        cur["rmc_kn"] = _float(d[6])
+        cur["course"] = _float(d[7])
+        ds = d[8].strip()
+        if re.fullmatch(r"\d{6}", ds):
+            yy = int(ds[4:6])
+            cur["date"] = _dt.date(2000 + yy if yy < 80 else 1900 + yy, int(ds[2:4]),
+                                   int(ds[0:2]))
+        if len(d) > 11 and d[11].strip() == "N":   # NMEA 2.3 mode indicator: not valid
+            cur["rmc_status"] = "V"
+    elif st == "GST":
+        cur["std_lat"] = _float(d[5]) if len(d) > 5 else float("nan")
+        cur["std_lon"] = _float(d[6]) if len(d) > 6 else float("nan")
+        cur["std_h"] = _float(d[7]) if len(d) > 7 else float("nan")
+
+
+def _report_no_epochs(p: Path, lines: Sequence[tuple[int, str]], rep: ReadReport,
+                      strict: bool) -> None:
+    """Note in ``rep`` why a log gave no fix epoch; with ``strict`` raise :class:`GnssError`
+    (not an NMEA file at all, or no timed GGA / RMC / GST sentence)."""
+    n_s = sum(rep.sentences.values())
+    if rep.dropped["not_nmea"] == rep.n_lines:
+        first = lines[0][1][:60]
+        rep.note(f"not an NMEA 0183 file: none of {rep.n_lines} lines is a '$' sentence "
+                 f"(first line: {first!r})")
+        if strict:
+            raise GnssError(f"{p}: not an NMEA 0183 file: none of its {rep.n_lines} lines "
+                            f"is a '$...*hh' sentence (first line: {first!r}); for CSV "
+                            "exports use a .csv name and params gnss.csv", rep)
+    else:
+        rep.note(f"no timed GGA/RMC/GST sentence among {rep.n_lines} lines "
+                 f"({n_s} valid sentences; dropped {rep.dropped})")
+        if strict:
+            raise GnssError(f"{p}: no usable GGA/RMC sentence ({rep.summary()})", rep)
+
+
+def _date_epochs(epochs: list[dict], date: str | None, rep: ReadReport, p: Path) -> None:
+    """Give every epoch a UTC ``date``: its RMC date, else its neighbour's, one day later (or
+    earlier) where the time of day jumps back (or forward) by more than 12 h (a midnight
+    roll-over, counted in ``rep``); ``date`` (``YYYY-MM-DD``) when the log has no RMC date.
+
+    Raises
+    ------
+    GnssError
+        No RMC date in the log and no ``date`` given.
+    """
     first_dated = next((i for i, e in enumerate(epochs) if e.get("date")), None)
     if first_dated is None:
         if date is None:
@@ -222,7 +289,16 @@ def read_nmea(path: str | os.PathLike, *, fix_qualities: Sequence[int] = (1, 2, 
     if rep.midnight_rollovers:
         rep.note(f"{rep.midnight_rollovers} UTC midnight roll-over(s) inferred from the time of day")
 
-    # ---- epoch filters and time order ----------------------------------------------------
+
+def _fix_rows(epochs: Sequence[dict], rep: ReadReport, fix_qualities: Sequence[int],
+              min_satellites: int, max_hdop: float | None) -> list[tuple]:
+    """Rows of :data:`FIX_COLUMNS` for the epochs that pass the filters, in time order.
+
+    Dropped (and counted in ``rep``): no valid fix (no position, GGA quality not in
+    ``fix_qualities``, RMC status not ``A``), fewer than ``min_satellites``, HDOP above
+    ``max_hdop``, a UTC time (ms) already kept, a time before the previous kept fix. The
+    speed is the RMC speed (knots -> m/s), else the VTG speed (km/h -> m/s).
+    """
     accepted = set(int(q) for q in fix_qualities)
     rows = []
     last_t = -np.inf
@@ -262,6 +338,11 @@ def read_nmea(path: str | os.PathLike, *, fix_qualities: Sequence[int] = (1, 2, 
                      e.get("n_sats", -1), e.get("hdop", float("nan")), spd,
                      e.get("course", float("nan")), e.get("std_lat", float("nan")),
                      e.get("std_lon", float("nan")), e.get("std_h", float("nan")), e["line"]))
+    return rows
+
+
+def _note_drops(rep: ReadReport, min_satellites: int, max_hdop: float | None) -> None:
+    """One note in ``rep`` per kind of line or epoch that was dropped."""
     for k, what in [("no_fix", "epochs without a valid fix"),
                     ("low_satellites", f"epochs with fewer than {min_satellites} satellites"),
                     ("high_hdop", f"epochs with HDOP > {max_hdop}"),
@@ -272,11 +353,6 @@ def read_nmea(path: str | os.PathLike, *, fix_qualities: Sequence[int] = (1, 2, 
                     ("unparseable", "sentences pynmea2 could not parse")]:
         if rep.dropped[k]:
             rep.note(f"dropped {rep.dropped[k]} {what}")
-    df = pd.DataFrame(rows, columns=FIX_COLUMNS)
-    _finish_report(df, rep)
-    if df.empty and strict:
-        raise GnssError(f"{p}: no usable fix ({rep.summary()})", rep)
-    return df, rep
 
 
 def write_nmea(path: str | os.PathLike | None, t_utc, lat, lon, h=None, *, speed_ms=None,
