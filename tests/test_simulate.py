@@ -277,6 +277,16 @@ def test_gnss_nmea_parses_and_matches_antenna_truth(raw):
         assert np.abs(spd - st["v"]).max() < 1e-3
 
 
+def test_gnss_sentence_format(raw):
+    """The simulated receiver's sentences, written by lib.gnss.nmea, to the byte."""
+    lines = (raw / "gnss" / "v01.nmea").read_bytes().split(b"\r\n")
+    assert lines[0] == (b"$GNGGA,080000.50,5002.04316736,N,01546.38510102,E,4,14,0.7,221.4688,"
+                        b"M,0.0,M,1.0,0000*5B")
+    assert lines[1] == (b"$GNRMC,080000.50,A,5002.04316736,N,01546.38510102,E,19.4384,90.000,"
+                        b"120526,,,D*7F")
+    assert lines[-1] == b""
+
+
 def test_gnss_round_trip_without_noise(tmp_path):
     import pynmea2
 

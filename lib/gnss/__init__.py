@@ -43,7 +43,7 @@ travel, negative while braking).
 Modules
 -------
 ``fixes``         the fixes table (:data:`FIX_COLUMNS`), :class:`ReadReport`, local coordinates
-``nmea``          NMEA 0183 reader :func:`read_nmea` and the one writer :func:`write_nmea`
+``nmea``          NMEA 0183 reader :func:`read_nmea`, the one writer :func:`write_nmea`
 ``csv_export``    receiver CSV exports (:func:`read_csv`)
 ``logs``          a crossing's GNSS logs (:func:`gnss_files`) and :func:`read_gnss` by suffix
 ``utc``           UTC / ISO / GPS time conversions
@@ -68,7 +68,9 @@ from .csv_export import read_csv
 from .errors import AssociationError, GnssError
 from .fixes import FIX_COLUMNS, ReadReport, to_local
 from .logs import gnss_files, read_gnss
-from .nmea import KNOT_MS, nmea_checksum, read_nmea, write_nmea
+from .nmea import (
+    KNOT_MS, NmeaStyle, course_from_heading, nmea_checksum, nmea_sentences, read_nmea,
+    write_nmea)
 from .stage import align_drive, jsonable, run_alignment, write_alignment
 from .track import (
     DEFAULT_SMOOTHING, GnssTrack, SmoothFn, antenna_to_reference, fit_smoother,
@@ -76,10 +78,10 @@ from .track import (
 from .utc import GPS_EPOCH_POSIX, GPS_UTC_LEAP, gps_to_posix, parse_utc, utc_iso
 
 __all__ = ["DEFAULT_SMOOTHING", "FIX_COLUMNS", "GPS_EPOCH_POSIX", "GPS_UTC_LEAP", "KNOT_MS",
-           "AssociationError", "GnssError", "GnssTrack", "ReadReport", "SmoothFn", "align_drive",
-           "antenna_to_reference", "associate", "comma2k19_check", "compare", "drive_table",
-           "estimate_clock_offset", "fit_smoother", "gnss_files", "gps_to_posix",
-           "heading_from_velocity", "jsonable", "lever_offset", "nmea_checksum", "parse_utc",
-           "read_csv", "read_gnss", "read_nmea", "reference_to_antenna", "run_alignment",
-           "segments", "smoothing_from_params", "to_local", "utc_iso", "write_alignment",
-           "write_nmea"]
+           "AssociationError", "GnssError", "GnssTrack", "NmeaStyle", "ReadReport", "SmoothFn",
+           "align_drive", "antenna_to_reference", "associate", "comma2k19_check", "compare",
+           "course_from_heading", "drive_table", "estimate_clock_offset", "fit_smoother",
+           "gnss_files", "gps_to_posix", "heading_from_velocity", "jsonable", "lever_offset",
+           "nmea_checksum", "nmea_sentences", "parse_utc", "read_csv", "read_gnss", "read_nmea",
+           "reference_to_antenna", "run_alignment", "segments", "smoothing_from_params",
+           "to_local", "utc_iso", "write_alignment", "write_nmea"]

@@ -7,6 +7,7 @@ import datetime as _dt
 import math
 import os
 import re
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -16,7 +17,7 @@ import pandas as pd
 from .errors import GnssError
 from .fixes import FIX_COLUMNS, ReadReport, _empty_fixes, _finish_report
 
-
+#: Metres per second in a knot.
 KNOT_MS = 1852.0 / 3600.0
 
 
@@ -355,48 +356,128 @@ def _note_drops(rep: ReadReport, min_satellites: int, max_hdop: float | None) ->
             rep.note(f"dropped {rep.dropped[k]} {what}")
 
 
-def write_nmea(path: str | os.PathLike | None, t_utc, lat, lon, h=None, *, speed_ms=None,
-               course_deg=None, quality: int = 4, n_sats: int = 12, hdop: float = 0.7,
-               talker: str = "GN", vtg: bool = False, gst_sigma_m: float | None = None) -> str:
-    """Write GGA + RMC (+ VTG, GST) sentences, 8 decimals of minutes (2e-5 m), ms times.
+@dataclass(frozen=True)
+class NmeaStyle:
+    """Number formats of the written sentences (the defaults: :func:`write_nmea`'s own).
 
-    Used by the tests (round trip) and for exporting; the simulator has its own writer.
-    Returns the text; writes it atomically to ``path`` when given.
+    Attributes
+    ----------
+    time_decimals : int
+        Decimals of the UTC seconds (3: milliseconds; the time is rounded to them).
+    speed_decimals : int
+        Decimals of the RMC / VTG speed (knots, and km/h in VTG).
+    course_decimals : int
+        Decimals of the course over ground (deg).
+    geoid_separation : str
+        GGA geoid-separation field (m): 0, so the altitude field is the ellipsoidal height.
+    dgps_age, dgps_station : str
+        GGA fields 13 and 14: age of the differential corrections (s) and the reference
+        station id (empty: none).
+    knot_ms : float
+        Metres per second in a knot, for the speed fields.
+    """
+
+    time_decimals: int = 3
+    speed_decimals: int = 3
+    course_decimals: int = 2
+    geoid_separation: str = "0.0000"
+    dgps_age: str = ""
+    dgps_station: str = ""
+    knot_ms: float = KNOT_MS
+
+
+def course_from_heading(heading_rad: float) -> float:
+    """World-frame heading (rad, atan2 with x = east) -> course over ground (deg from north,
+    clockwise)."""
+    return (90.0 - math.degrees(heading_rad)) % 360.0
+
+
+def _degrees_minutes(v: float, ndeg: int, pos: str, neg: str) -> tuple[str, str]:
+    """Signed degrees -> ``(d)ddmm.mmmmmmmm`` (``ndeg`` degree digits, 8 decimals of minutes,
+    about 2e-5 m) and the hemisphere letter (``pos`` for v >= 0, else ``neg``)."""
+    a = abs(v)
+    d = int(a)
+    m = (a - d) * 60.0
+    if round(m, 8) >= 60.0:
+        d, m = d + 1, 0.0
+    return f"{d:0{ndeg}d}{m:011.8f}", pos if v >= 0 else neg
+
+
+def nmea_sentences(t_utc, lat, lon, h=None, *, speed_ms=None, course_deg=None,
+                   quality: int = 4, n_sats: int = 12, hdop: float = 0.7, talker: str = "GN",
+                   vtg: bool = False, gst_sigma_m: float | None = None,
+                   style: NmeaStyle = NmeaStyle()) -> list[str]:
+    """GGA + RMC (+ VTG, GST) sentences of fixes, one group per epoch, with checksums.
+
+    Parameters
+    ----------
+    t_utc : array_like
+        UTC times of the fixes, POSIX s.
+    lat, lon : array_like
+        WGS84 degrees.
+    h : array_like, optional
+        Ellipsoidal height, m (0 when not given).
+    speed_ms, course_deg : array_like, optional
+        Speed over ground (m/s) and course (deg from north, clockwise); 0 when not given.
+    quality, n_sats, hdop : GGA fix quality (4 RTK fixed), satellites, HDOP.
+    talker : str
+        Talker id (``GN``: any constellation).
+    vtg : bool
+        Add a VTG sentence per epoch.
+    gst_sigma_m : float, optional
+        Add a GST sentence with this position standard deviation, m.
+    style : NmeaStyle
+        Number formats.
+
+    Returns
+    -------
+    list of str
+        The sentences ``$...*hh`` without line endings.
     """
     t_utc = np.atleast_1d(np.asarray(t_utc, float))
     lat, lon = np.atleast_1d(lat).astype(float), np.atleast_1d(lon).astype(float)
     h = np.zeros_like(lat) if h is None else np.broadcast_to(np.asarray(h, float), lat.shape)
     spd = np.zeros_like(lat) if speed_ms is None else np.broadcast_to(np.asarray(speed_ms, float), lat.shape)
     crs = np.zeros_like(lat) if course_deg is None else np.broadcast_to(np.asarray(course_deg, float), lat.shape)
+    td, sd, cd = style.time_decimals, style.speed_decimals, style.course_decimals
+    q = 10 ** td
     out = []
-
-    def fmt(v, ndeg, pos, neg):
-        a = abs(v)
-        d = int(a)
-        m = (a - d) * 60.0
-        if round(m, 8) >= 60.0:
-            d, m = d + 1, 0.0
-        return f"{d:0{ndeg}d}{m:011.8f}", pos if v >= 0 else neg
-
     for i in range(len(t_utc)):
-        ms = int(round(t_utc[i] * 1000))
-        dt = _dt.datetime.fromtimestamp(ms // 1000, _dt.timezone.utc)
-        hms = f"{dt:%H%M%S}.{ms % 1000:03d}"
-        la, lah = fmt(lat[i], 2, "N", "S")
-        lo, loh = fmt(lon[i], 3, "E", "W")
+        n = int(round(t_utc[i] * q))
+        dt = _dt.datetime.fromtimestamp(n // q, _dt.timezone.utc)
+        hms = f"{dt:%H%M%S}.{n % q:0{td}d}"
+        la, lah = _degrees_minutes(lat[i], 2, "N", "S")
+        lo, loh = _degrees_minutes(lon[i], 3, "E", "W")
         body = (f"{talker}GGA,{hms},{la},{lah},{lo},{loh},{quality},{n_sats:02d},{hdop:.1f},"
-                f"{h[i]:.4f},M,0.0000,M,,")
+                f"{h[i]:.4f},M,{style.geoid_separation},M,{style.dgps_age},{style.dgps_station}")
         out.append(f"${body}*{nmea_checksum(body)}")
-        body = (f"{talker}RMC,{hms},A,{la},{lah},{lo},{loh},{spd[i] / KNOT_MS:.3f},"
-                f"{crs[i] % 360:.2f},{dt:%d%m%y},,,D")
+        body = (f"{talker}RMC,{hms},A,{la},{lah},{lo},{loh},{spd[i] / style.knot_ms:.{sd}f},"
+                f"{crs[i] % 360:.{cd}f},{dt:%d%m%y},,,D")
         out.append(f"${body}*{nmea_checksum(body)}")
         if vtg:
-            body = f"{talker}VTG,{crs[i] % 360:.2f},T,,M,{spd[i] / KNOT_MS:.3f},N,{spd[i] * 3.6:.3f},K,D"
+            body = (f"{talker}VTG,{crs[i] % 360:.{cd}f},T,,M,{spd[i] / style.knot_ms:.{sd}f},N,"
+                    f"{spd[i] * 3.6:.{sd}f},K,D")
             out.append(f"${body}*{nmea_checksum(body)}")
         if gst_sigma_m is not None:
             s = gst_sigma_m
             body = f"{talker}GST,{hms},{s:.3f},{s:.3f},{s:.3f},0.0,{s:.3f},{s:.3f},{2 * s:.3f}"
             out.append(f"${body}*{nmea_checksum(body)}")
+    return out
+
+
+def write_nmea(path: str | os.PathLike | None, t_utc, lat, lon, h=None, *, speed_ms=None,
+               course_deg=None, quality: int = 4, n_sats: int = 12, hdop: float = 0.7,
+               talker: str = "GN", vtg: bool = False, gst_sigma_m: float | None = None,
+               style: NmeaStyle = NmeaStyle()) -> str:
+    """Write GGA + RMC (+ VTG, GST) sentences (:func:`nmea_sentences`), CR LF line ends.
+
+    Used for exporting, by the tests (round trip) and, through :func:`nmea_sentences`, by the
+    simulator's receiver. By default 8 decimals of minutes (2e-5 m) and millisecond times.
+    Returns the text; writes it atomically to ``path`` when given.
+    """
+    out = nmea_sentences(t_utc, lat, lon, h, speed_ms=speed_ms, course_deg=course_deg,
+                         quality=quality, n_sats=n_sats, hdop=hdop, talker=talker, vtg=vtg,
+                         gst_sigma_m=gst_sigma_m, style=style)
     text = "\r\n".join(out) + ("\r\n" if out else "")
     if path is not None:
         from ..provenance import atomic_write

@@ -24,10 +24,10 @@ z up, metres); see :mod:`lib.simulate.scene` for lanes and
 its projection and road-plane homography are :class:`lib.camera.PinholeCamera`).
 
 Submodules: ``spec`` (schema, validation, :class:`SpecError`), ``kinematics`` (analytic
-profiles), ``scene`` (road, lanes,
-vehicles, braking-study scheduling, markers), ``render`` (OpenCV renderer), ``nmea`` (GGA/RMC
-writer), ``preview`` (figures for notebook 05), ``shipped`` (writes the shipped params files),
-``sweep`` (the camera-geometry sweep's scenes, evaluation only).
+profiles), ``scene`` (road, lanes, vehicles, braking-study scheduling, markers), ``render``
+(OpenCV renderer), ``preview`` (figures for notebook 05), ``shipped`` (writes the shipped
+params files), ``sweep`` (the camera-geometry sweep's scenes, evaluation only). The GNSS logs
+are written by :func:`lib.gnss.nmea.nmea_sentences` in the format :data:`RECEIVER_NMEA`.
 """
 from __future__ import annotations
 
@@ -49,7 +49,8 @@ import yaml
 from .. import paths
 from ..camera import PinholeCamera
 from ..geodesy import LocalFrame
-from . import kinematics, nmea
+from ..gnss.nmea import NmeaStyle, course_from_heading, nmea_sentences
+from . import kinematics
 from .render import Renderer
 from .scene import DIMS, Road, Vehicle, build_vehicles, choose_markers
 from .spec import SCENE_SCHEMA, SpecError, load_spec, validate_spec
@@ -62,6 +63,13 @@ CLIP = "cam1"
 TRUTH_COLUMNS = ["frame", "t", "vehicle_id", "cls", "x", "y", "antenna_x", "antenna_y",
                  "heading", "s", "v", "a", "x1", "y1", "x2", "y2", "visibility", "phase"]
 GNSS_RATE_HZ = 20
+#: Sentence format of the simulated receiver (20 Hz GGA + RMC, fix quality 4 = RTK fixed, 14
+#: satellites): UTC times to the centisecond, speed to 4 and course to 3 decimals, geoid
+#: separation 0.0 (so the GGA altitude is the WGS84 ellipsoidal height), DGPS age 1.0 s from
+#: station 0000, speed converted with 0.514444444 m/s per knot.
+RECEIVER_NMEA = NmeaStyle(time_decimals=2, speed_decimals=4, course_decimals=3,
+                          geoid_separation="0.0", dgps_age="1.0", dgps_station="0000",
+                          knot_ms=0.514444444)
 
 
 def frame_times(spec: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -187,14 +195,9 @@ class Scene:
         ex, ey, ez = (rng.normal(0, sig, n) for _ in range(3))
         z = np.full(n, veh.dims[2]) + ez
         lat, lon, h = self.frame.to_wgs84(st["antenna_x"] + ex, st["antenna_y"] + ey, z)
-        start = self.start_utc()
-        lines = []
-        for i in range(n):
-            T = start + dt.timedelta(microseconds=int(ks[i]) * (1_000_000 // GNSS_RATE_HZ))
-            lines.append(nmea.gga(T, lat[i], lon[i], h[i]))
-            lines.append(nmea.rmc(T, lat[i], lon[i], st["v"][i],
-                                  nmea.course_from_heading(st["heading"][i])))
-        return lines
+        course = [course_from_heading(hd) for hd in st["heading"]]
+        return nmea_sentences(self.start_utc().timestamp() + u, lat, lon, h, speed_ms=st["v"],
+                              course_deg=course, n_sats=14, style=RECEIVER_NMEA)
 
     def scene_dict(self, n_frames: int, n_kept: int) -> dict:
         """Content of scene.yaml (evaluation only)."""
