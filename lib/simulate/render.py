@@ -456,9 +456,22 @@ class Renderer:
             Per vehicle: ``vid, x1, y1, x2, y2, visibility`` (pixels, clipped), or None
             entries for vehicles not in the image.
         """
-        w, h = self.w, self.h
         frame = self.bg.copy()
+        items = self._depth_order(states)
+        geo = self._draw_shadows(frame, states)
+        rois, count0, drawn, pasted = self._paint(frame, items, geo)
+        truth = self._visibility(states, rois, count0)
         idb = self.idbuf
+        for i in drawn:
+            x0, y0, x1, y1 = rois[i]
+            idb[y0:y1, x0:x1] = 0
+        for bx0, by0, bx1, by1 in pasted:
+            idb[by0:by1, bx0:bx1] = 0
+        return self.post(frame), self._truth_boxes(states, geo, truth)
+
+    def _depth_order(self, states) -> list[tuple[float, str, int]]:
+        """Vehicles (``"v"``, index into ``states``) and trees with a sprite (``"t"``, index
+        into ``self.trees``) as ``(distance from the camera m, kind, index)``, farthest first."""
         items = []
         for i, (veh, x, y, hd) in enumerate(states):
             d = float(np.linalg.norm(self.C - np.array([x, y, veh.dims[2] / 2])))
@@ -467,8 +480,13 @@ class Renderer:
             if tr.get("bbox") is not None:
                 items.append((tr["dist"], "t", j))
         items.sort(key=lambda it: -it[0])
+        return items
+
+    def _draw_shadows(self, frame: np.ndarray, states) -> list:
+        """Darken the ground under each vehicle's cast shadow (the ground layer, before any
+        vehicle); returns each vehicle's :meth:`vehicle_polys`."""
+        w, h = self.w, self.h
         geo = [None] * len(states)
-        # shadows first (ground layer)
         for i, (veh, x, y, hd) in enumerate(states):
             g = self.vehicle_polys(veh, x, y, hd)
             geo[i] = g
@@ -486,8 +504,23 @@ class Renderer:
             roi = frame[by0:by1, bx0:bx1]
             sel = m.astype(bool)
             roi[sel] = (roi[sel] * SHADOW).astype(np.uint8)
-        rois = [None] * len(states)
-        count0 = [0] * len(states)
+        return geo
+
+    def _paint(self, frame: np.ndarray, items, geo):
+        """Painter's algorithm: vehicles and the trees in front of drawn vehicles, farthest
+        first, into ``frame`` and the id buffer (vehicle ``i`` as ``i + 1``, trees 255).
+
+        Returns
+        -------
+        rois, count0, drawn, pasted
+            Per vehicle its clipped image box (x0, y0, x1, y1) px or None and its pixel count
+            when drawn; the indices of the drawn vehicles; the boxes of the pasted trees.
+        """
+        w, h = self.w, self.h
+        idb = self.idbuf
+        n = len(geo)
+        rois = [None] * n
+        count0 = [0] * n
         drawn: list[int] = []
         pasted = []
         for d, kind, i in items:
@@ -517,6 +550,13 @@ class Renderer:
                     frame[by0:by1, bx0:bx1][m] = tr["sprite"][m]
                     idb[by0:by1, bx0:bx1][m] = 255
                     pasted.append(tr["bbox"])
+        return rois, count0, drawn, pasted
+
+    def _visibility(self, states, rois, count0) -> list:
+        """Per vehicle the share of its drawn pixels still its own after the nearer vehicles
+        and trees (``{"visibility"}``), ``{"box", "visibility": 0}`` when it was drawn but
+        fully covered, or None when it was not drawn."""
+        idb = self.idbuf
         truth = []
         for i, (veh, x, y, hd) in enumerate(states):
             if rois[i] is None or count0[i] == 0:
@@ -526,12 +566,12 @@ class Renderer:
             x0, y0, x1, y1 = rois[i]
             c1 = int(np.count_nonzero(idb[y0:y1, x0:x1] == i + 1))
             truth.append({"visibility": c1 / count0[i]})
-        for i in drawn:
-            x0, y0, x1, y1 = rois[i]
-            idb[y0:y1, x0:x1] = 0
-        for bx0, by0, bx1, by1 in pasted:
-            idb[by0:by1, bx0:bx1] = 0
-        # truth boxes from the 3-D vertex cloud (distorted projection)
+        return truth
+
+    def _truth_boxes(self, states, geo, truth) -> list:
+        """Truth boxes from the 3-D vertex cloud (distorted projection), clipped to the image,
+        with the visibility times the share of the silhouette inside the image."""
+        w, h = self.w, self.h
         out = []
         for i, (veh, x, y, hd) in enumerate(states):
             polys, Xc, ok, _ = geo[i]
@@ -562,7 +602,7 @@ class Renderer:
             vis = truth[i]["visibility"] * frac_in
             out.append({"vid": veh.vid, "x1": bx1, "y1": by1, "x2": bx2, "y2": by2,
                         "visibility": float(np.clip(vis, 0, 1))})
-        return self.post(frame), out
+        return out
 
     def post(self, frame: np.ndarray) -> np.ndarray:
         """Distortion, blur and sensor noise (in place where possible)."""
