@@ -56,6 +56,39 @@ OTHERS = [  # same other traffic in every validation scene
     {"lane": 2, "enter_s": 5.0, "s0_m": 140.0, "v0_kmh": 40, "profile": "constant", "cls": "bus"},
     {"lane": 1, "enter_s": 6.0, "s0_m": 130.0, "v0_kmh": 50, "profile": "constant"},
 ]
+
+
+def _scene(name: str, seed: int, duration_s: int, vehicles: list, yaw: float,
+           occluders: list, clock_offset_s: float = 0.0) -> dict:
+    """Spec of a scene seen by the validation camera :data:`CAM`.
+
+    Parameters
+    ----------
+    name : str
+        Scene (and crossing) name.
+    seed : int
+        Random seed of the scene.
+    duration_s : int
+        Video length, s (25 fps, 1920x1080, no dropped frames).
+    vehicles : list of dict
+        Vehicle specs.
+    yaw : float
+        Camera yaw, deg.
+    occluders : list of dict
+        Trees.
+    clock_offset_s : float
+        GNSS clock ahead of the video, s.
+    """
+    return {"name": name, "seed": seed, "duration_s": duration_s, "fps": 25, "frame_drop_prob": 0.0,
+            "resolution": [1920, 1080], "camera": {**CAM, "yaw_deg": float(yaw)},
+            "noise": {"sensor_sigma": 2.0, "blur_px": 0.0, "click_sigma_px": 0.5,
+                      "gnss_sigma_m": 0.015, "gnss_clock_offset_s": clock_offset_s},
+            "geodetic_origin": {"lat": 50.0341, "lon": 15.7733, "h": 220.0},
+            "road": {"length_m": L},
+            "occluders": occluders,
+            "vehicles": vehicles, "braking_study": None}
+
+
 profiles = {
     "const50": ("constant 50 km/h", dict(v0=50, prof="constant", x0=-41.4)),
     "brake4": ("50 km/h, then 4 m/s^2 braking to a stop at 3 s", dict(v0=50, prof="brake", t_on=3.0, D=4.0)),
@@ -83,38 +116,25 @@ def write_all(out: Path) -> None:
                        "brake_at_s": p["t_on"], "decel_ms2": p["D"], "gnss": True,
                        "color": RED}
             name = f"sim-{key}-{yaw}"
-            scene = {"name": name, "seed": 100 + yaw, "duration_s": 12, "fps": 25, "frame_drop_prob": 0.0,
-                     "resolution": [1920, 1080], "camera": {**CAM, "yaw_deg": float(yaw)},
-                     "noise": {"sensor_sigma": 2.0, "blur_px": 0.0, "click_sigma_px": 0.5,
-                               "gnss_sigma_m": 0.015, "gnss_clock_offset_s": 0.0},
-                     "geodetic_origin": {"lat": 50.0341, "lon": 15.7733, "h": 220.0},
-                     "road": {"length_m": L},
-                     "occluders": [{"type": "tree", "x": -30.0, "y": 14.0, "radius_m": 2.5, "height_m": 6.0}],
-                     "vehicles": [veh] + OTHERS, "braking_study": None}
+            scene = _scene(name, 100 + yaw, 12, [veh] + OTHERS, yaw,
+                           [{"type": "tree", "x": -30.0, "y": 14.0, "radius_m": 2.5, "height_m": 6.0}])
             _dump(out, name, f"validation matrix: {pdesc}, camera yaw {yaw} deg (measured vehicle v01, lane 0)", scene)
 
     # GNSS scene: >= 8 vehicles, clock offset 2.37 s, GNSS car v01 stop-and-go
-    gn = {"name": "sim-gnss-60", "seed": 60, "duration_s": 20, "fps": 25, "frame_drop_prob": 0.0,
-          "resolution": [1920, 1080], "camera": {**CAM, "yaw_deg": 60.0},
-          "noise": {"sensor_sigma": 2.0, "blur_px": 0.0, "click_sigma_px": 0.5, "gnss_sigma_m": 0.015,
-                    "gnss_clock_offset_s": 2.37},
-          "geodetic_origin": {"lat": 50.0341, "lon": 15.7733, "h": 220.0},
-          "road": {"length_m": L},
-          "occluders": [],
-          "vehicles": [
-              {"lane": 0, "enter_s": 0.0, "s0_m": s0_for(-45.0), "v0_kmh": 45, "profile": "stop_go",
-               "stop_at_m": s0_for(20.0), "decel_ms2": 3.0, "wait_s": 2.0, "accel_ms2": 2.0, "gnss": True,
-           "color": BLUE},
-              {"lane": 1, "enter_s": 0.0, "s0_m": s0_for(-30.0), "v0_kmh": 50},
-              {"lane": 1, "enter_s": 6.0, "s0_m": s0_for(-40.0), "v0_kmh": 55},
-              {"lane": 1, "enter_s": 12.0, "s0_m": s0_for(-40.0), "v0_kmh": 45, "cls": "van"},
-              {"lane": 2, "enter_s": 0.0, "s0_m": 180.0, "v0_kmh": 50},
-              {"lane": 2, "enter_s": 5.0, "s0_m": 170.0, "v0_kmh": 40, "cls": "bus"},
-              {"lane": 3, "enter_s": 2.0, "s0_m": 160.0, "v0_kmh": 55},
-              {"lane": 3, "enter_s": 9.0, "s0_m": 160.0, "v0_kmh": 50},
-              {"lane": 2, "enter_s": 13.0, "s0_m": 160.0, "v0_kmh": 45},
-              {"lane": 0, "enter_s": 14.0, "s0_m": s0_for(-45.0), "v0_kmh": 40},
-          ], "braking_study": None}
+    gn = _scene("sim-gnss-60", 60, 20, yaw=60.0, occluders=[], clock_offset_s=2.37, vehicles=[
+        {"lane": 0, "enter_s": 0.0, "s0_m": s0_for(-45.0), "v0_kmh": 45, "profile": "stop_go",
+         "stop_at_m": s0_for(20.0), "decel_ms2": 3.0, "wait_s": 2.0, "accel_ms2": 2.0, "gnss": True,
+         "color": BLUE},
+        {"lane": 1, "enter_s": 0.0, "s0_m": s0_for(-30.0), "v0_kmh": 50},
+        {"lane": 1, "enter_s": 6.0, "s0_m": s0_for(-40.0), "v0_kmh": 55},
+        {"lane": 1, "enter_s": 12.0, "s0_m": s0_for(-40.0), "v0_kmh": 45, "cls": "van"},
+        {"lane": 2, "enter_s": 0.0, "s0_m": 180.0, "v0_kmh": 50},
+        {"lane": 2, "enter_s": 5.0, "s0_m": 170.0, "v0_kmh": 40, "cls": "bus"},
+        {"lane": 3, "enter_s": 2.0, "s0_m": 160.0, "v0_kmh": 55},
+        {"lane": 3, "enter_s": 9.0, "s0_m": 160.0, "v0_kmh": 50},
+        {"lane": 2, "enter_s": 13.0, "s0_m": 160.0, "v0_kmh": 45},
+        {"lane": 0, "enter_s": 14.0, "s0_m": s0_for(-45.0), "v0_kmh": 40},
+    ])
     _dump(out, "sim-gnss-60", "GNSS alignment scene: 10 vehicles, GNSS car v01 (stop and go), GNSS clock offset 2.37 s, yaw 60 deg", gn)
 
     # occlusion scene: a tree between the camera and lane 0 hides v01 for about 3 s
@@ -125,22 +145,16 @@ def write_all(out: Path) -> None:
     r_tree, R_crown = 18.0, 4.0
     cc = C + u * r_tree
     occ_v = 26.0
-    oc = {"name": "sim-occlusion-60", "seed": 61, "duration_s": 14, "fps": 25, "frame_drop_prob": 0.0,
-          "resolution": [1920, 1080], "camera": {**CAM, "yaw_deg": 60.0},
-          "noise": {"sensor_sigma": 2.0, "blur_px": 0.0, "click_sigma_px": 0.5, "gnss_sigma_m": 0.015,
-                    "gnss_clock_offset_s": 0.0},
-          "geodetic_origin": {"lat": 50.0341, "lon": 15.7733, "h": 220.0},
-          "road": {"length_m": L},
-          "occluders": [{"type": "tree", "x": round(float(cc[0]), 3), "y": round(float(cc[1]), 3),
-                         "radius_m": R_crown, "height_m": round(float(cc[2]) + R_crown, 3),
-                         "trunk_radius_m": 0.3}],
-          "vehicles": [
-              {"lane": 0, "enter_s": 0.0, "s0_m": s0_for(-40.0), "v0_kmh": occ_v, "profile": "constant",
-           "color": RED},
-              {"lane": 2, "enter_s": 0.0, "s0_m": 160.0, "v0_kmh": 45},
-              {"lane": 3, "enter_s": 3.0, "s0_m": 160.0, "v0_kmh": 50},
-              {"lane": 1, "enter_s": 4.0, "s0_m": s0_for(-45.0), "v0_kmh": 50},
-          ], "braking_study": None}
+    tree = {"type": "tree", "x": round(float(cc[0]), 3), "y": round(float(cc[1]), 3),
+            "radius_m": R_crown, "height_m": round(float(cc[2]) + R_crown, 3),
+            "trunk_radius_m": 0.3}
+    oc = _scene("sim-occlusion-60", 61, 14, yaw=60.0, occluders=[tree], vehicles=[
+        {"lane": 0, "enter_s": 0.0, "s0_m": s0_for(-40.0), "v0_kmh": occ_v, "profile": "constant",
+         "color": RED},
+        {"lane": 2, "enter_s": 0.0, "s0_m": 160.0, "v0_kmh": 45},
+        {"lane": 3, "enter_s": 3.0, "s0_m": 160.0, "v0_kmh": 50},
+        {"lane": 1, "enter_s": 4.0, "s0_m": s0_for(-45.0), "v0_kmh": 50},
+    ])
     _dump(out, "sim-occlusion-60", "tracking occlusion scene: a roadside tree hides car v01 (lane 0) for about 3 s, yaw 60 deg", oc)
 
     demo = {"name": "demo", "seed": 2026, "duration_s": 146, "fps": 25, "frame_drop_prob": 0.0,
