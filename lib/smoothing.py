@@ -467,6 +467,39 @@ def butterworth(t, x, cutoff_hz: float = 0.5, order: int = 2, padtype: str | Non
 # Rauch-Tung-Striebel, constant acceleration
 # ----------------------------------------------------------------------------------------------
 
+def _scalar_update(x: tuple, P: tuple, j: int, r, y) -> tuple[tuple, tuple]:
+    """Kalman update of the constant-acceleration state by a scalar measurement of one of its
+    components.
+
+    Parameters
+    ----------
+    x : (x0, x1, x2)
+        State: position (m), speed (m/s), acceleration (m/s^2), arrays (B,).
+    P : (p00, p01, p02, p11, p12, p22)
+        Upper triangle of the state covariance (SI units squared).
+    j : int
+        The measured component (0 position, 1 speed, 2 acceleration).
+    r : float or array (B,)
+        Measurement variance.
+    y : array (B,)
+        Innovation: measurement minus ``x[j]``.
+
+    Returns
+    -------
+    x, P
+        Updated state and covariance (``K = P e_j / S``, ``S = P_jj + r``, ``x + K y``,
+        ``P - K K^T S``).
+    """
+    x0, x1, x2 = x
+    p00, p01, p02, p11, p12, p22 = P
+    c0, c1, c2 = ((p00, p01, p02), (p01, p11, p12), (p02, p12, p22))[j]
+    S = (c0, c1, c2)[j] + r
+    k0, k1, k2 = c0 / S, c1 / S, c2 / S
+    return ((x0 + k0 * y, x1 + k1 * y, x2 + k2 * y),
+            (p00 - k0 * k0 * S, p01 - k0 * k1 * S, p02 - k0 * k2 * S,
+             p11 - k1 * k1 * S, p12 - k1 * k2 * S, p22 - k2 * k2 * S))
+
+
 def rts(t, x, jerk_ms3: float = 3.0, meas_sigma_m=0.15, init_v_sigma: float = 30.0,
         init_a_sigma: float = 10.0, robust_jerk: float = 0.0, robust_meas: float = 0.0,
         robust_iter: int = 0, zupt_speed_ms: float = 0.3, zupt_window_s: float = 0.5,
@@ -715,35 +748,20 @@ def _rts_rows(T: np.ndarray, Z: np.ndarray, q: np.ndarray, R: np.ndarray, sv: fl
             p12 = a12 + qq * d2 / 2
             p22 = p22 + qq * d
         XP[i, 0], XP[i, 1], XP[i, 2] = x0, x1, x2
-        PP[i] = (p00, p01, p02, p11, p12, p22)
+        P = (p00, p01, p02, p11, p12, p22)
+        PP[i] = P
         # position measurement
-        S = p00 + R[:, i]
-        k0, k1, k2 = p00 / S, p01 / S, p02 / S
-        y = Z[:, i] - x0
-        x0, x1, x2 = x0 + k0 * y, x1 + k1 * y, x2 + k2 * y
-        p00, p01, p02 = p00 - k0 * k0 * S, p01 - k0 * k1 * S, p02 - k0 * k2 * S
-        p11, p12, p22 = p11 - k1 * k1 * S, p12 - k1 * k2 * S, p22 - k2 * k2 * S
+        (x0, x1, x2), P = _scalar_update((x0, x1, x2), P, 0, R[:, i], Z[:, i] - x0)
         if still is not None and still[:, i].any():
             sel = still[:, i]
-            # velocity = 0
-            S = p11 + zv
-            k0, k1, k2 = p01 / S, p11 / S, p12 / S
-            y = -x1
-            n0, n1, n2 = x0 + k0 * y, x1 + k1 * y, x2 + k2 * y
-            q00, q01, q02 = p00 - k0 * k0 * S, p01 - k0 * k1 * S, p02 - k0 * k2 * S
-            q11, q12, q22 = p11 - k1 * k1 * S, p12 - k1 * k2 * S, p22 - k2 * k2 * S
-            # acceleration = 0
-            S = q22 + za
-            k0, k1, k2 = q02 / S, q12 / S, q22 / S
-            y = -n2
-            n0, n1, n2 = n0 + k0 * y, n1 + k1 * y, n2 + k2 * y
-            q00, q01, q02 = q00 - k0 * k0 * S, q01 - k0 * k1 * S, q02 - k0 * k2 * S
-            q11, q12, q22 = q11 - k1 * k1 * S, q12 - k1 * k2 * S, q22 - k2 * k2 * S
-            x0, x1, x2 = (np.where(sel, a, b) for a, b in ((n0, x0), (n1, x1), (n2, x2)))
-            p00, p01, p02, p11, p12, p22 = (np.where(sel, a, b) for a, b in (
-                (q00, p00), (q01, p01), (q02, p02), (q11, p11), (q12, p12), (q22, p22)))
+            # velocity = 0, then acceleration = 0
+            N, Q = _scalar_update((x0, x1, x2), P, 1, zv, -x1)
+            N, Q = _scalar_update(N, Q, 2, za, -N[2])
+            x0, x1, x2 = (np.where(sel, a, b) for a, b in zip(N, (x0, x1, x2)))
+            P = tuple(np.where(sel, a, b) for a, b in zip(Q, P))
         XF[i, 0], XF[i, 1], XF[i, 2] = x0, x1, x2
-        PF[i] = (p00, p01, p02, p11, p12, p22)
+        PF[i] = P
+        p00, p01, p02, p11, p12, p22 = P
     XS = np.empty_like(XF)
     XS[-1] = XF[-1]
     for i in range(n - 2, -1, -1):
