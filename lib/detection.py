@@ -380,8 +380,7 @@ class Mog2Detector(Detector):
         import cv2
 
         super().__init__(params)
-        m = self.params.get("mog2", {})
-        self.m = m
+        self.m = m = self.params.get("mog2", {})
         self.bg = cv2.createBackgroundSubtractorMOG2(
             history=int(m.get("history", 200)), varThreshold=float(m.get("var_threshold", 100)),
             detectShadows=bool(m.get("detect_shadows", True)))
@@ -712,8 +711,7 @@ class YoloDetector(Detector):
 
     def __init__(self, params):
         super().__init__(params)
-        y = self.params.get("yolo", {})
-        self.y = y
+        self.y = y = self.params.get("yolo", {})
         weights = y.get("weights")
         if not weights:
             raise DetectionError("detection.yolo.weights: the 'yolo' backend needs a weights file "
@@ -803,12 +801,9 @@ def make_detector(params: Mapping[str, Any]) -> Detector:
 
 def empty_detections() -> pd.DataFrame:
     """Detections table with no rows and the contract dtypes."""
-    return pd.DataFrame({
-        "frame": pd.Series([], dtype="int64"), "t": pd.Series([], dtype="float64"),
-        "x1": pd.Series([], dtype="float64"), "y1": pd.Series([], dtype="float64"),
-        "x2": pd.Series([], dtype="float64"), "y2": pd.Series([], dtype="float64"),
-        "score": pd.Series([], dtype="float64"), "class": pd.Series([], dtype="object"),
-    })[DETECTION_COLUMNS]
+    dtypes = {"frame": "int64", "class": "object"}
+    return pd.DataFrame({c: pd.Series([], dtype=dtypes.get(c, "float64"))
+                         for c in DETECTION_COLUMNS})
 
 
 def detections_frame(rows: list[tuple[int, float, Detections]]) -> pd.DataFrame:
@@ -893,11 +888,10 @@ def detect_video(video_path: str | os.PathLike, params: Mapping[str, Any],
 def write_detections(path: str | os.PathLike, df: pd.DataFrame, params: Mapping[str, Any],
                      inputs: Iterable[str | os.PathLike] = ()) -> Path:
     """Write the detections table atomically with its provenance record."""
-    from .provenance import record, write_parquet
+    from .provenance import write_stage_table
 
-    if list(df.columns) != DETECTION_COLUMNS:
-        raise ValueError(f"detections table must have columns {DETECTION_COLUMNS}")
-    return write_parquet(path, df, provenance=record("20-detect-vehicles", dict(params), inputs))
+    return write_stage_table(path, df, DETECTION_COLUMNS, "detections", "20-detect-vehicles",
+                             params, inputs)
 
 
 def run_clip(crossing: str, clip: str, params: Mapping[str, Any], progress: bool = False

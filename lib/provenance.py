@@ -235,6 +235,38 @@ def write_parquet(path: str | os.PathLike, df, provenance: dict | None = None) -
     return Path(path)
 
 
+def write_stage_table(path: str | os.PathLike, df, columns: list[str], what: str, stage: str,
+                      params: Any, inputs: Iterable[str | os.PathLike] = ()) -> Path:
+    """Write a stage's contract table as Parquet (:func:`write_parquet`) with the stage's
+    provenance record (:func:`record`).
+
+    Parameters
+    ----------
+    path : path
+        Output file.
+    df : DataFrame
+        The table; its columns must be ``columns``, in that order.
+    columns : list of str
+        The contract's columns.
+    what : str
+        Name of the table in the error message (e.g. ``detections``).
+    stage : str
+        Stage recorded in the provenance (e.g. ``20-detect-vehicles``).
+    params : mapping
+        Params recorded in the provenance.
+    inputs : iterable of path
+        Input files, hashed into the provenance.
+
+    Raises
+    ------
+    ValueError
+        The columns are not ``columns``.
+    """
+    if list(df.columns) != columns:
+        raise ValueError(f"{what} table must have columns {columns}")
+    return write_parquet(path, df, provenance=record(stage, dict(params), inputs))
+
+
 def read_parquet_provenance(path: str | os.PathLike) -> dict | None:
     """The provenance record stored by :func:`write_parquet`, or ``None``."""
     import pyarrow.parquet as pq

@@ -788,14 +788,9 @@ def make_tracker(params: Mapping[str, Any], dt: float, **kwargs) -> Tracker:
 
 def empty_tracks() -> pd.DataFrame:
     """Tracks table with no rows and the contract dtypes."""
-    return pd.DataFrame({
-        "frame": pd.Series([], dtype="int64"), "t": pd.Series([], dtype="float64"),
-        "track_id": pd.Series([], dtype="int64"), "class": pd.Series([], dtype="object"),
-        "score": pd.Series([], dtype="float64"), "x1": pd.Series([], dtype="float64"),
-        "y1": pd.Series([], dtype="float64"), "x2": pd.Series([], dtype="float64"),
-        "y2": pd.Series([], dtype="float64"), "matched": pd.Series([], dtype="bool"),
-        "split": pd.Series([], dtype="bool"), "edges": pd.Series([], dtype="int64"),
-    })[TRACK_COLUMNS]
+    dtypes = {"frame": "int64", "track_id": "int64", "class": "object", "matched": "bool",
+              "split": "bool", "edges": "int64"}
+    return pd.DataFrame({c: pd.Series([], dtype=dtypes.get(c, "float64")) for c in TRACK_COLUMNS})
 
 
 def track_video(video_path: str | os.PathLike, detections: pd.DataFrame,
@@ -850,11 +845,10 @@ def track_video(video_path: str | os.PathLike, detections: pd.DataFrame,
 def write_tracks(path: str | os.PathLike, df: pd.DataFrame, params: Mapping[str, Any],
                  inputs: Iterable[str | os.PathLike] = ()) -> Path:
     """Write the tracks table atomically with its provenance record."""
-    from .provenance import record, write_parquet
+    from .provenance import write_stage_table
 
-    if list(df.columns) != TRACK_COLUMNS:
-        raise ValueError(f"tracks table must have columns {TRACK_COLUMNS}")
-    return write_parquet(path, df, provenance=record("30-track-vehicles", dict(params), inputs))
+    return write_stage_table(path, df, TRACK_COLUMNS, "tracks", "30-track-vehicles", params,
+                             inputs)
 
 
 def run_clip(crossing: str, clip: str, params: Mapping[str, Any], progress: bool = False
