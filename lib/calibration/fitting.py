@@ -48,6 +48,8 @@ def _convex_hull(pts: np.ndarray) -> np.ndarray:
 
 def _residuals(H: np.ndarray, pts: pd.DataFrame, und: np.ndarray, camera,
                sec: Mapping) -> list[dict]:
+    """Per-point residuals of ``H`` on the control points: world error (m, x, y and norm), image
+    error of the back-projected world point (px) and the noise-normalised error."""
     tmp = Calibration(H=orient(H, und), method="", camera=camera)
     xy = pts[["x", "y"]].to_numpy(float)
     pred, _ = apply_h(H, und)
@@ -67,12 +69,15 @@ def _residuals(H: np.ndarray, pts: pd.DataFrame, und: np.ndarray, camera,
 
 
 def _rms(vals: Iterable) -> float:
+    """Root mean square of the finite values (``None`` skipped); NaN when there is none."""
     v = np.array([np.nan if x is None else x for x in vals], float)
     v = v[np.isfinite(v)]
     return float(np.sqrt(np.mean(v ** 2))) if len(v) else float("nan")
 
 
 def _loo(pts: pd.DataFrame, und: np.ndarray, method: str, sec: Mapping, camera) -> list[dict]:
+    """Leave-one-out check-point errors: each point predicted by ``method`` refitted without
+    it (``err_* = None`` and a ``note`` where the rest cannot define a homography)."""
     xy = pts[["x", "y"]].to_numpy(float)
     uv = pts[["u", "v"]].to_numpy(float)
     ids = pts["point_id"].tolist()

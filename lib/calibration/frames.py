@@ -59,6 +59,8 @@ def _frame_for(sec: Mapping, df: pd.DataFrame, primary: str, source: str
 
 def _to_local(frame: LocalFrame, df: pd.DataFrame, group: str, crs: str | None
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Local ``x, y`` (m) and ``z`` (m, or None) of the control points from world group
+    ``group`` (``xy``, ``latlon`` or ``en``) in ``frame``."""
     if group == "xy":
         return df["x"].to_numpy(float), df["y"].to_numpy(float), None
     if group == "latlon":

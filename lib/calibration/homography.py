@@ -24,6 +24,7 @@ def apply_h(H: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _norm_h(H: np.ndarray) -> np.ndarray:
+    """``H`` scaled to ``H[2,2] = 1`` (to unit Frobenius norm when ``H[2,2]`` is ~0)."""
     H = np.asarray(H, float)
     if abs(H[2, 2]) > 1e-12 * np.abs(H).max():
         return H / H[2, 2]

@@ -57,6 +57,8 @@ def section(params: Mapping | None) -> dict:
 
 
 def _camera(sec: Mapping) -> dict | None:
+    """The lens model of the params (``{"K": 3x3 px, "dist": [...]}``) or None; raises
+    :class:`CalibrationError` for a malformed camera matrix or coefficient count."""
     K, dist = sec.get("camera_matrix"), sec.get("dist_coeffs")
     if K is None and dist:
         raise CalibrationError("calibration.dist_coeffs: given without calibration.camera_matrix")

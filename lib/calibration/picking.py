@@ -21,6 +21,8 @@ POINT_COLUMNS = {"xy": ["point_id", "u", "v", "x", "y"],
 
 
 def _guard_target(path: Path, overwrite: bool, allow_raw: bool) -> None:
+    """Raise :class:`CalibrationError` for a target under ``data/raw`` (unless ``allow_raw``)
+    or an existing file (unless ``overwrite``)."""
     try:
         raw = paths.data_dir().resolve() / "raw"
         inside_raw = raw in path.resolve().parents

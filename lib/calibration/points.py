@@ -39,6 +39,7 @@ def read_points_table(path: str | os.PathLike) -> pd.DataFrame:
 
 
 def _ids(df: pd.DataFrame, mask) -> list[str]:
+    """Point ids of the rows selected by ``mask``, as strings."""
     return [str(x) for x in df.loc[mask, "point_id"].tolist()]
 
 
@@ -94,6 +95,8 @@ def check_geometry(uv: np.ndarray, xy: np.ndarray, ids: Sequence[str], source: s
 
 def _check_duplicates(df: pd.DataFrame, cols: tuple[str, str], what: str, source: str,
                       tol: float) -> None:
+    """Raise :class:`CalibrationError` naming every pair of points whose ``cols`` lie within
+    ``tol`` of each other."""
     a = df[list(cols)].to_numpy(float)
     dup = []
     for i, j in itertools.combinations(range(len(a)), 2):

@@ -21,6 +21,7 @@ from .uncertainty import projected_covariance
 
 
 def _nan_to_none(o):
+    """Nested lists / dicts / arrays as JSON-ready Python values, non-finite floats as None."""
     if isinstance(o, dict):
         return {k: _nan_to_none(v) for k, v in o.items()}
     if isinstance(o, (list, tuple)):
@@ -35,6 +36,7 @@ def _nan_to_none(o):
 
 
 def _none_to_nan(a) -> np.ndarray:
+    """A (nested) list with None entries as a float array with NaN."""
     return np.array([[np.nan if v is None else v for v in row] for row in a], dtype=float) \
         if len(a) and isinstance(a[0], (list, tuple)) else \
         np.array([np.nan if v is None else v for v in a], dtype=float)
@@ -149,6 +151,8 @@ class Calibration:
         return np.all(cr >= -margin_px, axis=1)
 
     def _warn_hull(self, uv: np.ndarray, beyond: np.ndarray | None = None) -> None:
+        """Warn (:class:`CalibrationWarning`) about image points beyond the horizon or outside
+        the control points' convex hull."""
         ok = np.isfinite(uv).all(1)
         outside = ok & ~self.inside_hull(uv)
         if beyond is not None and beyond[ok].any():
@@ -179,8 +183,9 @@ class Calibration:
         """Covariance of the projected world position of image points, (N,2,2) m^2.
 
         From the Monte-Carlo homography samples (calibration uncertainty from the click and
-        survey errors; :func:`lib.calibration.uncertainty.projected_covariance`). ``point_sigma_px`` adds the first-order effect of an isotropic error
-        of the projected point itself (e.g. a detector's box jitter), ``sigma^2 J J^T``.
+        survey errors; :func:`lib.calibration.uncertainty.projected_covariance`).
+        ``point_sigma_px`` adds the first-order effect of an isotropic error of the projected
+        point itself (e.g. a detector's box jitter), ``sigma^2 J J^T``.
         Without samples (``n_monte_carlo = 0``) the calibration part is zero.
         """
         uv = np.asarray(uv, float).reshape(-1, 2)

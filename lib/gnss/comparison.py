@@ -14,6 +14,8 @@ from .track import GnssTrack
 
 
 def _metrics(est: np.ndarray, ref: np.ndarray, t: np.ndarray, lag_fn=None) -> dict:
+    """RMSE, NRMSE (RMSE / range of ``ref``), bias and, with ``lag_fn``, the residual lag of
+    ``est`` against ``ref`` over the samples where both are finite."""
     m = np.isfinite(est) & np.isfinite(ref)
     if m.sum() < 2:
         return {"rmse": None, "nrmse": None, "bias": None, "range": None, "n": int(m.sum()),

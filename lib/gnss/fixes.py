@@ -65,12 +65,15 @@ class ReadReport:
     messages: list = field(default_factory=list)
 
     def note(self, msg: str) -> None:
+        """Add a message, prefixed with the file name."""
         self.messages.append(f"{self.file}: {msg}")
 
     def to_dict(self) -> dict:
+        """The report as a plain dict."""
         return asdict(self)
 
     def summary(self) -> str:
+        """One line: fixes kept, epochs, lines, drops and rate."""
         drops = ", ".join(f"{k}={v}" for k, v in self.dropped.items() if v)
         return (f"{self.file}: {self.n_fixes} fixes kept of {self.n_epochs} epochs "
                 f"({self.n_lines} lines; dropped: {drops or 'none'}; rate "
@@ -84,10 +87,12 @@ FIX_COLUMNS = ["t_utc", "lat", "lon", "h", "fix_quality", "n_sats", "hdop", "spe
 
 
 def _empty_fixes() -> pd.DataFrame:
+    """A fixes table with no rows."""
     return pd.DataFrame({c: pd.Series(dtype=float) for c in FIX_COLUMNS})
 
 
 def _finish_report(df: pd.DataFrame, rep: ReadReport) -> None:
+    """Fill the report's fix count, rate, gap count and first / last UTC time from ``df``."""
     rep.n_fixes = int(len(df))
     if len(df) >= 2:
         dt = np.diff(df["t_utc"].to_numpy())

@@ -50,6 +50,7 @@ def _deg(value: str, hemi: str, ndeg: int) -> float | None:
 
 
 def _float(s) -> float:
+    """A field as float, NaN when empty or not a number."""
     try:
         return float(s)
     except (TypeError, ValueError):

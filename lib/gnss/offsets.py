@@ -9,6 +9,7 @@ from .track import GnssTrack
 
 
 def _track_arrays(track: pd.DataFrame) -> tuple[np.ndarray, ...]:
+    """``t, x, y, v`` arrays of one video track, in time order."""
     tr = track.sort_values("t")
     return (tr["t"].to_numpy(float), tr["x"].to_numpy(float), tr["y"].to_numpy(float),
             tr["v"].to_numpy(float))

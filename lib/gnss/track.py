@@ -192,10 +192,12 @@ class GnssTrack:
 
     @property
     def t_start(self) -> float:
+        """Start of the GNSS coverage, s."""
         return self.bounds[0][0]
 
     @property
     def t_end(self) -> float:
+        """End of the GNSS coverage, s."""
         return self.bounds[-1][1]
 
     def evaluate(self, t) -> pd.DataFrame:
