@@ -11,8 +11,8 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from lib import calibration as C  # noqa: E402
-from lib import calibration_plots as CP  # noqa: E402
-from lib.calibration_picker import PointPicker  # noqa: E402
+from lib.calibration import plots as CP  # noqa: E402
+from lib.calibration import PointPicker  # noqa: E402
 
 # a camera 10 m above the road looking down the road: world (x, y) m -> pixel (u, v)
 K = np.array([[900.0, 0, 640], [0, 900.0, 360], [0, 0, 1]])

@@ -14,7 +14,7 @@ import math
 import cv2
 import numpy as np
 
-from .camera import Camera
+from ..camera import PinholeCamera
 from .scene import Road, Vehicle
 
 SHIFT = 4
@@ -52,25 +52,19 @@ def clip_near(P: np.ndarray, near: float = NEAR) -> np.ndarray:
     return np.array(out) if out else np.zeros((0, 3))
 
 
-def _proj_cam(cam: Camera, Xc: np.ndarray) -> np.ndarray:
-    K = cam.K
-    return np.column_stack([K[0, 0] * Xc[:, 0] / Xc[:, 2] + K[0, 2],
-                            K[1, 1] * Xc[:, 1] / Xc[:, 2] + K[1, 2]])
-
-
 def _to_draw(uv: np.ndarray) -> np.ndarray:
     """Pixel coordinates (corner convention) -> OpenCV fixed-point centre convention."""
     return np.round((uv - 0.5) * SCALE).astype(np.int32)
 
 
-def world_poly_to_image(cam: Camera, P: np.ndarray) -> np.ndarray | None:
+def world_poly_to_image(cam: PinholeCamera, P: np.ndarray) -> np.ndarray | None:
     """World polygon (N, 3) -> undistorted pixel polygon (M, 2), near-clipped (None if gone)."""
     Xc = cam.to_camera(P)
     if (Xc[:, 2] < NEAR).any():
         Xc = clip_near(Xc)
         if len(Xc) < 3:
             return None
-    return _proj_cam(cam, Xc)
+    return cam.camera_to_pixels(Xc)
 
 
 def fill_world(img, cam, P, color) -> None:
@@ -179,13 +173,13 @@ class Renderer:
     ----------
     spec : dict
         Validated scene spec.
-    camera : Camera
+    camera : lib.camera.PinholeCamera
     road : Road
     markers : (M, 2) ndarray
         Calibration-marker centres, m (drawn as white squares with a black cross).
     """
 
-    def __init__(self, spec: dict, camera: Camera, road: Road, markers: np.ndarray):
+    def __init__(self, spec: dict, camera: PinholeCamera, road: Road, markers: np.ndarray):
         self.spec = spec
         self.cam = camera
         self.road = road
@@ -413,7 +407,7 @@ class Renderer:
                 Xc = clip_near(Xc)
                 if len(Xc) < 3:
                     return None
-            return _proj_cam(cam, Xc)
+            return cam.camera_to_pixels(Xc)
 
         faces = mdl["faces"]
         n_body = 5
@@ -443,7 +437,7 @@ class Renderer:
         Gc = cam.to_camera(G)
         sh = None
         if (Gc[:, 2] >= NEAR).all():
-            sh = _proj_cam(cam, Gc)
+            sh = cam.camera_to_pixels(Gc)
         return polys, Xc, ok, sh
 
     # -- frame -----------------------------------------------------------------------------
@@ -462,9 +456,22 @@ class Renderer:
             Per vehicle: ``vid, x1, y1, x2, y2, visibility`` (pixels, clipped), or None
             entries for vehicles not in the image.
         """
-        w, h = self.w, self.h
         frame = self.bg.copy()
+        items = self._depth_order(states)
+        geo = self._draw_shadows(frame, states)
+        rois, count0, drawn, pasted = self._paint(frame, items, geo)
+        truth = self._visibility(states, rois, count0)
         idb = self.idbuf
+        for i in drawn:
+            x0, y0, x1, y1 = rois[i]
+            idb[y0:y1, x0:x1] = 0
+        for bx0, by0, bx1, by1 in pasted:
+            idb[by0:by1, bx0:bx1] = 0
+        return self.post(frame), self._truth_boxes(states, geo, truth)
+
+    def _depth_order(self, states) -> list[tuple[float, str, int]]:
+        """Vehicles (``"v"``, index into ``states``) and trees with a sprite (``"t"``, index
+        into ``self.trees``) as ``(distance from the camera m, kind, index)``, farthest first."""
         items = []
         for i, (veh, x, y, hd) in enumerate(states):
             d = float(np.linalg.norm(self.C - np.array([x, y, veh.dims[2] / 2])))
@@ -473,8 +480,13 @@ class Renderer:
             if tr.get("bbox") is not None:
                 items.append((tr["dist"], "t", j))
         items.sort(key=lambda it: -it[0])
+        return items
+
+    def _draw_shadows(self, frame: np.ndarray, states) -> list:
+        """Darken the ground under each vehicle's cast shadow (the ground layer, before any
+        vehicle); returns each vehicle's :meth:`vehicle_polys`."""
+        w, h = self.w, self.h
         geo = [None] * len(states)
-        # shadows first (ground layer)
         for i, (veh, x, y, hd) in enumerate(states):
             g = self.vehicle_polys(veh, x, y, hd)
             geo[i] = g
@@ -492,8 +504,23 @@ class Renderer:
             roi = frame[by0:by1, bx0:bx1]
             sel = m.astype(bool)
             roi[sel] = (roi[sel] * SHADOW).astype(np.uint8)
-        rois = [None] * len(states)
-        count0 = [0] * len(states)
+        return geo
+
+    def _paint(self, frame: np.ndarray, items, geo):
+        """Painter's algorithm: vehicles and the trees in front of drawn vehicles, farthest
+        first, into ``frame`` and the id buffer (vehicle ``i`` as ``i + 1``, trees 255).
+
+        Returns
+        -------
+        rois, count0, drawn, pasted
+            Per vehicle its clipped image box (x0, y0, x1, y1) px or None and its pixel count
+            when drawn; the indices of the drawn vehicles; the boxes of the pasted trees.
+        """
+        w, h = self.w, self.h
+        idb = self.idbuf
+        n = len(geo)
+        rois = [None] * n
+        count0 = [0] * n
         drawn: list[int] = []
         pasted = []
         for d, kind, i in items:
@@ -523,6 +550,13 @@ class Renderer:
                     frame[by0:by1, bx0:bx1][m] = tr["sprite"][m]
                     idb[by0:by1, bx0:bx1][m] = 255
                     pasted.append(tr["bbox"])
+        return rois, count0, drawn, pasted
+
+    def _visibility(self, states, rois, count0) -> list:
+        """Per vehicle the share of its drawn pixels still its own after the nearer vehicles
+        and trees (``{"visibility"}``), ``{"box", "visibility": 0}`` when it was drawn but
+        fully covered, or None when it was not drawn."""
+        idb = self.idbuf
         truth = []
         for i, (veh, x, y, hd) in enumerate(states):
             if rois[i] is None or count0[i] == 0:
@@ -532,12 +566,12 @@ class Renderer:
             x0, y0, x1, y1 = rois[i]
             c1 = int(np.count_nonzero(idb[y0:y1, x0:x1] == i + 1))
             truth.append({"visibility": c1 / count0[i]})
-        for i in drawn:
-            x0, y0, x1, y1 = rois[i]
-            idb[y0:y1, x0:x1] = 0
-        for bx0, by0, bx1, by1 in pasted:
-            idb[by0:by1, bx0:bx1] = 0
-        # truth boxes from the 3-D vertex cloud (distorted projection)
+        return truth
+
+    def _truth_boxes(self, states, geo, truth) -> list:
+        """Truth boxes from the 3-D vertex cloud (distorted projection), clipped to the image,
+        with the visibility times the share of the silhouette inside the image."""
+        w, h = self.w, self.h
         out = []
         for i, (veh, x, y, hd) in enumerate(states):
             polys, Xc, ok, _ = geo[i]
@@ -551,14 +585,7 @@ class Renderer:
             inter, _ = cv2.intersectConvexConvex(hull, img_rect)
             frac_in = float(inter) / area if area > 0 else 0.0
             if self.cam.k1:
-                V = Xc[ok]
-                xn, yn = V[:, 0] / V[:, 2], V[:, 1] / V[:, 2]
-                r2 = xn * xn + yn * yn
-                g = 1 + self.cam.k1 * r2
-                K = self.cam.K
-                pts = np.column_stack([K[0, 0] * xn * g + K[0, 2], K[1, 1] * yn * g + K[1, 2]])
-                if self.cam.k1 < 0:
-                    pts = pts[r2 < 1.0 / (-3.0 * self.cam.k1)]
+                pts = self.cam.camera_to_distorted_pixels(Xc[ok])
                 if len(pts) == 0:
                     out.append(None)
                     continue
@@ -575,7 +602,7 @@ class Renderer:
             vis = truth[i]["visibility"] * frac_in
             out.append({"vid": veh.vid, "x1": bx1, "y1": by1, "x2": bx2, "y2": by2,
                         "visibility": float(np.clip(vis, 0, 1))})
-        return self.post(frame), out
+        return out
 
     def post(self, frame: np.ndarray) -> np.ndarray:
         """Distortion, blur and sensor noise (in place where possible)."""

@@ -20,7 +20,7 @@ def preview_frame(cal, video: str | Path | None, t: float, pts: pd.DataFrame
                   ) -> tuple[np.ndarray, str]:
     """The frame to draw on: ``video`` at time ``t`` (s), else a blank grey canvas of the image
     size (``cal.image_size``, or 10 % beyond the clicked points). Returns ``(rgb, note)``."""
-    from . import calibration as C
+    from .. import calibration as C
 
     try:
         if video is None:
@@ -65,7 +65,7 @@ def plot_points(ax, frame: np.ndarray, cal, pts: pd.DataFrame, note: str = "",
 
 def plot_grid(ax, frame: np.ndarray, cal, pts: pd.DataFrame, step_m: float = 5.0) -> None:
     """A world grid of ``step_m`` metres projected into the image, with the points' hull."""
-    from . import calibration as C
+    from .. import calibration as C
 
     _image_axes(ax, frame)
     for line in C.world_grid_lines(cal, step_m=step_m):
@@ -105,7 +105,7 @@ def uncertainty_grid(cal, image_size: tuple[int, int], step_px: int) -> dict[str
     not map to the road or no samples exist); ``inside`` marks pixels in the control points'
     convex hull; ``ok`` those that map to the road.
     """
-    from . import calibration as C
+    from .. import calibration as C
 
     W, H = image_size
     gu, gv = np.meshgrid(np.arange(step_px / 2, W, step_px), np.arange(step_px / 2, H, step_px))
