@@ -1,4 +1,4 @@
-"""Acceptance 5 of the simulator: a 20 s 1920x1080 scene with three vehicles must render
+"""Render speed of the simulator: a 20 s 1920x1080 scene with three vehicles must render
 (video + truth + points + GNSS) in under 60 s on 2 cores.
 
     python benchmarks/bench_render.py [--duration 20] [--res 1920x1080]

@@ -1,4 +1,4 @@
-"""Acceptance 2 of the calibration stage: accuracy and uncertainty coverage on a synthetic
+"""Calibration-stage accuracy and uncertainty coverage on a synthetic
 pinhole camera (independent of the simulator).
 
 Camera: 1920x1080 px, f = 1200 px, principal point at the centre, no distortion; mounted
@@ -14,7 +14,7 @@ points drawn uniformly inside the control points' convex hull are projected with
 Monte-Carlo covariance (Calibration.covariance) describes.
 
 Reported, pooled over seeds:
-- RMS of the 2-D position error (m) of the 50 points (acceptance: < 0.05 m);
+- RMS of the 2-D position error (m) of the 50 points (target: < 0.05 m);
 - per-axis coverage: fraction of |err_x| < sigma_x and |err_y| < sigma_y (Gaussian: 68.3 %);
 - ellipse coverage: fraction with Mahalanobis d^2 = e^T C^-1 e < 1 (2-D Gaussian: 39.3 %);
 - chi-square view: mean d^2 (expect 2), fraction d^2 < 5.991 (expect 95 %).
@@ -162,7 +162,7 @@ def main(argv=None) -> int:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(s, indent=2) + "\n")
     ok = s["rms_m"] < 0.05
-    print(f"acceptance 2: RMS {s['rms_m']:.4f} m (< 0.05: {'PASS' if ok else 'FAIL'}); "
+    print(f"accuracy: RMS {s['rms_m']:.4f} m (< 0.05: {'PASS' if ok else 'FAIL'}); "
           f"per-axis 1-sigma coverage {100 * s['coverage_per_axis']:.1f} % (expect 68.3); "
           f"ellipse {100 * s['coverage_ellipse_1sigma']:.1f} % (expect 39.3); "
           f"mean d2 {s['chi2_mean_d2']:.2f} (expect 2)")

@@ -14,7 +14,7 @@ from lib import params as P
 from lib import paths
 from lib.geodesy import LocalFrame
 
-# the reference study's simulation case (acceptance 1)
+# the reference study's simulation case
 H_STUDY = np.array([[0.3492052, 1.73713063, -119.63791686],
                     [-0.04197064, 1.558077, -68.04181827],
                     [-0.00002131, 0.01338669, 1]])
@@ -67,7 +67,7 @@ def _write_crossing(data_root, df_or_text, name="x"):
     return p
 
 
-# --- acceptance 1 ---------------------------------------------------------------------------
+# --- the study case: homography recovered ----------------------------------------------
 
 def test_study_case_four_points_reproduced():
     pts = C.validate_points(_study_points(), {})
@@ -85,7 +85,7 @@ def test_study_case_four_points_reproduced():
     assert cal.loo_rms_m is None and all(r["err_m"] is None for r in cal.loo)
 
 
-# --- acceptance 2 (fast version; the benchmark averages many seeds) --------------------------
+# --- accuracy (fast version; the benchmark averages many seeds) --------------------------
 
 def test_synthetic_camera_accuracy_and_coverage():
     b = _bench()
@@ -96,7 +96,7 @@ def test_synthetic_camera_accuracy_and_coverage():
     assert 0.8 < s["coverage_chi2_95"] <= 1.0
 
 
-# --- validation errors (acceptance 4): message names file + problem, nothing written -------
+# --- validation errors: message names file + problem, nothing written -------
 
 GOOD = """point_id,u,v,x,y
 A,100,400,0,0

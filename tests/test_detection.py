@@ -55,7 +55,7 @@ def test_mog2_finds_the_vehicles_with_true_times(clip):
 
 
 def test_detection_times_equal_truth_at_2997_with_drops(tmp_path):
-    """Acceptance 2: 29.97 fps, 5 % dropped frames -> detection t equals truth t to 1 ms."""
+    """29.97 fps, 5 % dropped frames -> detection t equals truth t to 1 ms."""
     p = tmp_path / "cam1.mp4"
     truth = synthetic_clip(p, fps=30000 / 1001, duration_s=3.0, n_vehicles=2, drop_prob=0.05,
                            seed=4)

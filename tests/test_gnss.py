@@ -438,7 +438,7 @@ def test_run_alignment_stage_writes_json(data_root, synth):
 
 
 def test_round_trip_simulator_nmea_within_1mm(tmp_path):
-    """Acceptance 4: the step-2 simulator's NMEA (noise 0) read back lands within 1 mm of the
+    """The simulator's NMEA (noise 0) read back lands within 1 mm of the
     antenna truth (and the sentences' UTC times give the video time back exactly)."""
     sim = pytest.importorskip("lib.simulate")
     spec = {"name": "rt", "seed": 1, "duration_s": 4, "fps": 25, "resolution": [320, 180],

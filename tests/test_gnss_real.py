@@ -1,4 +1,4 @@
-"""Acceptance 2 on real data: comma2k19 Example_1 segment (u-blox GNSS ~10 Hz, fused pose, CAN).
+"""Real data: comma2k19 Example_1 segment (u-blox GNSS ~10 Hz, fused pose, CAN).
 
 GNSS lat/lon -> local ENU (pyproj) -> smoothing (lib.smoothing spline) -> speed and tangential
 acceleration, against the fused pose speed |frame_velocities| and its derivative, excluding 2 s

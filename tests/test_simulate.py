@@ -36,7 +36,7 @@ def raw(tmp_path_factory):
     return out
 
 
-# -- acceptance 1: geometry ---------------------------------------------------------------
+# -- geometry ----------------------------------------------------------------------------
 
 def _dlt(src, dst):
     """Normalised DLT homography src -> dst (Hartley)."""
@@ -108,7 +108,7 @@ def test_camera_project_matches_homography_and_distortion():
     assert np.allclose(cam.image_to_world(cam.project(X, distort=False)), X[:, :2], atol=1e-9)
 
 
-# -- acceptance 2: truth self-consistency --------------------------------------------------
+# -- truth self-consistency ---------------------------------------------------------------
 
 def _d4(f, t, h=1e-3):
     return (f(t - 2 * h) - 8 * f(t - h) + 8 * f(t + h) - f(t + 2 * h)) / (12 * h)
@@ -243,7 +243,7 @@ def test_raw_folder_not_overwritten(raw):
         simulate.simulate(copy.deepcopy(SMALL), raw, write_params=False)
 
 
-# -- acceptance 3: GNSS ---------------------------------------------------------------------
+# -- GNSS ----------------------------------------------------------------------------------
 
 def test_gnss_nmea_parses_and_matches_antenna_truth(raw):
     import pynmea2
@@ -304,7 +304,7 @@ def test_gnss_round_trip_without_noise(tmp_path):
     assert np.hypot(x - st["antenna_x"], y - st["antenna_y"]).max() < 1e-3
 
 
-# -- acceptance 4: boxes vs a MOG2 foreground mask -----------------------------------------
+# -- boxes vs a MOG2 foreground mask ------------------------------------------------------
 
 def test_truth_box_matches_mog2_foreground():
     spec = {"name": "t-mog2", "seed": 2, "duration_s": 4.0, "fps": 25, "resolution": [320, 180],
@@ -354,7 +354,7 @@ def test_visibility_drops_behind_a_tree():
     assert min(vis) < 0.2 and max(vis) > 0.95
 
 
-# -- acceptance 6: bad specs ----------------------------------------------------------------
+# -- bad specs -----------------------------------------------------------------------------
 
 @pytest.mark.parametrize("patch, key", [
     ({"colour": 1}, "colour"),
