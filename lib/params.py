@@ -105,6 +105,32 @@ def section_params(name: str, section: Mapping[str, Any] | None) -> dict:
     return fill_defaults(sec, section_schema(name))
 
 
+def defaults(name: str, *path: str) -> Any:
+    """The schema defaults of section ``name``, or of the subsection at the key ``path`` in it
+    (e.g. ``defaults("trajectory", "rts")``), with every nested default filled: the one place
+    library code takes a params default from.
+
+    Raises
+    ------
+    KeyError
+        ``path`` names no key that has a default in the section's schema.
+    """
+    out = fill_defaults({}, section_schema(name))
+    for depth, key in enumerate(path):
+        if not isinstance(out, dict) or key not in out:
+            raise KeyError(f"lib/schemas/{name}.json: no default at "
+                           f"{'.'.join((name,) + path[:depth + 1])}")
+        out = out[key]
+    return out
+
+
+def with_defaults(data: Mapping[str, Any] | None) -> dict:
+    """A whole params mapping with the schema defaults of the top-level keys and of every
+    section filled in, without validation (for library code handed params that may not come
+    from :func:`load`, e.g. in tests)."""
+    return fill_defaults(dict(data or {}), schema())
+
+
 def validate(data: Any, source: str | os.PathLike = "<params>") -> dict:
     """Validate a params mapping and fill defaults.
 
