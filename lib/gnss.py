@@ -55,6 +55,7 @@ import numpy as np
 import pandas as pd
 
 from .geodesy import LocalFrame
+from .params import defaults, section_params, with_defaults
 
 KNOT_MS = 1852.0 / 3600.0
 GPS_EPOCH_POSIX = 315964800.0  # 1980-01-06T00:00:00Z
@@ -533,20 +534,20 @@ def read_csv(path: str | os.PathLike, mapping: Mapping[str, Any], *,
         if strict:
             raise GnssError(f"{p}: empty GNSS CSV file", rep)
         return _empty_fixes(), rep
+    mapping = {**defaults("gnss", "csv"), **mapping}
     try:
-        df = pd.read_csv(p, sep=mapping.get("delimiter") or ",")
+        df = pd.read_csv(p, sep=mapping["delimiter"])
     except Exception as exc:
         raise GnssError(f"{p}: cannot read as CSV: {exc}", rep) from exc
     rep.n_lines = len(df)
-    tcol = mapping.get("time") or "time"
-    proj = bool(mapping.get("e"))
-    need = [tcol] + ([mapping["e"], mapping["n"]] if proj else
-                     [mapping.get("lat") or "lat", mapping.get("lon") or "lon"])
+    tcol = mapping["time"]
+    proj = bool(mapping["e"])
+    need = [tcol] + ([mapping["e"], mapping["n"]] if proj else [mapping["lat"], mapping["lon"]])
     missing = [c for c in need if c not in df.columns]
     if missing:
         raise GnssError(f"{p}: column(s) {missing} not in the file (columns: {list(df.columns)}); "
                         "set params gnss.csv.time/lat/lon (or e/n)", rep)
-    fmt = mapping.get("time_format") or "iso"
+    fmt = mapping["time_format"]
     tv = df[tcol]
     if fmt == "iso":
         ts = pd.to_datetime(tv, utc=True, errors="coerce")
@@ -563,15 +564,15 @@ def read_csv(path: str | os.PathLike, mapping: Mapping[str, Any], *,
     if proj:
         out["e"] = pd.to_numeric(df[mapping["e"]], errors="coerce")
         out["n"] = pd.to_numeric(df[mapping["n"]], errors="coerce")
-        if not mapping.get("crs"):
+        if not mapping["crs"]:
             raise GnssError(f"{p}: params gnss.csv.crs: an EPSG code is required for e,n columns")
         out.attrs["crs"] = mapping["crs"]
     else:
-        out["lat"] = pd.to_numeric(df[mapping.get("lat") or "lat"], errors="coerce")
-        out["lon"] = pd.to_numeric(df[mapping.get("lon") or "lon"], errors="coerce")
-    hcol = mapping.get("h")
+        out["lat"] = pd.to_numeric(df[mapping["lat"]], errors="coerce")
+        out["lon"] = pd.to_numeric(df[mapping["lon"]], errors="coerce")
+    hcol = mapping["h"]
     out["h"] = pd.to_numeric(df[hcol], errors="coerce") if hcol and hcol in df else np.nan
-    qcol = mapping.get("quality")
+    qcol = mapping["quality"]
     out["fix_quality"] = pd.to_numeric(df[qcol], errors="coerce") if qcol and qcol in df else -1
     out["line"] = np.arange(len(df)) + 2
     rep.n_epochs = len(out)
@@ -579,7 +580,7 @@ def read_csv(path: str | os.PathLike, mapping: Mapping[str, Any], *,
     rep.dropped["no_time"] = int(bad_t.sum())
     pos = out[["e", "n"] if proj else ["lat", "lon"]].to_numpy()
     no_fix = ~bad_t & ~np.all(np.isfinite(pos), axis=1)
-    if qcol and mapping.get("min_quality") is not None:
+    if qcol and mapping["min_quality"] is not None:
         no_fix |= ~bad_t & (out["fix_quality"].to_numpy() < mapping["min_quality"])
     rep.dropped["no_fix"] = int(no_fix.sum())
     out = out[~bad_t & ~no_fix]
@@ -620,13 +621,12 @@ def gps_to_posix(t_gps) -> np.ndarray:
 def read_gnss(path: str | os.PathLike, gnss_params: Mapping[str, Any] | None = None, *,
               strict: bool = True) -> tuple[pd.DataFrame, ReadReport]:
     """Read an NMEA log or a CSV export (by suffix) with the params ``gnss`` section."""
-    g = dict(gnss_params or {})
+    g = section_params("gnss", gnss_params)
     p = Path(path)
     if p.suffix.lower() == ".csv":
-        return read_csv(p, g.get("csv") or {}, strict=strict)
-    return read_nmea(p, fix_qualities=g.get("fix_qualities", (1, 2, 3, 4, 5)),
-                     min_satellites=g.get("min_satellites", 4), max_hdop=g.get("max_hdop"),
-                     date=g.get("date"), strict=strict)
+        return read_csv(p, g["csv"], strict=strict)
+    return read_nmea(p, fix_qualities=g["fix_qualities"], min_satellites=g["min_satellites"],
+                     max_hdop=g["max_hdop"], date=g["date"], strict=strict)
 
 
 def to_local(fixes: pd.DataFrame, frame: LocalFrame | Mapping | None) -> pd.DataFrame:
@@ -689,22 +689,16 @@ def heading_from_velocity(vx, vy, min_speed_ms: float = 0.5) -> np.ndarray:
 # smoothing (small interface; lib.smoothing may replace the implementations)
 # =========================================================================================
 
-#: GNSS smoothing used when params give none (see params/README.md "## gnss").
-DEFAULT_SMOOTHING = {"method": "spline", "lam": 0.01}
-
 def smoothing_from_params(sec: Mapping[str, Any] | None) -> dict:
-    """params ``gnss.smoothing`` (``{method, <method>: {...}}``) -> ``{"method", **params}``;
-    an already flat dict (with ``method`` and parameters) passes through."""
-    if not sec:
-        return dict(DEFAULT_SMOOTHING)
-    method = sec.get("method", "spline")
-    sub = sec.get(method)
-    if isinstance(sub, Mapping):
-        return {"method": method, **sub}
-    if method == "spline" and "lam" not in sec:
-        return {"method": method, "lam": DEFAULT_SMOOTHING["lam"],
-                **{k: v for k, v in sec.items() if k != "method"}}
-    return dict(sec)
+    """params ``gnss.smoothing`` (``{method, <method>: {...}}``) -> ``{"method", **params}``
+    with the method's parameters filled from the schema defaults of
+    ``gnss.smoothing.<method>``; an already flat dict (``method`` and parameters) gives its
+    parameters over those defaults; ``None`` or ``{}`` gives the defaults."""
+    sec = dict(sec or {})
+    flat = {k: v for k, v in sec.items() if k != "method" and not isinstance(v, Mapping)}
+    sm = section_params("gnss", {"smoothing": {k: v for k, v in sec.items() if k not in flat}})
+    method = sm["smoothing"]["method"]
+    return {"method": method, **(sm["smoothing"].get(method) or {}), **flat}
 
 
 SmoothFn = Callable[[np.ndarray, int], tuple[np.ndarray, np.ndarray]]
@@ -729,9 +723,11 @@ def fit_smoother(t, x, y, method: str = "spline", **kw) -> SmoothFn:
     x, y = np.asarray(x, float), np.asarray(y, float)
     if len(t) < 5:
         raise GnssError(f"smoothing: a segment needs at least 5 fixes, got {len(t)}")
+    if method in defaults("gnss", "smoothing"):
+        kw = {**defaults("gnss", "smoothing", method), **kw}
     if method == "spline_analytic":
         from scipy.interpolate import make_smoothing_spline
-        lam = kw.get("lam_s3", 0.1)
+        lam = kw["lam_s3"]
         sx = make_smoothing_spline(t, x, lam=lam)
         sy = make_smoothing_spline(t, y, lam=lam)
         ders = {0: (sx, sy)}
@@ -796,8 +792,8 @@ class GnssTrack:
     def __init__(self, t, x, y, lever_arm: Sequence[float] = (0.0, 0.0),
                  smoothing: Mapping[str, Any] | None = None, gap_alpha: float = 5.0,
                  min_speed_ms: float = 0.5):
-        sm = dict(smoothing or DEFAULT_SMOOTHING)
-        method = sm.pop("method", "spline")
+        sm = smoothing_from_params(smoothing)
+        method = sm.pop("method")
         self.smoothing = {"method": method, **sm}
         t = np.asarray(t, float)
         x, y = np.asarray(x, float), np.asarray(y, float)
@@ -1220,7 +1216,7 @@ def gnss_files(crossing: str, gnss_params: Mapping[str, Any]) -> list[Path]:
     ``*.nmea`` / ``*.csv`` files there, sorted."""
     from . import paths
     d = paths.gnss_dir(crossing)
-    names = gnss_params.get("files") or []
+    names = section_params("gnss", gnss_params)["files"]
     if names:
         def where(n):
             q = Path(n)
@@ -1250,7 +1246,7 @@ def align_drive(path: str | os.PathLike, kin: pd.DataFrame, frame: LocalFrame | 
     ``metrics``) and, under the key ``_curves`` / ``_gtrack`` / ``_fixes``, the in-memory data for plots
     (removed by :func:`jsonable`).
     """
-    g = dict(gnss_params)
+    g = section_params("gnss", gnss_params)
     out: dict[str, Any] = {"gnss_file": Path(path).name, "clip": clip, "status": "ok", "message": ""}
     try:
         fixes, rep = read_gnss(path, g)
@@ -1262,24 +1258,23 @@ def align_drive(path: str | os.PathLike, kin: pd.DataFrame, frame: LocalFrame | 
     fixes = to_local(fixes, frame)
     t_ref = fixes["t_utc"].iloc[0] if t_ref_utc is None else t_ref_utc
     out["t_ref_utc"] = utc_iso(t_ref)
-    la = g.get("lever_arm") or {}
-    sm = smoothing_from_params(g.get("smoothing"))
+    la = g["lever_arm"]
+    sm = smoothing_from_params(g["smoothing"])
     gtrack = GnssTrack(fixes["t_utc"].to_numpy() - t_ref, fixes["x"].to_numpy(), fixes["y"].to_numpy(),
-                       lever_arm=(la.get("along_m", 0.0), la.get("across_m", 0.0)), smoothing=sm,
-                       gap_alpha=g.get("gap_alpha", 5.0))
+                       lever_arm=(la["along_m"], la["across_m"]), smoothing=sm,
+                       gap_alpha=g["gap_alpha"])
     out["_gtrack"], out["_fixes"] = gtrack, fixes
-    ck = g.get("clock") or {}
-    ac = g.get("association") or {}
+    ck = g["clock"]
+    ac = g["association"]
     try:
-        if ac.get("track_id") is not None:
+        if ac["track_id"] is not None:
             tid = int(ac["track_id"])
             table = pd.DataFrame()
         else:
-            tid, table = associate(kin, gtrack, initial_s=ck.get("initial_s", 0.0),
-                                   search_s=ck.get("search_s", 5.0),
-                                   max_rms_m=ac.get("max_rms_m", 2.0),
-                                   ambiguity_ratio=ac.get("ambiguity_ratio", 1.5),
-                                   min_overlap_s=ac.get("min_overlap_s", 2.0),
+            tid, table = associate(kin, gtrack, initial_s=ck["initial_s"],
+                                   search_s=ck["search_s"], max_rms_m=ac["max_rms_m"],
+                                   ambiguity_ratio=ac["ambiguity_ratio"],
+                                   min_overlap_s=ac["min_overlap_s"],
                                    source=f"{Path(path).name} vs clip {clip}")
     except AssociationError as exc:
         out.update(status="ambiguous" if "ambiguous" in str(exc) else "no_match", message=str(exc),
@@ -1288,16 +1283,14 @@ def align_drive(path: str | os.PathLike, kin: pd.DataFrame, frame: LocalFrame | 
     out["track_id"] = tid
     out["association"] = table.to_dict("records")
     track = kin[kin["track_id"] == tid]
-    co = estimate_clock_offset(track, gtrack, initial_s=ck.get("initial_s", 0.0),
-                               search_s=ck.get("search_s", 5.0),
-                               refine_window_s=ck.get("refine_window_s", 1.0),
-                               min_overlap_s=ac.get("min_overlap_s", 2.0),
-                               skip_first_s=g.get("skip_after_first_s", 1.0),
-                               robust=ck.get("robust", True),
-                               fit_bias=ck.get("fit_position_bias", True))
+    co = estimate_clock_offset(track, gtrack, initial_s=ck["initial_s"],
+                               search_s=ck["search_s"], refine_window_s=ck["refine_window_s"],
+                               min_overlap_s=ac["min_overlap_s"],
+                               skip_first_s=g["skip_after_first_s"], robust=ck["robust"],
+                               fit_bias=ck["fit_position_bias"])
     out["clock_offset"] = co
     met, curves = compare(track, gtrack, co["offset_s"],
-                          skip_after_first_s=g.get("skip_after_first_s", 1.0))
+                          skip_after_first_s=g["skip_after_first_s"])
     out["metrics"] = met
     out["_curves"] = curves
     return out
@@ -1319,9 +1312,10 @@ def run_alignment(crossing: str, P: Mapping[str, Any]) -> tuple[dict, list[dict]
         The same drives with their in-memory curves for plotting.
     """
     from . import paths
-    g = dict(P.get("gnss") or {})
+    P = with_defaults(P)
+    g = P["gnss"]
     files = gnss_files(crossing, g)
-    clips = g.get("clips") or P.get("clips") or ["cam1"]
+    clips = g["clips"] or P["clips"]
     doc: dict[str, Any] = {"crossing": crossing, "n_files": len(files), "drives": [], "table": [],
                            "note": "", "t_ref_utc": None,
                            "convention": "t_gnss = t_utc - t_ref_utc = t_video + clock_offset_s"}
@@ -1339,7 +1333,7 @@ def run_alignment(crossing: str, P: Mapping[str, Any]) -> tuple[dict, list[dict]
                         "projected crs + origin) is needed to place GNSS positions; set "
                         "calibration.origin or calibration.crs in the params")
     frame = LocalFrame.from_dict(wf)
-    t_ref = parse_utc(g.get("video_start_utc"))
+    t_ref = parse_utc(g["video_start_utc"])
     drives = []
     for fpath in files:
         for clip in clips:
@@ -1362,9 +1356,10 @@ def run_alignment(crossing: str, P: Mapping[str, Any]) -> tuple[dict, list[dict]
 def write_alignment(crossing: str, doc: Mapping[str, Any], P: Mapping[str, Any]) -> Path:
     """Write ``data/processed/<c>/gnss_alignment.json`` with a provenance record."""
     from . import paths, provenance
-    g = dict(P.get("gnss") or {})
+    P = with_defaults(P)
+    g = P["gnss"]
     inputs = [paths.calibration_file(crossing)] + gnss_files(crossing, g) + \
-        [paths.kinematics_file(crossing, c) for c in (g.get("clips") or P.get("clips") or [])]
+        [paths.kinematics_file(crossing, c) for c in (g["clips"] or P["clips"])]
     out = dict(doc)
     out["provenance"] = provenance.record("50-align-gnss", {"gnss": g}, inputs)
     return provenance.write_json(paths.processed_file(crossing, "gnss_alignment.json"), jsonable(out))

@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from lib import gnss
+from lib import gnss, params
 from lib.geodesy import LocalFrame
 
 FRAME = LocalFrame.enu(50.0341, 15.7733, 220.0)
@@ -391,8 +391,12 @@ def test_smoother_interface_and_errors():
         gnss.fit_smoother(t, x, x, "magic")
     with pytest.raises(gnss.GnssError, match="cutoff_hz"):
         gnss.fit_smoother(t, x, x, "butterworth", cutoff_hz=20.0)
+    # the given block over the schema defaults of gnss.smoothing.butterworth
     assert gnss.smoothing_from_params({"method": "butterworth", "butterworth": {"cutoff_hz": 1}}) == \
-        {"method": "butterworth", "cutoff_hz": 1}
+        {"method": "butterworth", **params.defaults("gnss", "smoothing", "butterworth"),
+         "cutoff_hz": 1}
+    assert gnss.smoothing_from_params(None) == \
+        {"method": "spline", **params.defaults("gnss", "smoothing", "spline")}
 
 
 def test_gap_splits_segments():
