@@ -24,7 +24,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from lib import smoothing  # noqa: E402
-from lib import trajectory  # noqa: E402
+from lib import params as lp  # noqa: E402
 
 
 def make_tracks(m: int, n: int, irregular: bool, rng: np.random.Generator):
@@ -56,7 +56,7 @@ def main(argv=None) -> int:
     ap.add_argument("--cases", nargs="*", default=["regular", "irregular"])
     a = ap.parse_args(argv)
     rng = np.random.default_rng(1)
-    params = {m: dict(trajectory.DEFAULTS[m]) for m in smoothing.METHODS}
+    params = {m: lp.defaults("trajectory", m) for m in smoothing.METHODS}
     print(f"{a.tracks} tracks x {a.samples} samples x 2 axes; parameters = trajectory defaults")
     print(f"{'case':10s} {'smoother':12s} {'seconds':>8s} {'tracks/s':>10s}  params")
     for case in a.cases:

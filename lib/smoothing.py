@@ -57,9 +57,15 @@ Methods and parameters (all physical units)
     reweighted passes, so braking onset and stop become sharp steps of ``a``), Huber
     measurement weights (``robust_meas``), per-sample ``meas_sigma_m`` arrays, and
     zero-velocity updates (``zupt_speed_ms``) for vehicles that stop and do not reverse.
-    The generic defaults here are the plain Gaussian RTS; the trajectory stage uses the
-    vehicle prior (``lib.trajectory.DEFAULTS['rts']``: jerk 0.1 m/s^3, robust 1.0 x 25
-    passes, ZUPT 0.3 m/s), which the smoothing sweep selected on the validation matrix.
+
+Defaults
+--------
+The parameters' defaults are the schema's, ``trajectory.<method>`` in
+``lib/schemas/trajectory.json`` (:func:`check_params` fills them; the smoother functions take
+every parameter explicitly). For ``rts`` that is the vehicle prior (small jerk noise, robust
+jerk prior, zero-velocity updates) which the smoothing sweep selected on the validation
+matrix; the GNSS stage has its own defaults (``gnss.smoothing.<method>`` in
+``lib/schemas/gnss.json``; for ``rts`` the plain Gaussian RTS).
 
 Bad input
 ---------
@@ -85,18 +91,6 @@ METHODS = ("savgol", "spline", "butterworth", "rts")
 
 #: Absolute minimum number of samples of a segment (any smoother).
 MIN_SAMPLES = 3
-
-#: Default parameters per method (physical units, see module docstring).
-DEFAULTS: dict[str, dict[str, Any]] = {
-    "savgol": {"window_s": 1.5, "polyorder": 2},
-    "spline": {"lam": 0.5, "detrend": 2},
-    "butterworth": {"cutoff_hz": 0.5, "order": 2, "padtype": "odd", "padlen_s": None,
-                    "detrend": 2},
-    "rts": {"jerk_ms3": 3.0, "meas_sigma_m": 0.15, "init_v_sigma": 30.0, "init_a_sigma": 10.0,
-            "robust_jerk": 0.0, "robust_meas": 0.0, "robust_iter": 0, "zupt_speed_ms": 0.0,
-            "zupt_window_s": 0.5, "robust_window_s": 0.0},
-}
-
 
 class SmoothingError(ValueError):
     """Bad input to a smoother; the message names the track and the parameter key."""
@@ -248,8 +242,12 @@ def _groups(values: np.ndarray):
 # Savitzky-Golay
 # ----------------------------------------------------------------------------------------------
 
-def savgol(t, x, window_s: float = 1.5, polyorder: int = 2, track=None):
+def savgol(t, x, *, window_s: float, polyorder: int, track=None):
     """Savitzky-Golay smoother on a uniform resampling of each segment.
+
+    The smoother parameters have no defaults here: :func:`smooth` fills missing ones from
+    the schema (``trajectory.savgol`` in ``lib/schemas/trajectory.json``), as for every
+    smoother below.
 
     Parameters
     ----------
@@ -328,7 +326,7 @@ def _trapezoid_weights(t: np.ndarray) -> np.ndarray:
     return w
 
 
-def spline(t, x, lam: float | None = 0.5, detrend: int = 2, track=None):
+def spline(t, x, *, lam: float | None, detrend: int, track=None):
     """Cubic smoothing spline (``scipy.interpolate.make_smoothing_spline``).
 
     Parameters
@@ -391,8 +389,8 @@ def spline(t, x, lam: float | None = 0.5, detrend: int = 2, track=None):
 _PADTYPES = ("odd", "even", "constant", "none", None)
 
 
-def butterworth(t, x, cutoff_hz: float = 0.5, order: int = 2, padtype: str | None = "odd",
-                padlen_s: float | None = None, detrend: int = 2, track=None):
+def butterworth(t, x, *, cutoff_hz: float, order: int, padtype: str | None,
+                padlen_s: float | None, detrend: int, track=None):
     """Zero-phase Butterworth low-pass (``butter(output='sos')`` + ``sosfiltfilt``).
 
     Parameters
@@ -485,10 +483,9 @@ def _ca_matrices(dt: np.ndarray, q: float):
     return F, Q * q
 
 
-def rts(t, x, jerk_ms3: float = 3.0, meas_sigma_m=0.15, init_v_sigma: float = 30.0,
-        init_a_sigma: float = 10.0, robust_jerk: float = 0.0, robust_meas: float = 0.0,
-        robust_iter: int = 0, zupt_speed_ms: float = 0.3, zupt_window_s: float = 0.5,
-        robust_window_s: float = 0.0, track=None, chunk: int = 4096):
+def rts(t, x, *, jerk_ms3: float, meas_sigma_m, init_v_sigma: float, init_a_sigma: float,
+        robust_jerk: float, robust_meas: float, robust_iter: int, zupt_speed_ms: float,
+        zupt_window_s: float, robust_window_s: float, track=None, chunk: int = 4096):
     """Kalman filter + Rauch-Tung-Striebel smoother, constant-acceleration model per axis.
 
     Parameters
@@ -536,7 +533,7 @@ def rts(t, x, jerk_ms3: float = 3.0, meas_sigma_m=0.15, init_v_sigma: float = 30
         backwards along the last direction of travel (vehicles do not reverse here). Standing
         samples get the extra measurements speed 0 (sd 0.02 m/s) and acceleration 0 (sd
         0.05 m/s^2). Stops the constant-acceleration model overshooting into reverse after a
-        stop. ``0`` (default of the generic smoother) disables it.
+        stop. ``0`` disables it.
     chunk : int
         Rows (track x axis) processed together (memory bound).
 
@@ -798,11 +795,14 @@ SMOOTHERS: dict[str, Callable] = {"savgol": savgol, "spline": spline,
 
 
 def check_params(method: str, params: Mapping[str, Any] | None) -> dict:
-    """Validate the method name and fill default parameters; unknown keys are errors."""
+    """Validate the method name and fill missing parameters with the schema defaults of
+    ``trajectory.<method>`` (:func:`lib.params.defaults`); unknown keys are errors."""
+    from .params import defaults
+
     if method not in SMOOTHERS:
         raise SmoothingError(f"trajectory.smoother: unknown smoother {method!r}; "
                              f"choose one of {', '.join(METHODS)}")
-    p = dict(DEFAULTS[method])
+    p = defaults("trajectory", method)
     for k, v in dict(params or {}).items():
         if k not in p:
             raise SmoothingError(f"trajectory.{method}.{k}: unknown parameter of smoother "

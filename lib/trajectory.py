@@ -52,7 +52,7 @@ from __future__ import annotations
 import json
 import warnings
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Mapping
 
 import numpy as np
 import pandas as pd
@@ -61,56 +61,10 @@ from . import smoothing
 
 REF_POINTS = ("center", "bottom_center", "footprint")
 
-#: Nominal vehicle dimensions per class: length, width, height [m].
-DEFAULT_DIMS: dict[str, list[float]] = {
-    "car": [4.6, 1.8, 1.45],
-    "van": [5.2, 2.0, 2.2],
-    "truck": [8.0, 2.5, 3.2],
-    "bus": [12.0, 2.55, 3.2],
-    "motorcycle": [2.1, 0.8, 1.4],
-    "bicycle": [1.8, 0.6, 1.6],
-    "person": [0.5, 0.5, 1.7],
-    "vehicle": [4.6, 1.8, 1.45],
-    "default": [4.6, 1.8, 1.45],
-}
-
 #: Columns of ``<clip>.kinematics.parquet`` (contract).
 KINEMATICS_COLUMNS = ["track_id", "t", "frame", "segment", "x_raw", "y_raw", "x", "y", "s", "v",
                       "a", "heading", "matched", "split", "smoother", "smoother_params",
                       "ref_point"]
-
-#: Default ``trajectory`` params (mirrors ``lib/schemas/trajectory.json``).
-DEFAULTS: dict[str, Any] = {
-    "ref_point": "footprint",
-    "smoother": "rts",
-    "savgol": dict(smoothing.DEFAULTS["savgol"]),
-    "spline": dict(smoothing.DEFAULTS["spline"]),
-    "butterworth": dict(smoothing.DEFAULTS["butterworth"]),
-    # vehicle prior: piecewise-constant acceleration with sparse steps (robust RTS) and no
-    # reversing (zero-velocity updates); tuned on the validation matrix (see the sweep); the
-    # coarse-to-fine jerk test (robust_window_s) finds steps that the first pass spread into a
-    # ramp far from the camera (GNSS scene: speed RMSE 0.20 -> 0.08 m/s)
-    "rts": {**smoothing.DEFAULTS["rts"], "jerk_ms3": 0.1, "meas_sigma_m": 0.02,
-            "robust_jerk": 1.0, "robust_iter": 25, "zupt_speed_ms": 0.3,
-            "robust_window_s": 0.5},
-    "second_pass": "same",
-    "gap_alpha": 5.0,
-    "gap_s": 0.5,
-    "use_unmatched": False,
-    "min_track_s": 1.0,
-    "stop_speed_ms": 0.3,
-    "vehicle_dims": {},
-    "footprint_top_weight": 1.0,
-    "footprint_model": "sedan",
-    "border_margin_px": 2.0,
-    "box_gate": 0.35,
-    "footprint_iterations": 2,
-    "heading_window_s": 1.0,
-    "pixel_sigma_px": 2.0,
-    "split_sigma_px": 8.0,
-    "bridge_standstill": {"enabled": True, "n_samples": 3, "k_sigma": 3.0, "max_disp_m": 1.0},
-}
-
 
 class TrajectoryError(ValueError):
     """Bad tracks / params for the trajectory stage (message names the track or key)."""
@@ -121,17 +75,16 @@ class TrajectoryWarning(UserWarning):
 
 
 def section(params: Mapping | None) -> dict:
-    """The ``trajectory`` section with defaults filled (accepts full params or the section)."""
+    """The ``trajectory`` section with the schema defaults filled in, nested blocks included
+    (:func:`lib.params.section_params`; accepts full params or the section)."""
+    from .params import section_params
+
     p = dict(params or {})
     if "trajectory" in p and isinstance(p["trajectory"], Mapping):
         p = dict(p["trajectory"])
-    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in DEFAULTS.items()}
-    for k, v in p.items():
-        if k in ("savgol", "spline", "butterworth", "rts", "bridge_standstill") \
-                and isinstance(v, Mapping):
-            out[k] = {**out[k], **v}
-        else:
-            out[k] = v
+    elif "crossing" in p:                       # full params without the section
+        p = {}
+    out = section_params("trajectory", p)
     if out["ref_point"] not in REF_POINTS:
         raise TrajectoryError(f"trajectory.ref_point: {out['ref_point']!r} is not one of "
                               f"{', '.join(REF_POINTS)}")
@@ -359,8 +312,12 @@ def fit_footprint(camera: PinholeCamera, boxes, heading, dims, init_xy, top_weig
 
 
 def dims_for(classes, overrides: Mapping | None = None) -> np.ndarray:
-    """Nominal dimensions ``(N, 3)`` for an array of class names (unknown -> ``default``)."""
-    table = {**DEFAULT_DIMS, **{k: list(v) for k, v in (overrides or {}).items()}}
+    """Nominal dimensions ``(N, 3)`` [m] for an array of class names (unknown -> ``default``):
+    ``overrides`` (params ``trajectory.vehicle_dims``) over the schema defaults of that key."""
+    from .params import defaults
+
+    table = {**defaults("trajectory", "vehicle_dims"),
+             **{k: list(v) for k, v in (overrides or {}).items()}}
     classes = np.asarray(classes, dtype=object)
     out = np.empty((len(classes), 3))
     for name in pd.unique(classes):
@@ -618,7 +575,7 @@ def _footprints(df, boxes, xy0, cam, P, calibration) -> np.ndarray:
         c1 = _undistort(calibration, boxes[:, :2])
         c2 = _undistort(calibration, boxes[:, 2:])
         boxes_u = np.column_stack([c1, c2])
-    dims = dims_for(df["class"].to_numpy(), P.get("vehicle_dims"))
+    dims = dims_for(df["class"].to_numpy(), P["vehicle_dims"])
     meas = _measured_edges(df)
     t = df["t"].to_numpy(float)
     tid = df["track_id"].to_numpy()
@@ -703,7 +660,8 @@ def kinematics(positions: pd.DataFrame, params: Mapping | None = None) -> pd.Dat
             if P["split_sigma_px"] > 0 and "split" in g:
                 px[g["split"].to_numpy(bool)] = float(P["split_sigma_px"])
             pix = px[:, None] * g[["mpp_x", "mpp_y"]].to_numpy(float)
-            sig_xy = np.sqrt(float(sp.get("meas_sigma_m", 0.0) or 0.0) ** 2 + pix ** 2)
+            floor = float(sp["meas_sigma_m"]) if method == "rts" else 0.0   # m; rts only
+            sig_xy = np.sqrt(floor ** 2 + pix ** 2)
         if P["bridge_standstill"]["enabled"]:
             bs = P["bridge_standstill"]
             seg = bridge_standstills(xy, seg, sig_xy, bs["n_samples"], bs["k_sigma"],
@@ -823,7 +781,7 @@ def bridge_standstills(xy: np.ndarray, seg: np.ndarray, sigma: np.ndarray | None
 def smooth_track_sigma(t, xy, method, sp, tid, seg):
     """:func:`lib.smoothing.smooth_track`, slicing a per-sample ``meas_sigma_m`` array per
     segment (RTS with distance-dependent measurement noise)."""
-    ms = sp.get("meas_sigma_m") if method == "rts" else None
+    ms = sp["meas_sigma_m"] if method == "rts" else None
     if ms is None or np.ndim(ms) == 0:
         return smoothing.smooth_track(t, xy, method, sp, track=tid, segments=seg)
     xs = np.full(xy.shape, np.nan)

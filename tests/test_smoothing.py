@@ -21,6 +21,23 @@ def rng():
     return np.random.default_rng(20261214)
 
 
+#: Smoother settings of the generic-signal tests: the schema defaults (trajectory.<method>),
+#: except that rts runs as a plain Gaussian RTS (jerk 3 m/s^3, 0.15 m measurement noise): the
+#: test signal reverses, which the vehicle prior's zero-velocity updates do not allow.
+GENERIC = {"rts": {"jerk_ms3": 3.0, "meas_sigma_m": 0.15, "robust_jerk": 0.0, "robust_iter": 0,
+                   "zupt_speed_ms": 0.0, "robust_window_s": 0.0}}
+
+
+def smooth(t, x, method, **kw):
+    """:func:`lib.smoothing.smooth` with the :data:`GENERIC` settings under ``kw``."""
+    return S.smooth(t, x, method, **{**GENERIC.get(method, {}), **kw})
+
+
+def rts(t, x, **kw):
+    """:func:`lib.smoothing.rts` with the :data:`GENERIC` settings under ``kw``."""
+    return S.rts(t, x, **S.check_params("rts", {**GENERIC["rts"], **kw}))
+
+
 # bounds on a 10 s, 25 Hz track with 0.05 m white noise (stated in the docstring of each test):
 # RMS acceleration error, max |acceleration error|, max |speed error| (m/s^2, m/s^2, m/s)
 BOUNDS = {"savgol": (0.2, 0.5, 0.3), "spline": (0.2, 0.5, 0.3),
@@ -29,12 +46,12 @@ BOUNDS = {"savgol": (0.2, 0.5, 0.3), "spline": (0.2, 0.5, 0.3),
 
 @pytest.mark.parametrize("method", S.METHODS)
 def test_quadratic_recovered(method, rng):
-    """x = 2 + 14 t - 2 t^2 (a = -4 m/s^2) + N(0, 0.05 m): with default parameters the
+    """x = 2 + 14 t - 2 t^2 (a = -4 m/s^2) + N(0, 0.05 m): with the generic parameters the
     acceleration RMS error is < 0.2 m/s^2 and its max < 0.5-0.6 m/s^2, edges included."""
     t = np.arange(0, 10, 1 / FS)
     x, v = quadratic(t)
     z = x + rng.normal(0, 0.05, t.size)
-    xs, vs, a = S.smooth(t, z, method)
+    xs, vs, a = smooth(t, z, method)
     rms_bound, max_bound, v_bound = BOUNDS[method]
     assert np.sqrt(np.mean((a - A_TRUE) ** 2)) < rms_bound
     assert np.max(np.abs(a - A_TRUE)) < max_bound
@@ -48,15 +65,15 @@ def test_same_length_and_time_base(method, rng):
     x, _ = quadratic(t)
     xy = np.column_stack([x, 0.5 * x]) + rng.normal(0, 0.05, (t.size, 2))
     for arr in (xy[:, 0], xy):
-        out = S.smooth(t, arr, method)
+        out = smooth(t, arr, method)
         assert len(out) == 3 and all(o.shape == arr.shape for o in out)
     # batch of tracks with their own time bases (t offsets), same shape back
     T = np.stack([t, t + 3.1, t + 0.37])
     X = np.stack([xy, xy + 1, xy - 2])
-    out = S.smooth(T, X, method)
+    out = smooth(T, X, method)
     assert all(o.shape == X.shape for o in out)
     # the batch gives the same result as one track at a time
-    single = S.smooth(T[1], X[1], method)
+    single = smooth(T[1], X[1], method)
     for o, s in zip(out, single):
         np.testing.assert_allclose(o[1], s, rtol=1e-7, atol=1e-7)
 
@@ -70,7 +87,7 @@ def test_irregular_sampling(method, rng):
     t = np.sort(t[rng.random(t.size) > 0.1])
     x, v = quadratic(t)
     z = x + rng.normal(0, 0.05, t.size)
-    xs, vs, a = S.smooth(t, z, method)
+    xs, vs, a = smooth(t, z, method)
     assert xs.shape == t.shape
     assert np.max(np.abs(vs - v)) < 0.3
     assert np.sqrt(np.mean((a - A_TRUE) ** 2)) < 0.25
@@ -84,10 +101,10 @@ def test_gap_is_not_bridged(method, rng):
     t = np.concatenate([t1, t2])
     x = np.concatenate([quadratic(t1)[0], 100.0 + 3.0 * (t2 - 7)])   # unrelated second side
     z = x + rng.normal(0, 0.05, t.size)
-    xs, vs, a, seg = S.smooth_track(t, z, method, alpha=5)
+    xs, vs, a, seg = S.smooth_track(t, z, method, GENERIC.get(method), alpha=5)
     assert set(seg[: t1.size]) == {0} and set(seg[t1.size:]) == {1}
-    left = S.smooth(t1, z[: t1.size], method)
-    right = S.smooth(t2, z[t1.size:], method)
+    left = smooth(t1, z[: t1.size], method)
+    right = smooth(t2, z[t1.size:], method)
     for k in range(3):
         np.testing.assert_allclose((xs, vs, a)[k][: t1.size], left[k], rtol=0, atol=1e-9)
         np.testing.assert_allclose((xs, vs, a)[k][t1.size:], right[k], rtol=0, atol=1e-9)
@@ -111,13 +128,13 @@ def test_rts_robust_recovers_braking_step(rng):
     a_true = np.where((t >= tb) & (t < tb + v0 / d), -d, 0.0)
     z = x + rng.normal(0, 0.03, t.size)
     robust = dict(jerk_ms3=0.1, robust_jerk=1.0, robust_iter=25, zupt_speed_ms=0.3)
-    _, _, a = S.rts(t, z, meas_sigma_m=0.03, **robust)
+    _, _, a = rts(t, z, meas_sigma_m=0.03, **robust)
     m = (t > tb + 0.5) & (t < tb + v0 / d - 0.5)
     assert np.max(np.abs(a[m] - a_true[m])) < 0.3
     k = np.flatnonzero(a < -d / 2)[0]
     assert abs(t[k] - tb) < 0.1
     # the plain Gaussian RTS (robust_jerk = 0) rounds the step off much more
-    _, _, a0 = S.rts(t, z, meas_sigma_m=0.03, **{**robust, "robust_jerk": 0.0})
+    _, _, a0 = rts(t, z, meas_sigma_m=0.03, **{**robust, "robust_jerk": 0.0})
     assert np.sqrt(np.mean((a0 - a_true) ** 2)) > np.sqrt(np.mean((a - a_true) ** 2))
 
 
@@ -136,12 +153,12 @@ def test_rts_coarse_to_fine_jerk_test_frees_a_hidden_step():
     for seed in range(5):
         z = s + np.random.default_rng(seed).normal(0, 1, t.size) * sig
         for w in err:
-            _, vv, _ = S.rts(t, z, jerk_ms3=0.1, meas_sigma_m=sig, robust_jerk=1.0,
-                             robust_iter=25, zupt_speed_ms=0.3, robust_window_s=w)
+            _, vv, _ = rts(t, z, jerk_ms3=0.1, meas_sigma_m=sig, robust_jerk=1.0,
+                           robust_iter=25, zupt_speed_ms=0.3, robust_window_s=w)
             err[w].append(np.sqrt(np.mean((vv[end] - v[end]) ** 2)))
     assert np.mean(err[0.5]) < 0.7 * np.mean(err[0.0])
     with pytest.raises(S.SmoothingError, match="robust_window_s"):
-        S.rts(t, s, robust_jerk=1.0, robust_iter=2, robust_window_s=-1.0)
+        rts(t, s, robust_jerk=1.0, robust_iter=2, robust_window_s=-1.0)
 
 
 def test_jerk_residual_windows():
@@ -163,10 +180,10 @@ def test_rts_per_sample_noise(rng):
     x, _ = quadratic(t)
     sig = np.linspace(0.02, 0.3, t.size)
     z = x + rng.normal(0, 1, t.size) * sig
-    xs, v, a = S.rts(t, z, meas_sigma_m=sig)
+    xs, v, a = rts(t, z, meas_sigma_m=sig)
     assert xs.shape == t.shape and np.sqrt(np.mean((a - A_TRUE) ** 2)) < 0.3
     with pytest.raises(S.SmoothingError, match="meas_sigma_m"):
-        S.rts(t, z, meas_sigma_m=sig[:10])
+        rts(t, z, meas_sigma_m=sig[:10])
 
 
 # ---- bad input ------------------------------------------------------------------------------
@@ -204,13 +221,13 @@ def test_nan_positions(method):
 def test_cutoff_above_nyquist():
     t = np.arange(0, 4, 0.04)   # Nyquist 12.5 Hz
     with pytest.raises(S.SmoothingError, match=r"cutoff_hz=13.0 Hz is at or above the Nyquist frequency 12.5 Hz"):
-        S.butterworth(t, t.copy(), cutoff_hz=13.0, track=1)
+        S.butterworth(t, t.copy(), **S.check_params("butterworth", {"cutoff_hz": 13.0}), track=1)
 
 
 def test_savgol_window_longer_than_segment():
     t = np.arange(0, 1, 0.04)   # 0.96 s
     with pytest.raises(S.SmoothingError, match=r"window_s=2.0 s is longer than the segment"):
-        S.savgol(t, t.copy(), window_s=2.0, track=5)
+        S.savgol(t, t.copy(), **S.check_params("savgol", {"window_s": 2.0}), track=5)
 
 
 def test_short_segment_skipped_with_warning():

@@ -12,6 +12,9 @@ from lib import params as params_mod
 from lib import trajectory as T
 from lib import validation as V
 
+#: Nominal car [length, width, height] (m): the schema default of trajectory.vehicle_dims.car.
+CAR_DIMS = params_mod.defaults("trajectory", "vehicle_dims")["car"]
+
 
 def make_camera(yaw_deg=45.0, height=15.0, dist=40.0, f=900.0, size=(1920, 1080)):
     """Pinhole camera aimed at the world origin (same geometry as the simulator's)."""
@@ -44,7 +47,7 @@ def braking_scene(cam, t, v0=13.9, tb=2.0, d=4.0, y=-1.75, x0=-25.0, noise_px=0.
     a = np.where((t >= tb) & (t < tb + v0 / d), -d, 0.0)
     x = x0 + s
     xy = np.column_stack([x, np.full_like(x, y)])
-    boxes = T.cuboid_boxes(cam, xy, 0.0, T.DEFAULT_DIMS["car"], shape)
+    boxes = T.cuboid_boxes(cam, xy, 0.0, CAR_DIMS, shape)
     if noise_px:
         boxes = boxes + rng.normal(0, noise_px, boxes.shape)
     phase = np.where(t < tb, "cruise", np.where(t < tb + v0 / d, "brake", "stopped"))
@@ -82,7 +85,7 @@ def test_footprint_fit_recovers_centre():
     cam, size = make_camera(35)
     xy = np.array([[-12.0, -1.75], [0.0, 1.75], [15.0, -5.25]])
     head = np.array([0.0, np.pi, 0.0])
-    dims = np.tile(T.DEFAULT_DIMS["car"], (3, 1))
+    dims = np.tile(CAR_DIMS, (3, 1))
     boxes = T.cuboid_boxes(cam, xy, head, dims, "sedan")
     init = xy + np.array([[2.0, 1.0], [-1.5, 0.5], [1.0, -1.0]])
     fit = T.fit_footprint(cam, boxes, head, dims, init, shape="sedan")
