@@ -95,6 +95,7 @@ import numpy as np
 import pandas as pd
 
 from . import paths, provenance
+from .params import section_params, with_defaults
 
 #: Columns of ``events.csv`` (in order).
 EVENT_COLUMNS = [
@@ -113,24 +114,17 @@ REJECTED_COLUMNS = ["clip", "track_id", "t_onset_s", "t_stop_s", "v_max_ms", "re
 REASONS = ("no_onset", "late_start", "outside_region", "gap", "occlusion", "turning", "fit",
            "no_standstill", "implausible", "too_short")
 
-DEFAULTS = {
-    "region": None, "v_min_ms": 5.0, "v_stop_ms": 1.0, "settle_s": 1.0,
-    "onset_threshold_ms2": 0.5, "onset_hold_s": 0.2, "max_unmatched_s": 0.2,
-    "max_heading_change_deg": 20.0, "heading_min_speed_ms": 1.0, "min_duration_s": 0.5,
-    "max_decel_ms2": 10.0,
-    "jerk_window_s": 0.5, "onset_fraction": 0.5,
-    "phase": {"method": "fit", "pre_s": 2.0, "post_s": 1.5, "go_margin_s": 0.3,
-              "min_samples": 12, "penalty": 2.0, "max_creep_ms": 0.3, "max_shift_s": 1.0,
-              "pooled": True,
-              "step_prior": 1.0,
-              "variants": ["step", "build_up", "release", "build_up_release"]},
-}
-
 REQUIRED_KINEMATICS = ["track_id", "t", "segment", "x", "y", "s", "v", "a", "heading"]
 
 
 class EventsError(ValueError):
     """Bad input to the events stage; the message names the file and the params key."""
+
+
+def section(prm: Mapping | None) -> dict:
+    """The ``events`` params section with the schema defaults filled in, the ``phase`` block
+    included (:func:`lib.params.section_params`)."""
+    return section_params("events", prm)
 
 
 # --------------------------------------------------------------------------------------------
@@ -213,7 +207,7 @@ def resolve_region(events_params: Mapping, calibration_json: str | Path | None =
     :func:`validate_region`); ``null`` -> the calibration control-point hull in world
     coordinates when ``calibration.json`` has one, else no restriction (``None``).
     """
-    region = events_params.get("region")
+    region = section(events_params)["region"]
     if region is not None:
         return validate_region(region, source), "events.region from params"
     if calibration_json is not None:
@@ -348,7 +342,7 @@ def _threshold_limits(g, i_high, i_stop, w0, prm) -> tuple[dict, list, int]:
     # adaptive onset level: a fraction of the fully developed deceleration (median of -a
     # while the speed is between 80 % and 20 % of the highest speed before the stop)
     thr_on = thr
-    frac = float(prm.get("onset_fraction", 0.0) or 0.0)
+    frac = float(prm["onset_fraction"])
     v_ref = float(np.nanmax(v[w0:i_stop + 1]))
     core = np.arange(w0, i_stop + 1)
     core = core[(v[core] <= 0.8 * v_ref) & (v[core] >= 0.2 * v_ref) & np.isfinite(a[core])]
@@ -687,7 +681,7 @@ def detect_events(kin: pd.DataFrame, prm: Mapping | None = None, region: np.ndar
     kin : DataFrame
         Kinematics table (contract columns; SI units).
     prm : mapping, optional
-        ``events`` params section (missing keys take :data:`DEFAULTS`).
+        ``events`` params section (missing keys take the schema defaults, :func:`section`).
     region : (M, 2) array or None
         Measurement region in world metres (``None`` = no restriction).
     clip : str
@@ -698,17 +692,16 @@ def detect_events(kin: pd.DataFrame, prm: Mapping | None = None, region: np.ndar
         Measurement-noise model of the raw positions for the phase-model fit's weights:
         ``H`` (image -> world homography, 3x3), ``pixel_sigma_px`` and ``split_sigma_px``
         (the trajectory stage's box-edge noise of whole and split detections, px),
-        ``meas_sigma_m`` (a floor, m); see :func:`lib.trajectory.along_track_sigma`. Without
-        it the raw positions are weighted equally.
+        ``meas_sigma_m`` (a floor, m), all four required (:func:`noise_model` builds it from
+        the params); see :func:`lib.trajectory.along_track_sigma`. Without it the raw
+        positions are weighted equally.
 
     Returns
     -------
     events, rejected : DataFrame
         Columns :data:`EVENT_COLUMNS` and :data:`REJECTED_COLUMNS`.
     """
-    p = dict(DEFAULTS)
-    p.update({k: v for k, v in (prm or {}).items() if k in DEFAULTS})
-    p["phase"] = {**DEFAULTS["phase"], **dict((prm or {}).get("phase") or {})}
+    p = section(prm)
     _check_kinematics(kin, source)
     if region is not None:
         region = validate_region(region, source)
@@ -802,12 +795,12 @@ def _raw_sigma(g: Mapping[str, np.ndarray], noise: Mapping | None) -> np.ndarray
         return None
     from .trajectory import along_track_sigma
 
-    px = np.full(len(g["t"]), float(noise.get("pixel_sigma_px", 2.0)))
+    px = np.full(len(g["t"]), float(noise["pixel_sigma_px"]))
     if "split" in g:
-        px[np.asarray(g["split"], dtype=bool)] = float(noise.get("split_sigma_px", 8.0))
+        px[np.asarray(g["split"], dtype=bool)] = float(noise["split_sigma_px"])
     xy = np.column_stack([g["x_raw"], g["y_raw"]])
     sig = along_track_sigma(np.asarray(noise["H"], float), xy, g["heading"], px)
-    return np.sqrt(sig ** 2 + float(noise.get("meas_sigma_m", 0.0)) ** 2)
+    return np.sqrt(sig ** 2 + float(noise["meas_sigma_m"]) ** 2)
 
 
 def noise_model(crossing: str, P: Mapping) -> dict | None:
@@ -821,11 +814,10 @@ def noise_model(crossing: str, P: Mapping) -> dict | None:
         H = json.load(f).get("H_image_to_world")
     if H is None:
         return None
-    tp = P.get("trajectory") or {}
-    rts = tp.get("rts") or {}
-    return {"H": H, "pixel_sigma_px": float(tp.get("pixel_sigma_px", 2.0)),
-            "split_sigma_px": float(tp.get("split_sigma_px", 8.0)),
-            "meas_sigma_m": float(rts.get("meas_sigma_m", 0.02))}
+    tp = with_defaults(P)["trajectory"]
+    return {"H": H, "pixel_sigma_px": float(tp["pixel_sigma_px"]),
+            "split_sigma_px": float(tp["split_sigma_px"]),
+            "meas_sigma_m": float(tp["rts"]["meas_sigma_m"])}
 
 
 def detect_crossing(crossing: str, P: Mapping, clips: Sequence[str] | None = None
@@ -835,11 +827,12 @@ def detect_crossing(crossing: str, P: Mapping, clips: Sequence[str] | None = Non
     Returns ``(events, rejected, info)``; ``info`` holds the region used, its origin and the
     input files. Raises :class:`EventsError` when a kinematics file is missing.
     """
-    prm = P.get("events", {})
+    P = with_defaults(P)
+    prm = P["events"]
     src = f"params/{crossing}.yaml"
     cal = paths.calibration_file(crossing)
     region, region_note = resolve_region(prm, cal, src)
-    clips = list(clips if clips is not None else P.get("clips", ["cam1"]))
+    clips = list(clips if clips is not None else P["clips"])
     noise = noise_model(crossing, P)
     evs, rjs, inputs = [], [], []
     for clip in clips:
@@ -851,7 +844,7 @@ def detect_crossing(crossing: str, P: Mapping, clips: Sequence[str] | None = Non
         try:
             e, r = detect_events(kin, prm, region, clip=clip, source=str(f), noise=noise)
         except EventsError as exc:
-            if prm.get("region") is None and "none of the" in str(exc):
+            if prm["region"] is None and "none of the" in str(exc):
                 raise EventsError(f"{exc} (region taken from the {region_note})") from exc
             raise
         evs.append(e)

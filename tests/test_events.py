@@ -45,7 +45,7 @@ def make_track(tid, t0, t1, v0, decel=None, t_brake=None, heading=0.0, x0=-80.0,
         "matched": True, "smoother": "analytic", "smoother_params": "{}", "ref_point": "center"})
 
 
-PRM = dict(E.DEFAULTS)
+PRM = E.section({})
 
 
 def test_finds_every_stop_and_no_false_events():
