@@ -61,6 +61,7 @@ import pandas as pd
 
 from . import paths, provenance
 from .geodesy import GeodesyError, LocalFrame
+from .params import section_params, section_schema, with_defaults
 
 STAGE = "10-calibrate-camera"
 
@@ -75,32 +76,6 @@ COV_CHUNK = 1_000_000
 
 #: Relative tie tolerance on the selection figure when choosing the method (plus 1e-9).
 TIE_REL = 1e-3
-
-#: Defaults of the calibration params section (mirrors lib/schemas/calibration.json) used when
-#: lib functions are called with a partial dict, e.g. from tests.
-DEFAULTS: dict[str, Any] = {
-    "points_file": "calibration/points.csv",
-    "world": "auto",
-    "crs": None,
-    "origin": None,
-    "camera_matrix": None,
-    "dist_coeffs": None,
-    "image_size": None,
-    "methods": list(METHODS),
-    "select_by": "rms_norm",
-    "ransac_reproj_threshold_m": 0.25,
-    "refine_symmetric": False,
-    "consistency_tol_m": 0.05,
-    "collinear_tol": 1e-3,
-    "max_anisotropy": 0.2,
-    "click_sigma_px": 0.5,
-    "survey_sigma_m": 0.02,
-    "n_monte_carlo": 500,
-    "seed": 0,
-    "frame_for_preview": {"clip": None, "t": 0.0},
-    "birdseye_px_per_m": 10.0,
-    "pick_output": None,
-}
 
 WORLD_GROUPS: dict[str, tuple[str, ...]] = {"xy": ("x", "y"), "latlon": ("lat", "lon"),
                                              "en": ("e", "n")}
@@ -120,19 +95,18 @@ class CalibrationWarning(UserWarning):
 # ---------------------------------------------------------------------------------------------
 
 def section(params: Mapping | None) -> dict:
-    """The calibration section with defaults, from full params or the section itself."""
+    """The calibration section with the schema defaults filled in
+    (:func:`lib.params.section_params`), from full params or the section itself."""
     if params is None:
         params = {}
     if isinstance(params.get("calibration"), Mapping):
         params = params["calibration"]
     elif any(k in params for k in ("crossing", "clips", "description", "scene")):
         params = params.get("calibration") or {}        # full params without the section
-    out = dict(DEFAULTS)
-    out.update({k: v for k, v in params.items()})
-    unknown = set(out) - set(DEFAULTS)
+    unknown = set(params) - set(section_schema("calibration")["properties"])
     if unknown:
         raise CalibrationError(f"calibration: unknown key(s) {sorted(unknown)}")
-    return out
+    return section_params("calibration", params)
 
 
 def _camera(sec: Mapping) -> dict | None:
@@ -1373,10 +1347,10 @@ def video_size(path: str | os.PathLike) -> list[int] | None:
 def preview_video(crossing: str, params: Mapping) -> tuple[Path, float]:
     """Video file and time (s) of the preview frame (``calibration.frame_for_preview``)."""
     sec = section(params)
-    fp = sec.get("frame_for_preview") or {}
-    clips = list(params.get("clips") or ["cam1"]) if "clips" in params else ["cam1"]
-    clip = fp.get("clip") or clips[0]
-    return paths.video_file(crossing, clip), float(fp.get("t") or 0.0)
+    fp = sec["frame_for_preview"]
+    clips = list(params.get("clips") or with_defaults({})["clips"])
+    clip = fp["clip"] or clips[0]
+    return paths.video_file(crossing, clip), float(fp["t"])
 
 
 def read_frame(path: str | os.PathLike, t: float = 0.0) -> np.ndarray:
@@ -1449,7 +1423,7 @@ def _guard_target(path: Path, overwrite: bool, allow_raw: bool) -> None:
 def picked_points_path(crossing: str, params: Mapping | None = None) -> Path:
     """Where notebook 01 saves its points (``calibration.pick_output`` or
     ``data/interim/<crossing>/points.picked.csv``)."""
-    p = section(params).get("pick_output")
+    p = section(params)["pick_output"]
     return paths.resolve(p) if p else paths.interim_dir(crossing) / "points.picked.csv"
 
 

@@ -178,8 +178,8 @@ def test_params_key_errors(tmp_path):
     p.write_text("crossing: bad\n")
     d = P.load(p)["calibration"]
     assert d["click_sigma_px"] == 0.5 and d["methods"] == list(C.METHODS)
-    assert set(d) == set(C.DEFAULTS)                     # schema and lib defaults agree
-    assert all(d[k] == v for k, v in C.DEFAULTS.items())
+    assert C.section({}) == d                            # the lib takes the schema defaults
+    assert C.section({"crossing": "bad", "calibration": {"seed": 3}})["seed"] == 3
 
 
 def test_en_without_crs_names_param(data_root):
