@@ -39,6 +39,7 @@ import pandas as pd
 
 from . import smoothing
 from . import trajectory as traj
+from .params import defaults, section_params, section_schema, with_defaults
 
 #: The reference study's simulation table: (yaw_deg, profile) -> {quantity: (RMSE, NRMSE|None)}.
 STUDY_TABLE: dict[tuple[int, str], dict[str, tuple[float, float | None]]] = {
@@ -58,32 +59,19 @@ STUDY_TABLE: dict[tuple[int, str], dict[str, tuple[float, float | None]]] = {
 
 PROFILE_LABELS = {"const50": "const 50", "brake4": "50, -4", "brake7": "80, -7.649"}
 
-#: Default ``validation`` params (mirrors ``lib/schemas/validation.json``).
-DEFAULTS: dict[str, Any] = {
-    "settle_s": 1.0,
-    "min_iou": 0.3,
-    "max_dist_m": 3.0,
-    "min_common_frames": 10,
-    "onset_window_s": 2.0,
-    "max_lag_s": 1.5,
-    "study_case": None,
-    "ref_points": ["center", "bottom_center", "footprint"],
-    "measured_vehicles": None,
-}
-
-
 class ValidationError(ValueError):
     """Bad truth / kinematics input (message names the file or field)."""
 
 
-def section(params: Mapping | None, name: str = "validation", defaults=None) -> dict:
-    """A params section with defaults (accepts the full params or the section itself)."""
+def section(params: Mapping | None, name: str = "validation") -> dict:
+    """The params section ``name`` (``validation`` or ``sweep``) with the schema defaults
+    filled in (:func:`lib.params.section_params`); accepts the full params or the section
+    itself (keys that are not the section's are ignored)."""
     p = dict(params or {})
     if name in p and isinstance(p[name], Mapping):
         p = dict(p[name])
-    out = dict(DEFAULTS if defaults is None else defaults)
-    out.update({k: v for k, v in p.items() if k in out})
-    return out
+    keys = section_schema(name)["properties"]
+    return section_params(name, {k: v for k, v in p.items() if k in keys})
 
 
 TRUTH_COLUMNS = ["frame", "t", "vehicle_id", "x", "y", "s", "v", "a", "phase"]
@@ -333,7 +321,7 @@ def measured_vehicles(params: Mapping | None, truth: pd.DataFrame) -> list | Non
     null, ``['v01']`` for a validation-matrix scene (the study measured one vehicle), else
     ``None`` (all vehicles)."""
     P = section(params)
-    if P.get("measured_vehicles"):
+    if P["measured_vehicles"]:
         return list(P["measured_vehicles"])
     if isinstance(params, Mapping) and study_case(params) is not None:
         ids = sorted(truth["vehicle_id"].astype(str).unique())
@@ -373,7 +361,7 @@ def study_case(params: Mapping) -> tuple[int, str] | None:
     """``(yaw_deg, profile)`` of a validation-matrix scene from params ``validation.study_case``
     (``{yaw_deg, profile}``) or from the scene spec (camera yaw, first vehicle's profile)."""
     v = section(params)
-    sc = v.get("study_case")
+    sc = v["study_case"]
     if isinstance(sc, Mapping) and sc.get("yaw_deg") is not None:
         return int(sc["yaw_deg"]), str(sc["profile"])
     scene = params.get("scene") if isinstance(params, Mapping) else None
@@ -415,23 +403,6 @@ def table_row(m: dict, case: tuple[int, str] | None) -> dict:
 # smoothing sweep
 # ----------------------------------------------------------------------------------------------
 
-#: Default sweep grid per smoother (mirrors ``lib/schemas/sweep.json``).
-DEFAULT_GRID: dict[str, dict[str, list]] = {
-    "butterworth": {"cutoff_hz": [0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0],
-                    "order": [2, 4]},
-    "savgol": {"window_s": [0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0], "polyorder": [2, 3]},
-    "spline": {"lam": [0.001, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, None]},
-    "rts": {"jerk_ms3": [0.1, 0.3, 1.0, 4.0], "robust_jerk": [0.0, 1.0, 2.0, 4.0]},
-}
-
-SWEEP_DEFAULTS: dict[str, Any] = {
-    "methods": ["butterworth", "savgol", "spline", "rts"],
-    "grid": DEFAULT_GRID,
-    "score_weights": {"s": 0.0, "v": 1.0, "a": 1.0, "lag": 0.0},
-    "ref_point": None,
-}
-
-
 def grid_points(grid: Mapping[str, Sequence]) -> list[dict]:
     """Cartesian product of a ``{param: [values]}`` grid."""
     keys = list(grid)
@@ -461,12 +432,13 @@ def sweep(positions: Mapping[str, pd.DataFrame] | pd.DataFrame, truth: Mapping[s
         s_rmse, s_nrmse, v_rmse, v_nrmse, a_rmse, a_nrmse, pos_rmse, onset_lag_s
         (mean |xcorr lag|), decel_err_ms2 (mean |error|), n_samples, score``.
     """
-    S = section(sweep_params, "sweep", SWEEP_DEFAULTS)
+    S = section(sweep_params, "sweep")
     if isinstance(positions, pd.DataFrame):
         positions, truth, assoc = {"clip": positions}, {"clip": truth}, {"clip": assoc}
     rows = []
     for method in S["methods"]:
-        grid = {**DEFAULT_GRID.get(method, {}), **(S["grid"].get(method) or {})}
+        # the built-in grid's parameters first (the schema defaults), then any added ones
+        grid = {**defaults("sweep", "grid", method), **S["grid"][method]}
         for gp in grid_points(grid):
             P = traj.with_smoother(base_params, method, gp)
             js, br = [], []
@@ -496,9 +468,9 @@ def sweep(positions: Mapping[str, pd.DataFrame] | pd.DataFrame, truth: Mapping[s
     w = S["score_weights"]
     sc = np.zeros(len(df))
     for q in ("s", "v", "a"):
-        if w.get(q):
+        if w[q]:
             sc = sc + w[q] * df[f"{q}_nrmse"].astype(float).fillna(np.inf).to_numpy()
-    if w.get("lag"):
+    if w["lag"]:
         sc = sc + w["lag"] * df["onset_lag_s"].astype(float).fillna(0).to_numpy()
     df["score"] = np.where(df["error"].isna(), sc, np.inf)
     return df
@@ -556,16 +528,16 @@ def sweep_crossing(crossing: str, params: Mapping, params_file=None) -> tuple[pd
 
     from . import paths, provenance
 
-    S = section(params, "sweep", SWEEP_DEFAULTS)
+    S = section(params, "sweep")
     TP = traj.section(params)
     try:
         cal = traj.load_calibration(crossing)
     except traj.TrajectoryError:
         cal = None
     pos, tru, asc, inputs = {}, {}, {}, []
-    for clip in params.get("clips", ["cam1"]):
+    for clip in with_defaults(params)["clips"]:
         kin, truth, tracks = _clip_inputs(crossing, clip)
-        if S.get("ref_point") and tracks is not None and cal is not None \
+        if S["ref_point"] and tracks is not None and cal is not None \
                 and S["ref_point"] != kin["ref_point"].iloc[0]:
             p = traj.project_tracks(tracks, cal, TP, ref_point=S["ref_point"])
         else:
@@ -581,7 +553,7 @@ def sweep_crossing(crossing: str, params: Mapping, params_file=None) -> tuple[pd
     text = ("# Recommended smoothing for crossing %s (lowest score in smoothing_sweep.csv).\n"
             "# Copy the 'trajectory' block into params/%s.yaml to use it; params files are\n"
             "# inputs and are never overwritten.\n" % (crossing, crossing))
-    doc = {**rec, "score_weights": {**SWEEP_DEFAULTS["score_weights"], **S["score_weights"]},
+    doc = {**rec, "score_weights": S["score_weights"],
            "provenance": {k: prov[k] for k in ("stage", "inputs", "git")}}
     provenance.write_text(paths.processed_file(crossing, "smoothing.recommended.yaml"),
                           text + yaml.safe_dump(json.loads(provenance.dumps_json(doc)),
@@ -600,7 +572,7 @@ def validate_crossing(crossing: str, params: Mapping, params_file=None) -> tuple
     case = study_case(params)
     cal = traj.load_calibration(crossing)
     clips_out, joined, inputs = {}, {}, [paths.calibration_file(crossing)]
-    for clip in params.get("clips", ["cam1"]):
+    for clip in with_defaults(params)["clips"]:
         kin, truth, tracks = _clip_inputs(crossing, clip, need_tracks=True)
         ev = evaluate(kin, truth, tracks, params)
         assoc = pd.DataFrame(ev["association"])
