@@ -37,12 +37,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-#: Thresholds experts compare ordinary braking with (m/s^2, positive decelerations).
-DEFAULT_THRESHOLDS = [
-    {"name": "half of the UN ECE R13-H minimum MFDD (5.8 / 2)", "value": 2.9},
-    {"name": "half of a car's braking capability (about 8 / 2)", "value": 4.0},
-    {"name": "perceived-safe band", "low": 3.8, "high": 4.8},
-]
+from .params import defaults, section_params
 
 NOT_COMPUTED_N3 = "not computed (n < 3)"
 
@@ -268,9 +263,10 @@ def describe(x: Sequence[float], z: float = 1.96, coverage: float = 0.95,
 # thresholds
 # --------------------------------------------------------------------------------------------
 
-def thresholds_table(x: Sequence[float], thresholds: Sequence[Mapping] = DEFAULT_THRESHOLDS,
+def thresholds_table(x: Sequence[float], thresholds: Sequence[Mapping] | None = None,
                      alpha: float = 0.05) -> list[dict]:
-    """Compare a sample with expert thresholds.
+    """Compare a sample with expert thresholds (m/s^2, positive decelerations; ``None`` = the
+    schema default of ``stats.thresholds``).
 
     For a single value ``value``: share of drivers above it (with a Wilson 95 % interval),
     a one-sample t test of ``H0: mean = value`` (two-sided p, and one-sided p for
@@ -282,6 +278,9 @@ def thresholds_table(x: Sequence[float], thresholds: Sequence[Mapping] = DEFAULT
     """
     from scipy import stats as sst
     from statsmodels.stats.proportion import proportion_confint
+
+    if thresholds is None:
+        thresholds = defaults("stats", "thresholds")
 
     a = _clean(x)
     n = len(a)
@@ -368,11 +367,12 @@ def summarise(events, prm: Mapping | None = None) -> dict:
     """Statistics of every quantity of an events table (``events.csv`` as a DataFrame).
 
     ``prm`` is the ``stats`` params section (keys ``z, coverage, confidence,
-    tolerance_method, n_bootstrap, seed, alpha, thresholds, quantities``).
+    tolerance_method, n_bootstrap, seed, alpha, thresholds, quantities``; missing keys take
+    the schema defaults, and so does an empty ``quantities`` or ``thresholds`` list).
     """
-    prm = dict(prm or {})
-    qs = prm.get("quantities") or list(QUANTITIES)
-    th = prm.get("thresholds") or DEFAULT_THRESHOLDS
+    prm = section_params("stats", prm)
+    qs = prm["quantities"] or defaults("stats", "quantities")
+    th = prm["thresholds"] or defaults("stats", "thresholds")
     out: dict[str, Any] = {"n_events": int(len(events)), "quantities": {},
                            "sign_convention": "decelerations positive (m/s^2); the reference "
                            "study reports them as negative accelerations"}
@@ -381,14 +381,12 @@ def summarise(events, prm: Mapping | None = None) -> dict:
             raise StatsError(f"events.csv: column {q!r} (stats.quantities) not found; available: "
                              f"{[c for c in events.columns if c.endswith('_decel_ms2')]}")
         x = events[q].to_numpy(float)
-        d = describe(x, z=prm.get("z", 1.96), coverage=prm.get("coverage", 0.95),
-                     confidence=prm.get("confidence", 0.95),
-                     tolerance_method=prm.get("tolerance_method", "howe"),
-                     n_bootstrap=prm.get("n_bootstrap", 9999), seed=prm.get("seed", 12345),
-                     alpha=prm.get("alpha", 0.05))
+        d = describe(x, z=prm["z"], coverage=prm["coverage"], confidence=prm["confidence"],
+                     tolerance_method=prm["tolerance_method"], n_bootstrap=prm["n_bootstrap"],
+                     seed=prm["seed"], alpha=prm["alpha"])
         d["label"] = QUANTITIES.get(q, q)
         d["n_missing"] = int(np.sum(~np.isfinite(x)))
-        d["thresholds"] = thresholds_table(x, th, prm.get("alpha", 0.05))
+        d["thresholds"] = thresholds_table(x, th, prm["alpha"])
         out["quantities"][q] = d
     return out
 
@@ -452,10 +450,14 @@ def summary_frame(summary: Mapping):
 # --------------------------------------------------------------------------------------------
 
 def plot_histogram_normal(x: Sequence[float], ax=None, label: str = "deceleration [m/s²]",
-                          thresholds: Sequence[Mapping] = DEFAULT_THRESHOLDS):
-    """Histogram (density) with the fitted normal N(mean, sd) and the threshold lines."""
+                          thresholds: Sequence[Mapping] | None = None):
+    """Histogram (density) with the fitted normal N(mean, sd) and the threshold lines
+    (``None`` = the schema default of ``stats.thresholds``)."""
     import matplotlib.pyplot as plt
     from scipy import stats as sst
+
+    if thresholds is None:
+        thresholds = defaults("stats", "thresholds")
 
     a = _clean(x)
     if ax is None:

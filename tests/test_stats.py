@@ -6,6 +6,7 @@ import pandas as pd
 import pytest
 from scipy import stats as sst
 
+from lib import params
 from lib import stats as S
 
 # R reference for Shapiro-Wilk: options(digits=16); shapiro.test(x) in R, as quoted by SciPy's
@@ -83,7 +84,7 @@ def test_thresholds_table_shares_and_tests():
     x = np.array([2.5, 2.7, 2.9, 3.0, 3.9, 4.1, 5.0])
     rows = S.thresholds_table(x)
     by = {r["name"]: r for r in rows}
-    r29 = by[S.DEFAULT_THRESHOLDS[0]["name"]]
+    r29 = by[params.defaults("stats", "thresholds")[0]["name"]]
     assert r29["above"]["count"] == 4 and r29["above"]["share"] == pytest.approx(4 / 7)
     assert r29["t_test"]["p_two_sided"] == pytest.approx(sst.ttest_1samp(x, 2.9).pvalue)
     band = by["perceived-safe band"]
