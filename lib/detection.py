@@ -157,12 +157,12 @@ class Detector:
         from .params import section_params
 
         self.params = section_params("detection", params)
-        conf = self.params.get("confidence")
+        conf = self.params["confidence"]
         self.confidence = float(self.default_confidence if conf is None else conf)
-        self.nms_iou = float(self.params.get("nms_iou", 0.5))
-        self.classes = set(self.params.get("classes") or [])
-        self.roi_point = self.params.get("roi_point", "bottom_centre")
-        self.rois = [np.asarray(p, dtype=np.float64) for p in (self.params.get("roi") or [])]
+        self.nms_iou = float(self.params["nms_iou"])
+        self.classes = set(self.params["classes"])
+        self.roi_point = self.params["roi_point"]
+        self.rois = [np.asarray(p, dtype=np.float64) for p in self.params["roi"]]
         for i, p in enumerate(self.rois):
             if p.ndim != 2 or p.shape[1] != 2 or len(p) < 3:
                 raise DetectionError(f"detection.roi[{i}]: a polygon needs at least 3 [u, v] "
@@ -235,7 +235,7 @@ class Detector:
         d = d.take(np.flatnonzero(self.in_roi(d.boxes)))
         if len(d) > 1:
             d = d.take(nms(d.boxes, d.scores, self.nms_iou,
-                           None if self.params.get("nms_class_agnostic", True) else d.classes))
+                           None if self.params["nms_class_agnostic"] else d.classes))
         return d
 
 
@@ -380,19 +380,19 @@ class Mog2Detector(Detector):
         import cv2
 
         super().__init__(params)
-        m = self.params.get("mog2", {})
+        m = self.params["mog2"]
         self.m = m
         self.bg = cv2.createBackgroundSubtractorMOG2(
-            history=int(m.get("history", 200)), varThreshold=float(m.get("var_threshold", 100)),
-            detectShadows=bool(m.get("detect_shadows", True)))
-        self.bg.setBackgroundRatio(float(m.get("background_ratio", 0.5)))
-        self.learning_rate = float(m.get("learning_rate", -1.0))
+            history=int(m["history"]), varThreshold=float(m["var_threshold"]),
+            detectShadows=bool(m["detect_shadows"]))
+        self.bg.setBackgroundRatio(float(m["background_ratio"]))
+        self.learning_rate = float(m["learning_rate"])
         self.n_seen = 0
         self.last_mask: np.ndarray | None = None
         self._fg_count: np.ndarray | None = None
 
     def _scale(self, w: int) -> float:
-        mw = int(self.m.get("max_width_px", 0) or 0)
+        mw = int(self.m["max_width_px"])
         return 1.0 if not mw or w <= mw else mw / w
 
     def _prepare(self, image: np.ndarray) -> tuple[np.ndarray, float]:
@@ -403,7 +403,7 @@ class Mog2Detector(Detector):
         s = self._scale(w)
         small = image if s == 1.0 else cv2.resize(image, (int(round(w * s)), int(round(h * s))),
                                                    interpolation=cv2.INTER_AREA)
-        blur = int(self.m.get("blur_px", 0) or 0)
+        blur = int(self.m["blur_px"])
         if blur > 1:
             k = max(1, int(round(blur * s))) | 1
             small = cv2.GaussianBlur(small, (k, k), 0)
@@ -437,7 +437,7 @@ class Mog2Detector(Detector):
                                    early_weight=float(self.m["init_background_early_weight"]))
         else:
             med = np.median(stack, axis=0).astype(np.uint8)
-        hist = int(self.m.get("history", 200))
+        hist = int(self.m["history"])
         # OpenCV's automatic rate is 1/min(2n, history): history/2 updates reach 1/history
         for _ in range(max(1, (hist + 1) // 2)):
             self.bg.apply(med, learningRate=-1)
@@ -452,10 +452,10 @@ class Mog2Detector(Detector):
         # a configured rate still learns fast (1/n) while the model builds up
         lr = self.learning_rate if self.learning_rate <= 0 else \
             max(self.learning_rate, 1.0 / (self.n_seen + 1))
-        hold_max = int(self.m.get("freeze_max_frames", 0) or 0)
+        hold_max = int(self.m["freeze_max_frames"])
         # no freezing while the model builds up (the first `history` frames): vehicles in view
         # at the start of the clip would otherwise leave frozen "ghosts" where they stood
-        if hold_max > 0 and self.n_seen < int(self.m.get("history", 200)):
+        if hold_max > 0 and self.n_seen < int(self.m["history"]):
             hold_max = 0
         if hold_max > 0:
             # selective update: classify without learning, then learn from a frame in which the
@@ -472,14 +472,14 @@ class Mog2Detector(Detector):
         held = fg > 0 if self.m["freeze_shadows"] else fg > 127
         # shadows are 127 in MOG2's mask: drop them, then binarise
         fg[fg == 127] = 0
-        _, fg = cv2.threshold(fg, int(self.m.get("threshold", 200)), 255, cv2.THRESH_BINARY)
+        _, fg = cv2.threshold(fg, int(self.m["threshold"]), 255, cv2.THRESH_BINARY)
         if hold_max > 0:
             if self._fg_count is None or self._fg_count.shape != fg.shape:
                 self._fg_count = np.zeros(fg.shape, np.int32)
             on = held
             self._fg_count[on] += 1
             self._fg_count[~on] = 0
-            k = max(3, int(round(float(self.m.get("freeze_dilate_px", 9)) * s)) | 1)
+            k = max(3, int(round(float(self.m["freeze_dilate_px"]) * s)) | 1)
             hold = cv2.dilate(on.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE,
                                                                                (k, k))) > 0
             hold &= self._fg_count < hold_max
@@ -492,40 +492,40 @@ class Mog2Detector(Detector):
         import cv2
 
         out = fg
-        if cfg.get("open_iterations", 1) > 0:
-            out = cv2.morphologyEx(out, cv2.MORPH_OPEN, _kernel(cfg.get("open_kernel_px", 3), s),
-                                   iterations=int(cfg.get("open_iterations", 1)))
-        if cfg.get("close_iterations", 1) > 0:
+        if cfg["open_iterations"] > 0:
+            out = cv2.morphologyEx(out, cv2.MORPH_OPEN, _kernel(cfg["open_kernel_px"], s),
+                                   iterations=int(cfg["open_iterations"]))
+        if cfg["close_iterations"] > 0:
             out = cv2.morphologyEx(out, cv2.MORPH_CLOSE,
-                                   _kernel(cfg.get("close_kernel_px", 15), s),
-                                   iterations=int(cfg.get("close_iterations", 1)))
+                                   _kernel(cfg["close_kernel_px"], s),
+                                   iterations=int(cfg["close_iterations"]))
         return out
 
     def _detect_raw(self, image):
         import cv2
 
         fg, s = self.foreground(image)
-        if self.n_seen <= int(self.m.get("warmup_frames", 0)):
+        if self.n_seen <= int(self.m["warmup_frames"]):
             self.last_mask = np.zeros_like(fg)
             return Detections.empty()
         s2 = s * s
-        large = self.m.get("large", {})
+        large = self.m["large"]
         mask_l = self._morph(fg, large, s)
-        side = float(self.m.get("min_side_px", 8)) * s
-        boxes_l, fill_l = _components(mask_l, float(large.get("min_area_px", 1500)) * s2,
+        side = float(self.m["min_side_px"]) * s
+        boxes_l, fill_l = _components(mask_l, float(large["min_area_px"]) * s2,
                                       min_side=side)
         boxes, fills = [boxes_l], [fill_l]
         mask = mask_l
-        small = self.m.get("small", {})
-        if small.get("enabled", True):
+        small = self.m["small"]
+        if small["enabled"]:
             # re-tune for small, distant vehicles on the mask without the large objects' area
             rest = fg.copy()
-            pad = int(round(float(small.get("exclusion_margin_px", 12)) * s))
+            pad = int(round(float(small["exclusion_margin_px"]) * s))
             for x1, y1, x2, y2 in boxes_l.astype(int):
                 rest[max(0, y1 - pad):y2 + pad, max(0, x1 - pad):x2 + pad] = 0
             mask_s = self._morph(rest, small, s)
-            boxes_s, fill_s = _components(mask_s, float(small.get("min_area_px", 150)) * s2,
-                                          float(large.get("min_area_px", 1500)) * s2,
+            boxes_s, fill_s = _components(mask_s, float(small["min_area_px"]) * s2,
+                                          float(large["min_area_px"]) * s2,
                                           min_side=side)
             boxes.append(boxes_s)
             fills.append(fill_s)
@@ -533,7 +533,7 @@ class Mog2Detector(Detector):
         self.last_mask = mask
         b = np.vstack(boxes) / s
         f = np.concatenate(fills)
-        frac = float(self.m.get("merge_contained", 0.7) or 0.0)
+        frac = float(self.m["merge_contained"])
         if frac > 0 and len(b) > 1:
             b, f = merge_contained(b, f, frac)
         return Detections(b, f.astype(np.float64), np.full(len(f), MOG2_CLASS, dtype=object))
@@ -582,10 +582,10 @@ class SsdMobilenetDetector(Detector):
         import cv2
 
         super().__init__(params)
-        self.s = self.params.get("ssd", {})
+        self.s = self.params["ssd"]
         pb, pbtxt = ssd_model_files()
         self.net = cv2.dnn.readNetFromTensorflow(str(pb), str(pbtxt))
-        self.input_px = int(self.s.get("input_px", 300))
+        self.input_px = int(self.s["input_px"])
 
     def _run(self, crop: np.ndarray) -> Detections:
         import cv2
@@ -606,17 +606,17 @@ class SsdMobilenetDetector(Detector):
     def _detect_raw(self, image):
         h, w = image.shape[:2]
         x0, y0, x1, y1 = 0, 0, w, h
-        if self.s.get("crop_to_roi", True) and self.rois:
+        if self.s["crop_to_roi"] and self.rois:
             x0, y0, x1, y1 = self.roi_bbox()
             x1, y1 = min(w, x1), min(h, y1)
         region = image[y0:y1, x0:x1]
         rw, rh = x1 - x0, y1 - y0
-        cols, rows = (list(self.s.get("tiles", [1, 1])) + [1, 1])[:2]
+        cols, rows = self.s["tiles"]
         parts = []
         windows = []
         if cols * rows > 1:
-            windows += _tiles(rw, rh, int(cols), int(rows), float(self.s.get("tile_overlap", 0.15)))
-            if self.s.get("full_frame_pass", True):
+            windows += _tiles(rw, rh, int(cols), int(rows), float(self.s["tile_overlap"]))
+            if self.s["full_frame_pass"]:
                 windows.append((0, 0, rw, rh))
         else:
             windows.append((0, 0, rw, rh))
@@ -712,9 +712,9 @@ class YoloDetector(Detector):
 
     def __init__(self, params):
         super().__init__(params)
-        y = self.params.get("yolo", {})
+        y = self.params["yolo"]
         self.y = y
-        weights = y.get("weights")
+        weights = y["weights"]
         if not weights:
             raise DetectionError("detection.yolo.weights: the 'yolo' backend needs a weights file "
                                  "(.onnx export of YOLOv5/v7/v8, or .pt with ultralytics "
@@ -724,9 +724,9 @@ class YoloDetector(Detector):
         self.weights = resolve(weights)
         if not self.weights.is_file():
             raise DetectionError(f"{self.weights}: detection.yolo.weights file not found")
-        self.names = list(y.get("class_names") or COCO80_NAMES)
-        self.input_px = int(y.get("input_px", 640))
-        self.fmt = y.get("format", "auto")
+        self.names = list(y["class_names"] or COCO80_NAMES)
+        self.input_px = int(y["input_px"])
+        self.fmt = y["format"]
         suffix = self.weights.suffix.lower()
         if suffix == ".pt":
             if importlib.util.find_spec("ultralytics") is None:
@@ -786,12 +786,14 @@ def make_detector(params: Mapping[str, Any]) -> Detector:
         Unknown backend (message lists the known ones) or backend-specific problems.
     """
     import cv2
+    from .params import section_params
 
-    backend = params.get("backend", "mog2")
+    params = section_params("detection", params)
+    backend = params["backend"]
     if backend not in BACKENDS:
         raise DetectionError(f"detection.backend: unknown backend {backend!r}; choose one of "
                              f"{', '.join(BACKENDS)}")
-    n = int(params.get("threads", 2) or 0)
+    n = int(params["threads"])
     if n > 0:
         cv2.setNumThreads(n)
     return BACKENDS[backend](params)

@@ -56,6 +56,7 @@ def survey_clip(video: str | os.PathLike, detection_params: Mapping[str, Any],
     """
     from . import detection, tracking
     from . import video as _video
+    from .params import section_params
 
     vp = Path(video)
     t0 = time.perf_counter()
@@ -65,8 +66,8 @@ def survey_clip(video: str | os.PathLike, detection_params: Mapping[str, Any],
     t2 = time.perf_counter()
     n = len(_video.frame_times(vp)[:max_frames])
     s = tracking.track_summary(tr)
-    row = {"clip": vp.stem, "backend": detection_params.get("backend", "mog2"),
-           "tracker": tracking_params.get("backend", "deepsort"), "frames": n,
+    row = {"clip": vp.stem, "backend": section_params("detection", detection_params)["backend"],
+           "tracker": section_params("tracking", tracking_params)["backend"], "frames": n,
            "frac_frames_with_det": det.frame.nunique() / n if n else 0.0,
            "detections": len(det), "confirmed_tracks": len(s),
            "median_track_s": float(s.duration_s.median()) if len(s) else 0.0,

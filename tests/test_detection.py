@@ -390,8 +390,10 @@ def test_mog2_morphology_does_not_shift_boxes():
     m = np.zeros((120, 200), np.uint8)
     m[40:80, 50:130] = 255
     det = detection.Mog2Detector({"backend": "mog2", "mog2": {}})
-    for cfg in ({"open_kernel_px": 5, "close_kernel_px": 21, "close_iterations": 2},
-                {"open_kernel_px": 4, "close_kernel_px": 10}):
+    for cfg in ({"open_kernel_px": 5, "open_iterations": 1, "close_kernel_px": 21,
+                 "close_iterations": 2},
+                {"open_kernel_px": 4, "open_iterations": 1, "close_kernel_px": 10,
+                 "close_iterations": 1}):
         for s in (0.5, 1.0):
             out = det._morph(m, cfg, s)
             x, y, w, h = cv2.boundingRect(out)
