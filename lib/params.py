@@ -115,13 +115,19 @@ def defaults(name: str, *path: str) -> Any:
     KeyError
         ``path`` names no key that has a default in the section's schema.
     """
-    out = fill_defaults({}, section_schema(name))
+    out = _section_defaults(name)
     for depth, key in enumerate(path):
         if not isinstance(out, dict) or key not in out:
             raise KeyError(f"lib/schemas/{name}.json: no default at "
                            f"{'.'.join((name,) + path[:depth + 1])}")
         out = out[key]
-    return out
+    return copy.deepcopy(out)
+
+
+@lru_cache(maxsize=None)
+def _section_defaults(name: str) -> dict:
+    """The filled defaults of one section, computed once (:func:`defaults` hands out copies)."""
+    return fill_defaults({}, section_schema(name))
 
 
 def with_defaults(data: Mapping[str, Any] | None) -> dict:

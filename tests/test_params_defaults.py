@@ -112,6 +112,18 @@ def test_schema_defaults_are_valid_and_held_once(name):
                     f"{path}.{key}: the block's default repeats its keys' defaults"
 
 
+def test_defaults_are_copies():
+    """A caller that changes the defaults it was handed does not change anyone else's."""
+    got = params.defaults("trajectory")
+    got["rts"]["jerk_ms3"] = -1.0
+    got["vehicle_dims"]["car"].append(0.0)
+    sch = params.section_schema("trajectory")
+    assert params.defaults("trajectory", "rts") == schema_defaults(sch["properties"]["rts"])
+    assert params.defaults("trajectory") == schema_defaults(sch)
+    with pytest.raises(KeyError, match="trajectory.rts.nope"):
+        params.defaults("trajectory", "rts", "nope")
+
+
 # ---- the loaders -----------------------------------------------------------------------------
 
 @pytest.mark.parametrize("name", SECTIONS)
