@@ -48,7 +48,7 @@ and for picking points :func:`save_points`, :func:`write_points_template`,
 
 Modules
 -------
-``params``        the ``calibration`` params section: defaults, methods, lens block
+``params``        the ``calibration`` params section (schema defaults), methods, lens block
 ``errors``        :class:`CalibrationError`, :class:`CalibrationWarning`
 ``points``        reading and validating ``points.csv``, collinearity and duplicate checks
 ``frames``        world frames of the control points (local x/y, WGS84, projected CRS)
@@ -75,7 +75,7 @@ from .homography import (
     apply_h, dlt, fit_homography, hartley, jacobian, normalised_residuals, orient, refine,
     refine_ml)
 from .lens import distort_px, undistort_px
-from .params import DEFAULTS, METHODS, SELECT_BY, section
+from .params import METHODS, SELECT_BY, section
 from .picking import (
     POINT_COLUMNS, PointPicker, export_pick_sheet, picked_points_path, points_frame, save_points,
     write_points_template)
@@ -85,7 +85,7 @@ from .result import Calibration
 from .stage import STAGE, calibrate, points_path, preview_video, read_frame, video_size
 from .uncertainty import monte_carlo
 
-__all__ = ["DEFAULTS", "METHODS", "POINT_COLUMNS", "SELECT_BY", "STAGE", "TIE_REL", "WORLD_GROUPS",
+__all__ = ["METHODS", "POINT_COLUMNS", "SELECT_BY", "STAGE", "TIE_REL", "WORLD_GROUPS",
            "Calibration", "CalibrationError", "PointPicker", "CalibrationWarning", "apply_h", "birdseye",
            "calibrate", "check_geometry", "check_pinhole", "distort_px", "dlt",
            "export_pick_sheet", "fit", "fit_homography", "hartley", "jacobian", "load_points",

@@ -1,11 +1,13 @@
-"""The ``calibration`` params section: its defaults, the fitting methods and selection figures,
-and the lens-model block (``camera_matrix``, ``dist_coeffs``)."""
+"""The ``calibration`` params section (its defaults are the schema's, ``lib/schemas/calibration.json``),
+the fitting methods and selection figures, and the lens-model block (``camera_matrix``,
+``dist_coeffs``)."""
 from __future__ import annotations
 
-from typing import Any, Mapping
+from typing import Mapping
 
 import numpy as np
 
+from ..params import section_params, section_schema
 from .errors import CalibrationError
 
 
@@ -13,47 +15,21 @@ from .errors import CalibrationError
 METHODS: tuple[str, ...] = ("lsq", "dlt", "lmeds", "ransac", "dlt_refined", "ml")
 #: Figures a method can be chosen by (the lowest wins).
 SELECT_BY: tuple[str, ...] = ("rms_norm", "rms_m")
-#: Defaults of the calibration params section (mirrors lib/schemas/calibration.json) used when
-#: lib functions are called with a partial dict, e.g. from tests.
-DEFAULTS: dict[str, Any] = {
-    "points_file": "calibration/points.csv",
-    "world": "auto",
-    "crs": None,
-    "origin": None,
-    "camera_matrix": None,
-    "dist_coeffs": None,
-    "image_size": None,
-    "methods": list(METHODS),
-    "select_by": "rms_norm",
-    "ransac_reproj_threshold_m": 0.25,
-    "refine_symmetric": False,
-    "consistency_tol_m": 0.05,
-    "collinear_tol": 1e-3,
-    "max_anisotropy": 0.2,
-    "click_sigma_px": 0.5,
-    "survey_sigma_m": 0.02,
-    "n_monte_carlo": 500,
-    "seed": 0,
-    "frame_for_preview": {"clip": None, "t": 0.0},
-    "birdseye_px_per_m": 10.0,
-    "pick_output": None,
-}
 
 
 def section(params: Mapping | None) -> dict:
-    """The calibration section with defaults, from full params or the section itself."""
+    """The calibration section with the schema defaults filled in
+    (:func:`lib.params.section_params`), from full params or the section itself."""
     if params is None:
         params = {}
     if isinstance(params.get("calibration"), Mapping):
         params = params["calibration"]
     elif any(k in params for k in ("crossing", "clips", "description", "scene")):
         params = params.get("calibration") or {}        # full params without the section
-    out = dict(DEFAULTS)
-    out.update({k: v for k, v in params.items()})
-    unknown = set(out) - set(DEFAULTS)
+    unknown = set(params) - set(section_schema("calibration")["properties"])
     if unknown:
         raise CalibrationError(f"calibration: unknown key(s) {sorted(unknown)}")
-    return out
+    return section_params("calibration", params)
 
 
 def _camera(sec: Mapping) -> dict | None:

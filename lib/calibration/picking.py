@@ -49,7 +49,7 @@ def _guard_target(path: Path, overwrite: bool, allow_raw: bool) -> None:
 def picked_points_path(crossing: str, params: Mapping | None = None) -> Path:
     """Where notebook 01 saves its points (``calibration.pick_output`` or
     ``data/interim/<crossing>/points.picked.csv``)."""
-    p = section(params).get("pick_output")
+    p = section(params)["pick_output"]
     return paths.resolve(p) if p else paths.interim_dir(crossing) / "points.picked.csv"
 
 

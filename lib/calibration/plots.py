@@ -178,5 +178,5 @@ def plot_uncertainty(ax, frame: np.ndarray, cal, step_px: int = 40, colorbar=Non
     ax.set_ylim(H_img, 0)
     unc = cal.uncertainty
     ax.set_title(f"1-sigma from click {unc['click_sigma_px']} px, survey {unc['survey_sigma_m']} m, "
-                 f"{unc.get('n_samples', 0)} MC samples (ellipses x{scale:.0f} in image space)")
+                 f"{unc['n_samples']} MC samples (ellipses x{scale:.0f} in image space)")
     return {**G, "scale": scale}

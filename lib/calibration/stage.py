@@ -10,6 +10,7 @@ from typing import Mapping
 import numpy as np
 
 from .. import paths, provenance
+from ..params import with_defaults
 from .errors import CalibrationError
 from .fitting import fit
 from .params import section
@@ -41,10 +42,10 @@ def video_size(path: str | os.PathLike) -> list[int] | None:
 def preview_video(crossing: str, params: Mapping) -> tuple[Path, float]:
     """Video file and time (s) of the preview frame (``calibration.frame_for_preview``)."""
     sec = section(params)
-    fp = sec.get("frame_for_preview") or {}
-    clips = list(params.get("clips") or ["cam1"]) if "clips" in params else ["cam1"]
-    clip = fp.get("clip") or clips[0]
-    return paths.video_file(crossing, clip), float(fp.get("t") or 0.0)
+    fp = sec["frame_for_preview"]
+    clips = list(params.get("clips") or with_defaults({})["clips"])
+    clip = fp["clip"] or clips[0]
+    return paths.video_file(crossing, clip), float(fp["t"])
 
 
 def read_frame(path: str | os.PathLike, t: float = 0.0) -> np.ndarray:

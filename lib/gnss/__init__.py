@@ -74,11 +74,11 @@ from .nmea import (
     write_nmea)
 from .stage import align_drive, jsonable, run_alignment, write_alignment
 from .track import (
-    DEFAULT_SMOOTHING, GnssTrack, SmoothFn, antenna_to_reference, fit_smoother,
+    GnssTrack, SmoothFn, antenna_to_reference, fit_smoother,
     heading_from_velocity, lever_offset, reference_to_antenna, segments, smoothing_from_params)
 from .utc import GPS_EPOCH_POSIX, GPS_UTC_LEAP, gps_to_posix, parse_utc, utc_iso
 
-__all__ = ["DEFAULT_SMOOTHING", "FIX_COLUMNS", "GPS_EPOCH_POSIX", "GPS_UTC_LEAP", "KNOT_MS",
+__all__ = ["FIX_COLUMNS", "GPS_EPOCH_POSIX", "GPS_UTC_LEAP", "KNOT_MS",
            "AssociationError", "GnssError", "GnssTrack", "NmeaStyle", "ReadReport", "SmoothFn",
            "align_drive", "antenna_to_reference", "associate", "comma2k19_check", "compare",
            "course_from_heading", "drive_table", "estimate_clock_offset", "fit_smoother",

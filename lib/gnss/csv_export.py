@@ -9,6 +9,7 @@ from typing import Any, Mapping
 import numpy as np
 import pandas as pd
 
+from ..params import defaults
 from .errors import GnssError
 from .fixes import ReadReport, _empty_fixes, _finish_report
 from .utc import gps_to_posix
@@ -41,20 +42,20 @@ def read_csv(path: str | os.PathLike, mapping: Mapping[str, Any], *,
         if strict:
             raise GnssError(f"{p}: empty GNSS CSV file", rep)
         return _empty_fixes(), rep
+    mapping = {**defaults("gnss", "csv"), **mapping}
     try:
-        df = pd.read_csv(p, sep=mapping.get("delimiter") or ",")
+        df = pd.read_csv(p, sep=mapping["delimiter"])
     except Exception as exc:
         raise GnssError(f"{p}: cannot read as CSV: {exc}", rep) from exc
     rep.n_lines = len(df)
-    tcol = mapping.get("time") or "time"
-    proj = bool(mapping.get("e"))
-    need = [tcol] + ([mapping["e"], mapping["n"]] if proj else
-                     [mapping.get("lat") or "lat", mapping.get("lon") or "lon"])
+    tcol = mapping["time"]
+    proj = bool(mapping["e"])
+    need = [tcol] + ([mapping["e"], mapping["n"]] if proj else [mapping["lat"], mapping["lon"]])
     missing = [c for c in need if c not in df.columns]
     if missing:
         raise GnssError(f"{p}: column(s) {missing} not in the file (columns: {list(df.columns)}); "
                         "set params gnss.csv.time/lat/lon (or e/n)", rep)
-    fmt = mapping.get("time_format") or "iso"
+    fmt = mapping["time_format"]
     tv = df[tcol]
     if fmt == "iso":
         ts = pd.to_datetime(tv, utc=True, errors="coerce")
@@ -71,15 +72,15 @@ def read_csv(path: str | os.PathLike, mapping: Mapping[str, Any], *,
     if proj:
         out["e"] = pd.to_numeric(df[mapping["e"]], errors="coerce")
         out["n"] = pd.to_numeric(df[mapping["n"]], errors="coerce")
-        if not mapping.get("crs"):
+        if not mapping["crs"]:
             raise GnssError(f"{p}: params gnss.csv.crs: an EPSG code is required for e,n columns")
         out.attrs["crs"] = mapping["crs"]
     else:
-        out["lat"] = pd.to_numeric(df[mapping.get("lat") or "lat"], errors="coerce")
-        out["lon"] = pd.to_numeric(df[mapping.get("lon") or "lon"], errors="coerce")
-    hcol = mapping.get("h")
+        out["lat"] = pd.to_numeric(df[mapping["lat"]], errors="coerce")
+        out["lon"] = pd.to_numeric(df[mapping["lon"]], errors="coerce")
+    hcol = mapping["h"]
     out["h"] = pd.to_numeric(df[hcol], errors="coerce") if hcol and hcol in df else np.nan
-    qcol = mapping.get("quality")
+    qcol = mapping["quality"]
     out["fix_quality"] = pd.to_numeric(df[qcol], errors="coerce") if qcol and qcol in df else -1
     out["line"] = np.arange(len(df)) + 2
     rep.n_epochs = len(out)
@@ -87,7 +88,7 @@ def read_csv(path: str | os.PathLike, mapping: Mapping[str, Any], *,
     rep.dropped["no_time"] = int(bad_t.sum())
     pos = out[["e", "n"] if proj else ["lat", "lon"]].to_numpy()
     no_fix = ~bad_t & ~np.all(np.isfinite(pos), axis=1)
-    if qcol and mapping.get("min_quality") is not None:
+    if qcol and mapping["min_quality"] is not None:
         no_fix |= ~bad_t & (out["fix_quality"].to_numpy() < mapping["min_quality"])
     rep.dropped["no_fix"] = int(no_fix.sum())
     out = out[~bad_t & ~no_fix]

@@ -8,6 +8,7 @@ from typing import Any, Mapping
 
 import pandas as pd
 
+from ..params import section_params
 from .csv_export import read_csv
 from .errors import GnssError
 from .fixes import ReadReport
@@ -17,13 +18,12 @@ from .nmea import read_nmea
 def read_gnss(path: str | os.PathLike, gnss_params: Mapping[str, Any] | None = None, *,
               strict: bool = True) -> tuple[pd.DataFrame, ReadReport]:
     """Read an NMEA log or a CSV export (by suffix) with the params ``gnss`` section."""
-    g = dict(gnss_params or {})
+    g = section_params("gnss", gnss_params)
     p = Path(path)
     if p.suffix.lower() == ".csv":
-        return read_csv(p, g.get("csv") or {}, strict=strict)
-    return read_nmea(p, fix_qualities=g.get("fix_qualities", (1, 2, 3, 4, 5)),
-                     min_satellites=g.get("min_satellites", 4), max_hdop=g.get("max_hdop"),
-                     date=g.get("date"), strict=strict)
+        return read_csv(p, g["csv"], strict=strict)
+    return read_nmea(p, fix_qualities=g["fix_qualities"], min_satellites=g["min_satellites"],
+                     max_hdop=g["max_hdop"], date=g["date"], strict=strict)
 
 
 def gnss_files(crossing: str, gnss_params: Mapping[str, Any]) -> list[Path]:
@@ -32,7 +32,7 @@ def gnss_files(crossing: str, gnss_params: Mapping[str, Any]) -> list[Path]:
     ``*.nmea`` / ``*.csv`` files there, sorted."""
     from .. import paths
     d = paths.gnss_dir(crossing)
-    names = gnss_params.get("files") or []
+    names = section_params("gnss", gnss_params)["files"]
     if names:
         def where(n):
             q = Path(n)

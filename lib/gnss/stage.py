@@ -12,6 +12,7 @@ import numpy as np
 import pandas as pd
 
 from ..geodesy import LocalFrame
+from ..params import section_params, with_defaults
 from .association import associate
 from .clock import estimate_clock_offset
 from .comparison import compare, drive_table
@@ -33,7 +34,7 @@ def align_drive(path: str | os.PathLike, kin: pd.DataFrame, frame: LocalFrame | 
     ``metrics``) and, under the key ``_curves`` / ``_gtrack`` / ``_fixes``, the in-memory data for plots
     (removed by :func:`jsonable`).
     """
-    g = dict(gnss_params)
+    g = section_params("gnss", gnss_params)
     out: dict[str, Any] = {"gnss_file": Path(path).name, "clip": clip, "status": "ok", "message": ""}
     try:
         fixes, rep = read_gnss(path, g)
@@ -45,24 +46,23 @@ def align_drive(path: str | os.PathLike, kin: pd.DataFrame, frame: LocalFrame | 
     fixes = to_local(fixes, frame)
     t_ref = fixes["t_utc"].iloc[0] if t_ref_utc is None else t_ref_utc
     out["t_ref_utc"] = utc_iso(t_ref)
-    la = g.get("lever_arm") or {}
-    sm = smoothing_from_params(g.get("smoothing"))
+    la = g["lever_arm"]
+    sm = smoothing_from_params(g["smoothing"])
     gtrack = GnssTrack(fixes["t_utc"].to_numpy() - t_ref, fixes["x"].to_numpy(), fixes["y"].to_numpy(),
-                       lever_arm=(la.get("along_m", 0.0), la.get("across_m", 0.0)), smoothing=sm,
-                       gap_alpha=g.get("gap_alpha", 5.0))
+                       lever_arm=(la["along_m"], la["across_m"]), smoothing=sm,
+                       gap_alpha=g["gap_alpha"])
     out["_gtrack"], out["_fixes"] = gtrack, fixes
-    ck = g.get("clock") or {}
-    ac = g.get("association") or {}
+    ck = g["clock"]
+    ac = g["association"]
     try:
-        if ac.get("track_id") is not None:
+        if ac["track_id"] is not None:
             tid = int(ac["track_id"])
             table = pd.DataFrame()
         else:
-            tid, table = associate(kin, gtrack, initial_s=ck.get("initial_s", 0.0),
-                                   search_s=ck.get("search_s", 5.0),
-                                   max_rms_m=ac.get("max_rms_m", 2.0),
-                                   ambiguity_ratio=ac.get("ambiguity_ratio", 1.5),
-                                   min_overlap_s=ac.get("min_overlap_s", 2.0),
+            tid, table = associate(kin, gtrack, initial_s=ck["initial_s"],
+                                   search_s=ck["search_s"], max_rms_m=ac["max_rms_m"],
+                                   ambiguity_ratio=ac["ambiguity_ratio"],
+                                   min_overlap_s=ac["min_overlap_s"],
                                    source=f"{Path(path).name} vs clip {clip}")
     except AssociationError as exc:
         out.update(status="ambiguous" if "ambiguous" in str(exc) else "no_match", message=str(exc),
@@ -71,16 +71,14 @@ def align_drive(path: str | os.PathLike, kin: pd.DataFrame, frame: LocalFrame | 
     out["track_id"] = tid
     out["association"] = table.to_dict("records")
     track = kin[kin["track_id"] == tid]
-    co = estimate_clock_offset(track, gtrack, initial_s=ck.get("initial_s", 0.0),
-                               search_s=ck.get("search_s", 5.0),
-                               refine_window_s=ck.get("refine_window_s", 1.0),
-                               min_overlap_s=ac.get("min_overlap_s", 2.0),
-                               skip_first_s=g.get("skip_after_first_s", 1.0),
-                               robust=ck.get("robust", True),
-                               fit_bias=ck.get("fit_position_bias", True))
+    co = estimate_clock_offset(track, gtrack, initial_s=ck["initial_s"],
+                               search_s=ck["search_s"], refine_window_s=ck["refine_window_s"],
+                               min_overlap_s=ac["min_overlap_s"],
+                               skip_first_s=g["skip_after_first_s"], robust=ck["robust"],
+                               fit_bias=ck["fit_position_bias"])
     out["clock_offset"] = co
     met, curves = compare(track, gtrack, co["offset_s"],
-                          skip_after_first_s=g.get("skip_after_first_s", 1.0))
+                          skip_after_first_s=g["skip_after_first_s"])
     out["metrics"] = met
     out["_curves"] = curves
     return out
@@ -102,9 +100,10 @@ def run_alignment(crossing: str, P: Mapping[str, Any]) -> tuple[dict, list[dict]
         The same drives with their in-memory curves for plotting.
     """
     from .. import paths
-    g = dict(P.get("gnss") or {})
+    P = with_defaults(P)
+    g = P["gnss"]
     files = gnss_files(crossing, g)
-    clips = g.get("clips") or P.get("clips") or ["cam1"]
+    clips = g["clips"] or P["clips"]
     doc: dict[str, Any] = {"crossing": crossing, "n_files": len(files), "drives": [], "table": [],
                            "note": "", "t_ref_utc": None,
                            "convention": "t_gnss = t_utc - t_ref_utc = t_video + clock_offset_s"}
@@ -122,7 +121,7 @@ def run_alignment(crossing: str, P: Mapping[str, Any]) -> tuple[dict, list[dict]
                         "projected crs + origin) is needed to place GNSS positions; set "
                         "calibration.origin or calibration.crs in the params")
     frame = LocalFrame.from_dict(wf)
-    t_ref = parse_utc(g.get("video_start_utc"))
+    t_ref = parse_utc(g["video_start_utc"])
     drives = []
     for fpath in files:
         for clip in clips:
@@ -145,9 +144,10 @@ def run_alignment(crossing: str, P: Mapping[str, Any]) -> tuple[dict, list[dict]
 def write_alignment(crossing: str, doc: Mapping[str, Any], P: Mapping[str, Any]) -> Path:
     """Write ``data/processed/<c>/gnss_alignment.json`` with a provenance record."""
     from .. import paths, provenance
-    g = dict(P.get("gnss") or {})
+    P = with_defaults(P)
+    g = P["gnss"]
     inputs = [paths.calibration_file(crossing)] + gnss_files(crossing, g) + \
-        [paths.kinematics_file(crossing, c) for c in (g.get("clips") or P.get("clips") or [])]
+        [paths.kinematics_file(crossing, c) for c in (g["clips"] or P["clips"])]
     out = dict(doc)
     out["provenance"] = provenance.record("50-align-gnss", {"gnss": g}, inputs)
     return provenance.write_json(paths.processed_file(crossing, "gnss_alignment.json"), jsonable(out))

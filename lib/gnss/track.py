@@ -8,6 +8,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
+from ..params import defaults, section_params
 from .errors import GnssError
 
 
@@ -44,23 +45,16 @@ def heading_from_velocity(vx, vy, min_speed_ms: float = 0.5) -> np.ndarray:
     return hd[idx]
 
 
-#: GNSS smoothing used when params give none (see params/README.md "## gnss").
-DEFAULT_SMOOTHING = {"method": "spline", "lam": 0.01}
-
-
 def smoothing_from_params(sec: Mapping[str, Any] | None) -> dict:
-    """params ``gnss.smoothing`` (``{method, <method>: {...}}``) -> ``{"method", **params}``;
-    an already flat dict (with ``method`` and parameters) passes through."""
-    if not sec:
-        return dict(DEFAULT_SMOOTHING)
-    method = sec.get("method", "spline")
-    sub = sec.get(method)
-    if isinstance(sub, Mapping):
-        return {"method": method, **sub}
-    if method == "spline" and "lam" not in sec:
-        return {"method": method, "lam": DEFAULT_SMOOTHING["lam"],
-                **{k: v for k, v in sec.items() if k != "method"}}
-    return dict(sec)
+    """params ``gnss.smoothing`` (``{method, <method>: {...}}``) -> ``{"method", **params}``
+    with the method's parameters filled from the schema defaults of
+    ``gnss.smoothing.<method>``; an already flat dict (``method`` and parameters) gives its
+    parameters over those defaults; ``None`` or ``{}`` gives the defaults."""
+    sec = dict(sec or {})
+    flat = {k: v for k, v in sec.items() if k != "method" and not isinstance(v, Mapping)}
+    sm = section_params("gnss", {"smoothing": {k: v for k, v in sec.items() if k not in flat}})
+    method = sm["smoothing"]["method"]
+    return {"method": method, **(sm["smoothing"].get(method) or {}), **flat}
 
 
 SmoothFn = Callable[[np.ndarray, int], tuple[np.ndarray, np.ndarray]]
@@ -85,9 +79,11 @@ def fit_smoother(t, x, y, method: str = "spline", **kw) -> SmoothFn:
     x, y = np.asarray(x, float), np.asarray(y, float)
     if len(t) < 5:
         raise GnssError(f"smoothing: a segment needs at least 5 fixes, got {len(t)}")
+    if method in defaults("gnss", "smoothing"):
+        kw = {**defaults("gnss", "smoothing", method), **kw}
     if method == "spline_analytic":
         from scipy.interpolate import make_smoothing_spline
-        lam = kw.get("lam_s3", 0.1)
+        lam = kw["lam_s3"]
         sx = make_smoothing_spline(t, x, lam=lam)
         sy = make_smoothing_spline(t, y, lam=lam)
         ders = {0: (sx, sy)}
@@ -152,8 +148,8 @@ class GnssTrack:
     def __init__(self, t, x, y, lever_arm: Sequence[float] = (0.0, 0.0),
                  smoothing: Mapping[str, Any] | None = None, gap_alpha: float = 5.0,
                  min_speed_ms: float = 0.5):
-        sm = dict(smoothing or DEFAULT_SMOOTHING)
-        method = sm.pop("method", "spline")
+        sm = smoothing_from_params(smoothing)
+        method = sm.pop("method")
         self.smoothing = {"method": method, **sm}
         t = np.asarray(t, float)
         x, y = np.asarray(x, float), np.asarray(y, float)
