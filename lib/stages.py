@@ -93,6 +93,13 @@ def raw_files(c: str, P: Mapping) -> dict[str, Path]:
     return out
 
 
+def preview_clip(P: Mapping) -> str:
+    """The clip whose frame the calibration stage draws on (and whose size is the image size
+    when ``calibration.image_size`` is not given): ``calibration.frame_for_preview.clip``, else
+    the first clip."""
+    return P["calibration"]["frame_for_preview"]["clip"] or P["clips"][0]
+
+
 def has_truth(c: str, P: Mapping) -> bool:
     """Synthetic crossings (and any crossing whose raw folder has ``truth/``) get the smoothing
     sweep and the simulation validation."""
@@ -151,7 +158,7 @@ STAGES: dict[str, Stage] = {s.name: s for s in [
           lambda c, clip: {}),
     Stage("10-calibrate-camera", ("calibration",), False,
           lambda c, clip, P: {"points": raw_files(c, P)["points"],
-                              "video": [raw_files(c, P)[f"video:{k}"] for k in P["clips"]]},
+                              "video": paths.video_file(c, preview_clip(P))},
           lambda c, clip: {"calibration": paths.calibration_file(c)}),
     Stage("20-detect-vehicles", ("detection",), True,
           lambda c, clip, P: _clip_video(c, clip, P),

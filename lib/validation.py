@@ -503,40 +503,55 @@ def _f(x):
 # stage entry points (notebooks 45 and 60)
 # ----------------------------------------------------------------------------------------------
 
-def _clip_inputs(crossing: str, clip: str, need_tracks: bool = False):
-    from . import paths
+def _clip_files(inputs: Mapping, clips: Sequence[str]) -> list[tuple[str, Any, Any, Any]]:
+    """``(clip, kinematics, truth, tracks)`` paths per clip from a stage's named inputs (one
+    file per clip, in the order of ``clips``)."""
+    n = len(clips)
+    for k in ("kinematics", "truth", "tracks"):
+        if len(inputs[k]) != n:
+            raise ValidationError(f"{len(inputs[k])} {k} files for {n} clips {list(clips)}")
+    return list(zip(clips, inputs["kinematics"], inputs["truth"], inputs["tracks"]))
 
-    kp = paths.kinematics_file(crossing, clip)
-    tp = paths.truth_file(crossing, clip)
+
+def _clip_inputs(kp, tp, trp, need_tracks: bool = False):
+    from pathlib import Path
+
+    kp, tp, trp = Path(kp), Path(tp), Path(trp)
     for p, what in ((kp, "kinematics (run 40-trajectories)"), (tp, "truth (synthetic scenes only)")):
         if not p.is_file():
             raise ValidationError(f"{p}: {what} file not found")
     kin = pd.read_parquet(kp)
     truth = read_truth(tp)
-    trp = paths.tracks_file(crossing, clip)
     tracks = pd.read_parquet(trp) if trp.is_file() else None
     if need_tracks and tracks is None:
         raise ValidationError(f"{trp}: tracks file not found (run 30-track-vehicles)")
     return kin, truth, tracks
 
 
-def sweep_crossing(crossing: str, params: Mapping, params_file=None) -> tuple[pd.DataFrame, dict]:
-    """Stage 45: sweep every smoother's grid on the crossing's clips (positions re-smoothed
-    from the kinematics' raw projected positions) and write ``smoothing_sweep.csv`` and
-    ``smoothing.recommended.yaml``. Returns the sweep table and the recommendation."""
+def sweep_stage(inputs: Mapping, outputs: Mapping, params: Mapping, crossing: str = ""
+                ) -> tuple[pd.DataFrame, dict]:
+    """Stage 45 on named files: sweep every smoother's grid on the clips (positions
+    re-smoothed from the kinematics' raw projected positions) and write ``outputs["sweep"]``
+    (``smoothing_sweep.csv``) and ``outputs["recommended"]`` (``smoothing.recommended.yaml``).
+
+    ``inputs``: ``kinematics``, ``truth``, ``tracks`` (one per clip of ``params["clips"]``) and
+    ``calibration``; ``params``: ``clips`` and the ``sweep``, ``trajectory`` and ``validation``
+    sections (missing keys take the schema defaults). Returns the sweep table and the
+    recommendation."""
     import yaml
 
-    from . import paths, provenance
+    from . import provenance
 
+    params = with_defaults(params)
     S = section(params, "sweep")
     TP = traj.section(params)
     try:
-        cal = traj.load_calibration(paths.calibration_file(crossing))
+        cal = traj.load_calibration(inputs["calibration"])
     except traj.TrajectoryError:
         cal = None
-    pos, tru, asc, inputs = {}, {}, {}, []
-    for clip in with_defaults(params)["clips"]:
-        kin, truth, tracks = _clip_inputs(crossing, clip)
+    pos, tru, asc, used = {}, {}, {}, []
+    for clip, kp, tp, trp in _clip_files(inputs, params["clips"]):
+        kin, truth, tracks = _clip_inputs(kp, tp, trp)
         if S["ref_point"] and tracks is not None and cal is not None \
                 and S["ref_point"] != kin["ref_point"].iloc[0]:
             p = traj.project_tracks(tracks, cal, TP, ref_point=S["ref_point"])
@@ -544,36 +559,51 @@ def sweep_crossing(crossing: str, params: Mapping, params_file=None) -> tuple[pd
             p = traj.positions_from_kinematics(kin, cal)
         pos[clip], tru[clip] = p, truth
         asc[clip] = associate(truth, kin, tracks, params)
-        inputs += [paths.kinematics_file(crossing, clip), paths.truth_file(crossing, clip)]
+        used += [kp, tp]
     sw = sweep(pos, tru, asc, TP, S, params)
     rec = recommend(sw)
     prov = provenance.record("45-smoothing-sweep", {"crossing": crossing, "sweep": S,
-                                                    "trajectory": TP}, inputs)
-    provenance.write_csv(paths.processed_file(crossing, "smoothing_sweep.csv"), sw)
+                                                    "trajectory": TP}, used)
+    provenance.write_csv(outputs["sweep"], sw)
     text = ("# Recommended smoothing for crossing %s (lowest score in smoothing_sweep.csv).\n"
             "# Copy the 'trajectory' block into params/%s.yaml to use it; params files are\n"
             "# inputs and are never overwritten.\n" % (crossing, crossing))
     doc = {**rec, "score_weights": S["score_weights"],
            "provenance": {k: prov[k] for k in ("stage", "inputs", "git")}}
-    provenance.write_text(paths.processed_file(crossing, "smoothing.recommended.yaml"),
+    provenance.write_text(outputs["recommended"],
                           text + yaml.safe_dump(json.loads(provenance.dumps_json(doc)),
                                                 sort_keys=False))
     return sw, rec
 
 
-def validate_crossing(crossing: str, params: Mapping, params_file=None) -> tuple[dict, dict]:
-    """Stage 60: evaluate the crossing's kinematics against truth, compare reference points,
-    write ``validation.json``. Returns the document and ``{clip: joined DataFrame}`` (for the
-    notebook's plots)."""
-    from . import paths, provenance
+def sweep_crossing(crossing: str, params: Mapping) -> tuple[pd.DataFrame, dict]:
+    """:func:`sweep_stage` on the crossing's files as the DAG names them (:mod:`lib.stages`);
+    ``params``: the crossing's validated params."""
+    from . import stages
 
+    ins, outs = stages.files("45-smoothing-sweep", crossing, None, with_defaults(params))
+    return sweep_stage(ins, outs, params, crossing)
+
+
+def validate_stage(inputs: Mapping, outputs: Mapping, params: Mapping, crossing: str = ""
+                   ) -> tuple[dict, dict]:
+    """Stage 60 on named files: evaluate the kinematics against truth, compare reference
+    points, write ``outputs["validation"]`` (``validation.json``).
+
+    ``inputs``: ``kinematics``, ``truth``, ``tracks`` (one per clip of ``params["clips"]``) and
+    ``calibration``; ``params``: ``clips``, the ``validation`` and ``trajectory`` sections and
+    ``scene`` (the study case). Returns the document and ``{clip: joined DataFrame}`` (for the
+    notebook's plots)."""
+    from . import provenance
+
+    params = with_defaults(params)
     V = section(params)
     TP = traj.section(params)
     case = study_case(params)
-    cal = traj.load_calibration(paths.calibration_file(crossing))
-    clips_out, joined, inputs = {}, {}, [paths.calibration_file(crossing)]
-    for clip in with_defaults(params)["clips"]:
-        kin, truth, tracks = _clip_inputs(crossing, clip, need_tracks=True)
+    cal = traj.load_calibration(inputs["calibration"])
+    clips_out, joined, used = {}, {}, [inputs["calibration"]]
+    for clip, kp, tp, trp in _clip_files(inputs, params["clips"]):
+        kin, truth, tracks = _clip_inputs(kp, tp, trp, need_tracks=True)
         ev = evaluate(kin, truth, tracks, params)
         assoc = pd.DataFrame(ev["association"])
         refs = {}
@@ -591,8 +621,7 @@ def validate_crossing(crossing: str, params: Mapping, params_file=None) -> tuple
         clips_out[clip] = ev
         j = join(kin, truth, assoc, params)
         joined[clip] = j
-        inputs += [paths.kinematics_file(crossing, clip), paths.tracks_file(crossing, clip),
-                   paths.truth_file(crossing, clip)]
+        used += [kp, trp, tp]
     first = next(iter(clips_out.values())) if clips_out else None
     doc = {
         "crossing": crossing,
@@ -609,10 +638,19 @@ def validate_crossing(crossing: str, params: Mapping, params_file=None) -> tuple
         "clips": clips_out,
         "provenance": provenance.record("60-validate-simulation",
                                         {"crossing": crossing, "validation": V,
-                                         "trajectory": TP}, inputs),
+                                         "trajectory": TP}, used),
     }
-    provenance.write_json(paths.processed_file(crossing, "validation.json"), doc)
+    provenance.write_json(outputs["validation"], doc)
     return doc, joined
+
+
+def validate_crossing(crossing: str, params: Mapping) -> tuple[dict, dict]:
+    """:func:`validate_stage` on the crossing's files as the DAG names them
+    (:mod:`lib.stages`); ``params``: the crossing's validated params."""
+    from . import stages
+
+    ins, outs = stages.files("60-validate-simulation", crossing, None, with_defaults(params))
+    return validate_stage(ins, outs, params, crossing)
 
 
 def truth_as_tracks(truth: pd.DataFrame, noise_px: float, rng: np.random.Generator,

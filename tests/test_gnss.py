@@ -436,6 +436,17 @@ def test_run_alignment_stage_writes_json(data_root, synth):
     out = gnss.write_alignment(c, doc, P)
     back = json.loads(out.read_text())
     assert back["table"][0]["track_id"] == 100 and "provenance" in back
+    # the drive's figure: plan view, offset scan, and s / v / a with the metrics in the titles
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from lib.gnss import plots
+
+    fig = plots.drive_figure(drives[0])
+    assert len(fig.axes) == 5
+    assert fig.axes[1].lines[0].get_xdata().size == len(drives[0]["clock_offset"]["_scan"])
+    assert fig.axes[3].get_title().startswith("speed: RMSE")
+    assert f"{doc['table'][0]['offset_s']:.3f}" in plots.drive_heading(drives[0])
     # a crossing without GNSS logs: an explicit note, no drives
     doc2, _ = gnss.run_alignment("nognss", params.validate({"crossing": "nognss"}))
     assert doc2["drives"] == [] and "no GNSS log" in doc2["note"]

@@ -82,7 +82,8 @@ from .picking import (
 from .plausibility import check_pinhole, pinhole_check
 from .points import check_geometry, load_points, read_points_table, validate_points
 from .result import Calibration
-from .stage import STAGE, calibrate, points_path, preview_video, read_frame, video_size
+from .stage import (
+    STAGE, calibrate, points_path, preview_video, read_frame, run_stage, video_size)
 from .uncertainty import monte_carlo
 
 __all__ = ["METHODS", "POINT_COLUMNS", "SELECT_BY", "STAGE", "TIE_REL", "WORLD_GROUPS",
@@ -91,5 +92,5 @@ __all__ = ["METHODS", "POINT_COLUMNS", "SELECT_BY", "STAGE", "TIE_REL", "WORLD_G
            "export_pick_sheet", "fit", "fit_homography", "hartley", "jacobian", "load_points",
            "monte_carlo", "normalised_residuals", "orient", "picked_points_path", "pinhole_check",
            "points_frame", "points_path", "preview_video", "read_frame", "read_points_table",
-           "refine", "refine_ml", "save_points", "section", "undistort_px", "validate_points",
+           "refine", "refine_ml", "run_stage", "save_points", "section", "undistort_px", "validate_points",
            "video_size", "world_grid_lines", "write_points_template"]

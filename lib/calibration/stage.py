@@ -41,11 +41,12 @@ def video_size(path: str | os.PathLike) -> list[int] | None:
 
 def preview_video(crossing: str, params: Mapping) -> tuple[Path, float]:
     """Video file and time (s) of the preview frame (``calibration.frame_for_preview``)."""
-    sec = section(params)
-    fp = sec["frame_for_preview"]
-    clips = list(params.get("clips") or with_defaults({})["clips"])
-    clip = fp["clip"] or clips[0]
-    return paths.video_file(crossing, clip), float(fp["t"])
+    from ..stages import preview_clip
+
+    P = with_defaults({"clips": params.get("clips") or with_defaults({})["clips"],
+                       "calibration": section(params)})
+    t = float(P["calibration"]["frame_for_preview"]["t"])
+    return paths.video_file(crossing, preview_clip(P)), t
 
 
 def read_frame(path: str | os.PathLike, t: float = 0.0) -> np.ndarray:
@@ -60,33 +61,46 @@ def read_frame(path: str | os.PathLike, t: float = 0.0) -> np.ndarray:
     return np.ascontiguousarray(fr.image[:, :, ::-1])
 
 
-def calibrate(crossing: str, params: Mapping, out: str | os.PathLike | None = None,
-              params_file: str | os.PathLike | None = None) -> Calibration:
-    """End-to-end stage: read ``points.csv``, fit, add provenance, write ``calibration.json``.
+def run_stage(inputs: Mapping, outputs: Mapping, params: Mapping | None, crossing: str = ""
+              ) -> Calibration:
+    """Stage 10 on named files: read ``inputs["points"]``, fit, add provenance, write
+    ``outputs["calibration"]`` (``calibration.json``).
 
     Parameters
     ----------
+    inputs : mapping
+        ``points``: the control-point table; ``video``: the preview clip's video, whose frame
+        size is the image size when the section gives no ``image_size`` (optional).
+    outputs : mapping
+        ``calibration``: the JSON to write.
+    params : mapping
+        The ``calibration`` section (missing keys take the schema defaults).
     crossing : str
-        Crossing name.
-    params : dict
-        Validated params (full, with ``calibration`` section) or the section.
-    out : path, optional
-        Output file (default ``data/interim/<crossing>/calibration.json``).
-    params_file : path, optional
-        Params file, hashed into the provenance record.
+        Crossing name, for the provenance record.
 
     Nothing is written when the inputs are invalid (the error is raised first).
     """
     sec = section(params)
-    src = points_path(crossing, params)
+    src = Path(inputs["points"])
     pts = load_points(src, sec)
-    if not sec.get("image_size"):
-        vid, _ = preview_video(crossing, params)
-        size = video_size(vid) if vid.is_file() else None
+    vid = inputs.get("video")
+    if not sec["image_size"] and vid:
+        size = video_size(vid) if Path(vid).is_file() else None
         if size:
             sec = dict(sec, image_size=size)
     cal = fit(pts, sec)
-    inputs = [src] + ([paths.resolve(params_file)] if params_file else [])
-    cal.provenance = provenance.record(STAGE, {"crossing": crossing, "calibration": sec}, inputs)
-    cal.save(out or paths.calibration_file(crossing))
+    cal.provenance = provenance.record(STAGE, {"crossing": crossing, "calibration": sec}, [src])
+    cal.save(outputs["calibration"])
     return cal
+
+
+def calibrate(crossing: str, params: Mapping, out: str | os.PathLike | None = None
+              ) -> Calibration:
+    """:func:`run_stage` on the crossing's files (``calibration.points_file`` under
+    ``data/raw/<crossing>``, the preview clip's video) writing ``out`` (default
+    ``data/interim/<crossing>/calibration.json``). ``params``: the crossing's params (or just
+    its ``calibration`` section)."""
+    video, _ = preview_video(crossing, params)
+    return run_stage({"points": points_path(crossing, params), "video": video},
+                     {"calibration": out or paths.calibration_file(crossing)},
+                     section(params), crossing)

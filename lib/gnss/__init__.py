@@ -68,11 +68,12 @@ from .comparison import compare, drive_table
 from .csv_export import read_csv
 from .errors import AssociationError, GnssError
 from .fixes import FIX_COLUMNS, ReadReport, to_local
-from .logs import gnss_files, read_gnss
+from .logs import gnss_files, log_files, read_gnss
 from .nmea import (
     KNOT_MS, NmeaStyle, course_from_heading, nmea_checksum, nmea_sentences, read_nmea,
     write_nmea)
-from .stage import align_drive, jsonable, run_alignment, write_alignment
+from .stage import (
+    align_drive, align_stage, jsonable, run_alignment, write_alignment, write_stage)
 from .track import (
     GnssTrack, SmoothFn, antenna_to_reference, fit_smoother,
     heading_from_velocity, lever_offset, reference_to_antenna, segments, smoothing_from_params)
@@ -80,9 +81,9 @@ from .utc import GPS_EPOCH_POSIX, GPS_UTC_LEAP, gps_to_posix, parse_utc, utc_iso
 
 __all__ = ["FIX_COLUMNS", "GPS_EPOCH_POSIX", "GPS_UTC_LEAP", "KNOT_MS",
            "AssociationError", "GnssError", "GnssTrack", "NmeaStyle", "ReadReport", "SmoothFn",
-           "align_drive", "antenna_to_reference", "associate", "comma2k19_check", "compare",
+           "align_drive", "align_stage", "antenna_to_reference", "associate", "comma2k19_check", "compare",
            "course_from_heading", "drive_table", "estimate_clock_offset", "fit_smoother",
-           "gnss_files", "gps_to_posix", "heading_from_velocity", "jsonable", "lever_offset",
+           "gnss_files", "log_files", "gps_to_posix", "heading_from_velocity", "jsonable", "lever_offset",
            "nmea_checksum", "nmea_sentences", "parse_utc", "read_csv", "read_gnss", "read_nmea",
            "reference_to_antenna", "run_alignment", "segments", "smoothing_from_params",
-           "to_local", "utc_iso", "write_alignment", "write_nmea"]
+           "to_local", "utc_iso", "write_alignment", "write_nmea", "write_stage"]

@@ -27,11 +27,17 @@ def read_gnss(path: str | os.PathLike, gnss_params: Mapping[str, Any] | None = N
 
 
 def gnss_files(crossing: str, gnss_params: Mapping[str, Any]) -> list[Path]:
-    """GNSS logs of a crossing: params ``gnss.files`` (names under ``raw/<c>/gnss`` or
-    ``raw/<c>``, or absolute) or all
-    ``*.nmea`` / ``*.csv`` files there, sorted."""
+    """GNSS logs of a crossing (:func:`log_files` of ``data/raw/<c>/gnss``)."""
     from .. import paths
-    d = paths.gnss_dir(crossing)
+    return log_files(paths.gnss_dir(crossing), gnss_params)
+
+
+def log_files(folder: str | os.PathLike, gnss_params: Mapping[str, Any]) -> list[Path]:
+    """GNSS logs in a crossing's GNSS folder (``data/raw/<c>/gnss``): params ``gnss.files``
+    (names under the folder or under its parent ``raw/<c>``, or absolute) or all ``*.nmea`` /
+    ``*.csv`` files there, sorted."""
+    d = Path(folder)
+    raw = d.parent
     names = section_params("gnss", gnss_params)["files"]
     if names:
         def where(n):
@@ -39,8 +45,7 @@ def gnss_files(crossing: str, gnss_params: Mapping[str, Any]) -> list[Path]:
             if q.is_absolute():
                 return q
             # names relative to raw/<c>/gnss, or to raw/<c> ("gnss/<id>.nmea")
-            return d / q if (d / q).is_file() or not (paths.raw_dir(crossing) / q).is_file() \
-                else paths.raw_dir(crossing) / q
+            return d / q if (d / q).is_file() or not (raw / q).is_file() else raw / q
         out = [where(n) for n in names]
         missing = [str(p) for p in out if not p.is_file()]
         if missing:

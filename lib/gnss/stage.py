@@ -18,7 +18,7 @@ from .clock import estimate_clock_offset
 from .comparison import compare, drive_table
 from .errors import AssociationError, GnssError
 from .fixes import to_local
-from .logs import gnss_files, read_gnss
+from .logs import log_files, read_gnss
 from .track import GnssTrack, smoothing_from_params
 from .utc import parse_utc, utc_iso
 
@@ -84,11 +84,20 @@ def align_drive(path: str | os.PathLike, kin: pd.DataFrame, frame: LocalFrame | 
     return out
 
 
-def run_alignment(crossing: str, P: Mapping[str, Any]) -> tuple[dict, list[dict]]:
-    """Stage 50 for a crossing: every GNSS log x every clip (params ``gnss.clips`` or ``clips``).
+def align_stage(inputs: Mapping[str, Any], params: Mapping[str, Any], crossing: str = ""
+                ) -> tuple[dict, list[dict]]:
+    """Stage 50 on named files: every GNSS log x every clip (``gnss.clips`` or ``clips``).
 
-    Inputs: ``data/interim/<c>/calibration.json`` (``world_frame``),
-    ``data/processed/<c>/<clip>.kinematics.parquet``, ``data/raw/<c>/gnss/*.nmea|*.csv``.
+    Parameters
+    ----------
+    inputs : mapping
+        ``calibration``: ``calibration.json`` (its ``world_frame`` places the fixes);
+        ``kinematics``: one ``<clip>.kinematics.parquet`` per clip of ``params["clips"]``;
+        ``gnss``: the crossing's GNSS folder (``data/raw/<c>/gnss``, see :func:`log_files`).
+    params : mapping
+        ``clips`` and the ``gnss`` section (missing keys take the schema defaults).
+    crossing : str
+        Crossing name (recorded in the document).
 
     Returns
     -------
@@ -99,19 +108,19 @@ def run_alignment(crossing: str, P: Mapping[str, Any]) -> tuple[dict, list[dict]
     drives : list of dict
         The same drives with their in-memory curves for plotting.
     """
-    from .. import paths
-    P = with_defaults(P)
+    P = with_defaults(params)
     g = P["gnss"]
-    files = gnss_files(crossing, g)
+    files = log_files(inputs["gnss"], g)
     clips = g["clips"] or P["clips"]
+    kin_files = dict(zip(P["clips"], inputs["kinematics"]))
     doc: dict[str, Any] = {"crossing": crossing, "n_files": len(files), "drives": [], "table": [],
                            "note": "", "t_ref_utc": None,
                            "convention": "t_gnss = t_utc - t_ref_utc = t_video + clock_offset_s"}
     if not files:
-        doc["note"] = (f"no GNSS log in {paths.gnss_dir(crossing)} (params gnss.files): nothing "
+        doc["note"] = (f"no GNSS log in {inputs['gnss']} (params gnss.files): nothing "
                        "to align; this crossing has no GNSS reference drive")
         return doc, []
-    cal = paths.calibration_file(crossing)
+    cal = Path(inputs["calibration"])
     if not cal.is_file():
         raise GnssError(f"{cal}: calibration.json not found; the GNSS stage needs its world_frame")
     with open(cal, encoding="utf-8") as f:
@@ -125,7 +134,9 @@ def run_alignment(crossing: str, P: Mapping[str, Any]) -> tuple[dict, list[dict]
     drives = []
     for fpath in files:
         for clip in clips:
-            kf = paths.kinematics_file(crossing, clip)
+            if clip not in kin_files:
+                raise GnssError(f"params gnss.clips: {clip!r} is not one of the clips {P['clips']}")
+            kf = Path(kin_files[clip])
             if not kf.is_file():
                 raise GnssError(f"{kf}: kinematics of clip {clip!r} not found (stage 40)")
             kin = pd.read_parquet(kf)
@@ -141,16 +152,36 @@ def run_alignment(crossing: str, P: Mapping[str, Any]) -> tuple[dict, list[dict]
     return doc, drives
 
 
-def write_alignment(crossing: str, doc: Mapping[str, Any], P: Mapping[str, Any]) -> Path:
-    """Write ``data/processed/<c>/gnss_alignment.json`` with a provenance record."""
-    from .. import paths, provenance
-    P = with_defaults(P)
+def write_stage(outputs: Mapping[str, Any], doc: Mapping[str, Any], params: Mapping[str, Any],
+                inputs: Mapping[str, Any]) -> Path:
+    """Write ``outputs["alignment"]`` (``gnss_alignment.json``) with a provenance record of the
+    ``gnss`` section and the files read (calibration, the GNSS logs, the clips' kinematics)."""
+    from .. import provenance
+    P = with_defaults(params)
     g = P["gnss"]
-    inputs = [paths.calibration_file(crossing)] + gnss_files(crossing, g) + \
-        [paths.kinematics_file(crossing, c) for c in (g["clips"] or P["clips"])]
+    kin_files = dict(zip(P["clips"], inputs["kinematics"]))
+    used = [inputs["calibration"]] + log_files(inputs["gnss"], g) + \
+        [kin_files[c] for c in (g["clips"] or P["clips"]) if c in kin_files]
     out = dict(doc)
-    out["provenance"] = provenance.record("50-align-gnss", {"gnss": g}, inputs)
-    return provenance.write_json(paths.processed_file(crossing, "gnss_alignment.json"), jsonable(out))
+    out["provenance"] = provenance.record("50-align-gnss", {"gnss": g}, used)
+    return provenance.write_json(outputs["alignment"], jsonable(out))
+
+
+def run_alignment(crossing: str, P: Mapping[str, Any]) -> tuple[dict, list[dict]]:
+    """:func:`align_stage` on the crossing's files as the DAG names them (:mod:`lib.stages`);
+    ``P``: the crossing's validated params."""
+    from .. import stages
+
+    ins, _ = stages.files("50-align-gnss", crossing, None, with_defaults(P))
+    return align_stage(ins, P, crossing)
+
+
+def write_alignment(crossing: str, doc: Mapping[str, Any], P: Mapping[str, Any]) -> Path:
+    """:func:`write_stage` to ``data/processed/<c>/gnss_alignment.json`` (the DAG's files)."""
+    from .. import stages
+
+    ins, outs = stages.files("50-align-gnss", crossing, None, with_defaults(P))
+    return write_stage(outs, doc, P, ins)
 
 
 def jsonable(obj: Any) -> Any:
