@@ -70,9 +70,12 @@ def artefacts(crossing: str, P: Mapping) -> dict[str, Path]:
     files the stages read (:func:`lib.stages.raw_files`: ``points``, ``scene``, ``video:<clip>``,
     ``timestamps:<clip>``, ``truth:<clip>``) and every stage's outputs (:func:`lib.stages.outputs`,
     per-clip ones as ``<name>:<clip>``, e.g. ``tracks:cam1``; ``recommended``, ``alignment``,
-    ``summary``, ...), without the executed notebooks. ``P``: the crossing's validated params."""
+    ``summary``, ...), without the executed notebooks and the report itself. ``P``: the
+    crossing's validated params."""
     a: dict[str, Path] = dict(stages.raw_files(crossing, P))
     for st in stages.STAGES.values():
+        if st.name == "90-report":  # the report itself is being written
+            continue
         for clip in (P["clips"] if st.per_clip else [None]):
             for name, p in st.outputs(crossing, clip).items():
                 a[f"{name}:{clip}" if clip else name] = Path(p)

@@ -123,6 +123,16 @@ def _clip_video(c: str, clip: str, P: Mapping | None) -> Files:
     return {"video": [paths.video_file(c, clip)] + ([ts] if with_ts else [])}
 
 
+def _raw_inputs(c: str, clip: str | None, P: Mapping) -> Files:
+    """Every raw file of a synthetic crossing, by kind: ``scene``, ``points``, and per clip
+    ``video``, ``timestamps``, ``truth`` (lists in the order of the clips)."""
+    r = raw_files(c, P)
+    out: Files = {"scene": r["scene"], "points": r["points"]}
+    for kind in ("video", "timestamps", "truth"):
+        out[kind] = [r[f"{kind}:{k}"] for k in P["clips"] if f"{kind}:{k}" in r]
+    return out
+
+
 def _per_clip(kind: str, c: str, P: Mapping) -> list[Path]:
     fn = {"tracks": paths.tracks_file, "kinematics": paths.kinematics_file,
           "truth": paths.truth_file}[kind]
@@ -153,9 +163,7 @@ def _report_inputs(c: str, clip: str | None, P: Mapping) -> Files:
 
 
 STAGES: dict[str, Stage] = {s.name: s for s in [
-    Stage("05-simulate-scene", ("scene",), False,
-          lambda c, clip, P: {"scene": paths.scene_file(c)},
-          lambda c, clip: {}),
+    Stage("05-simulate-scene", ("scene",), False, _raw_inputs, lambda c, clip: {}),
     Stage("10-calibrate-camera", ("calibration",), False,
           lambda c, clip, P: {"points": raw_files(c, P)["points"],
                               "video": paths.video_file(c, preview_clip(P))},
