@@ -131,10 +131,7 @@ def export_pick_sheet(frame: np.ndarray, path: str | os.PathLike, grid_px: int =
     ax.set_xlim(0, w)
     ax.set_ylim(h, 0)
     ax.axis("off")
-    p = Path(path)
-    with provenance.atomic_path(p) as tmp:
-        fig.savefig(tmp, dpi=dpi)
-    return p
+    return provenance.save_figure(fig, path, dpi=dpi, tight=False)
 
 
 class PointPicker:
