@@ -6,10 +6,11 @@ moves them all). The Snakefile builds each rule's ``input:`` / ``output:`` from 
 the rule's ``{input}`` / ``{output}`` to :mod:`lib.pipeline`, which injects them, with the
 crossing name and the stage's own validated sections, as the notebook's papermill parameters::
 
-    >>> from lib import params, stages
+    >>> from lib import params, paths, stages
     >>> P = params.load("params/demo.yaml")
-    >>> stages.inputs("40-trajectories", "demo", "cam1", P)["tracks"]
-    PosixPath('data/interim/demo/cam1.tracks.parquet')
+    >>> f = stages.inputs("40-trajectories", "demo", "cam1", P)["tracks"]
+    >>> f.relative_to(paths.data_dir()).as_posix()
+    'interim/demo/cam1.tracks.parquet'
 
 Inputs depend on the crossing (its clips, whether it is synthetic, has truth or GNSS logs), so
 they take the validated params ``P``; outputs depend only on the crossing and clip, so that the
