@@ -95,8 +95,8 @@ def final_targets(c):
     ``summary.json`` is rebuilt (and the report after it) only because it is a target."""
     shown = stages.inputs("90-report", c, None, PARAMS[c])
     shown.pop("notebook")
-    return [rel(stages.outputs("90-report", c)["report"])] + [
-        f for v in shown.values() for f in (rel_any(v) if isinstance(v, list) else [rel(v)])]
+    files = [p for v in shown.values() for p in (v if isinstance(v, list) else [v])]
+    return [rel(p) for p in [stages.outputs("90-report", c)["report"], *files]]
 
 
 rule all:

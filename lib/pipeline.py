@@ -16,12 +16,11 @@ no half-written notebook under the final name.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import re
 import sys
 from pathlib import Path
-
-import json
 
 from . import params as params_mod
 from . import paths, stages

@@ -118,9 +118,10 @@ def has_gnss(c: str, P: Mapping) -> bool:
 
 
 def _clip_video(c: str, clip: str, P: Mapping | None) -> Files:
-    """The clip's video and, where declared, its frame times (``P`` None: where the file is)."""
+    """The clip's video and, where declared, its frame times (the rule of :func:`raw_files`:
+    always for a synthetic crossing, else where the file is; ``P`` None: where the file is)."""
     ts = paths.timestamps_file(c, clip)
-    with_ts = ts.is_file() if P is None else f"timestamps:{clip}" in raw_files(c, P)
+    with_ts = (P is not None and synthetic(P)) or ts.is_file()
     return {"video": [paths.video_file(c, clip)] + ([ts] if with_ts else [])}
 
 
@@ -245,8 +246,9 @@ def parameters(name: str, c: str, clip: str | None, P: Mapping,
                io: Mapping[str, Mapping] | None = None) -> dict[str, Any]:
     """The papermill parameters of one stage run: ``crossing``, ``clip`` (per-clip stages) or
     ``clips``, each of the stage's sections from the validated params ``P`` and its extra
-    top-level keys (or ``params``, the whole of ``P``, for a ``whole`` stage), and ``inputs`` / ``outputs`` as strings (``io`` — the Snakemake rule's
-    ``{"input": ..., "output": ...}`` — when given, else :func:`inputs` / :func:`outputs`),
+    top-level keys (or ``params``, the whole of ``P``, for a ``whole`` stage), and ``inputs`` /
+    ``outputs`` as strings (``io`` — the Snakemake rule's ``{"input": ..., "output": ...}`` —
+    when given, else :func:`inputs` / :func:`outputs`),
     without the ``notebook`` / ``html`` entries (the notebook's own files).
     """
     st = stage(name)
