@@ -14,7 +14,9 @@ onset ``t_onset`` and stop ``t_stop`` (``phase.method: fit``, the default)
     The start of the deceleration build-up and the standstill of a physical stop model
     (cruise, build-up, constant deceleration, release, standstill; :mod:`lib.phase`) fitted
     to the candidate's *raw* along-track positions (:func:`along_track_raw`) over
-    :func:`fit_window`, weighted by their noise (:func:`noise_model`). With ``phase.pooled``
+    :func:`fit_window`, weighted by their noise (:func:`noise_model`): independent box noise,
+    a slowly drifting box error and the calibration's error, which all samples share
+    (generalised least squares, :func:`lib.phase.error_whitener`). With ``phase.pooled``
     the build-up and release durations are pooled over the clip's stops (empirical Bayes,
     :func:`lib.phase.population`): each stop's figures are posterior means, with posterior
     standard deviations (``*_sd_*`` columns). Why not thresholds on the smoothed series: a
@@ -275,7 +277,8 @@ def find_candidates(v: np.ndarray, v_min: float, v_stop: float) -> list[tuple[in
 
 def analyse_candidate(g: Mapping[str, np.ndarray], i_high: int, i_stop: int, w0: int,
                       prm: Mapping, region: np.ndarray | None,
-                      sigma: np.ndarray | None = None) -> tuple[dict, list[tuple[str, str]]]:
+                      sigma: np.ndarray | None = None, noise: Mapping | None = None
+                      ) -> tuple[dict, list[tuple[str, str]]]:
     """Quantities and failed checks of one candidate stop.
 
     Parameters
@@ -294,6 +297,9 @@ def analyse_candidate(g: Mapping[str, np.ndarray], i_high: int, i_stop: int, w0:
     sigma : (n,) array, optional
         Along-track standard deviation (m) of each raw position (relative weights of the
         phase-model fit; uniform when omitted).
+    noise : mapping, optional
+        The noise model of :func:`detect_events` (its calibration draws give the fit's
+        calibration-error covariance).
 
     Returns
     -------
@@ -305,7 +311,7 @@ def analyse_candidate(g: Mapping[str, np.ndarray], i_high: int, i_stop: int, w0:
         return row, fails
     method = prm["phase"]["method"]
     if method == "fit":
-        fit_fail = _fit_limits(g, row, w0, i_stop, prm, sigma)
+        fit_fail = _fit_limits(g, row, w0, i_stop, prm, sigma, noise)
         if fit_fail:
             fails.append(fit_fail)
             if "v0_ms" not in row:      # the rejected row keeps the threshold figures
@@ -436,9 +442,16 @@ def fit_window(g, t_on0: float, t_stop0: float, w0: int, prm: Mapping) -> np.nda
     return m
 
 
-def phase_problem(g, row, w0, prm, sigma) -> tuple[dict | None, tuple[str, str] | None]:
-    """The data of one candidate's phase-model fit: raw along-track positions, their sigmas
-    and starting values over :func:`fit_window`, or a failed check (``fit``)."""
+def phase_problem(g, row, w0, prm, sigma, noise=None
+                  ) -> tuple[dict | None, tuple[str, str] | None]:
+    """The data of one candidate's phase-model fit: raw along-track positions, their sigmas,
+    their shared errors (``errors``: the calibration-error covariance when
+    ``phase.calibration_errors`` and ``noise`` holds the calibration's Monte-Carlo
+    homographies, and the box drift of ``phase.drift_share`` / ``drift_time_s``; the keyword
+    arguments of :func:`lib.phase.fit_phase`) and starting values over :func:`fit_window`, or a
+    failed check (``fit``)."""
+    from . import phase
+
     ph = prm["phase"]
     t, v = g["t"], g["v"]
     d0 = float(row.get("developed_decel_ms2") or 3.0)
@@ -449,9 +462,16 @@ def phase_problem(g, row, w0, prm, sigma) -> tuple[dict | None, tuple[str, str] 
         return None, ("fit", f"{int(m.sum())} raw samples between {t_on0 - 2:.2f} and "
                       f"{t_stop0:.2f} s (phase.min_samples = {ph['min_samples']})")
     sraw = along_track_raw(g)
+    cov = None
+    if noise and noise.get("H_samples") is not None and sigma is not None \
+            and ph["calibration_errors"]:
+        xy = np.column_stack([g["x_raw"], g["y_raw"]])[m]
+        cov = phase.calibration_covariance(xy, g["heading"][m], noise["H"], noise["H_samples"])
+    errors = {"cov": cov, "sys_share": float(ph["drift_share"]),
+              "sys_time_s": float(ph["drift_time_s"])}
     return {"t": t[m], "s": sraw[m], "sigma": None if sigma is None else sigma[m],
             "init": {"v0": _interp(t_on0 - 0.3, t, v), "t_on": t_on0, "D": max(d0, 0.5)},
-            "s_smooth": g["s"], "t_all": t}, None
+            "s_smooth": g["s"], "t_all": t, "errors": errors}, None
 
 
 def _standstill_check(prob: dict, t_stop: float, prm) -> tuple[str, str] | None:
@@ -503,19 +523,19 @@ def apply_phase(row: dict, prob: dict, q: Mapping, sd: Mapping, extra: Mapping) 
                 "t_stop_sd_s": float(sd.get("t_stop_s", np.nan)), **dict(extra)})
 
 
-def _fit_limits(g, row, w0, i_stop, prm, sigma) -> tuple[str, str] | None:
+def _fit_limits(g, row, w0, i_stop, prm, sigma, noise=None) -> tuple[str, str] | None:
     """Onset, standstill and quantities of one candidate from the phase model fitted on its
     own (:func:`lib.phase.fit_phase`, the variant by information criterion); writes them
     into ``row``. Returns a failed check (``fit``, ``no_standstill``) or None."""
     from . import phase
 
     ph = prm["phase"]
-    prob, fail = phase_problem(g, row, w0, prm, sigma)
+    prob, fail = phase_problem(g, row, w0, prm, sigma, noise)
     if fail:
         return fail
     f = phase.fit_phase(prob["t"], prob["s"], prob["sigma"], prob["init"],
                         variants=tuple(ph["variants"]),
-                        penalty=float(ph["penalty"]))
+                        penalty=float(ph["penalty"]), **prob["errors"])
     if not f.ok:
         return ("fit", f"phase model: {f.message}")
     q = f.quantities()
@@ -537,7 +557,7 @@ def _pooled_limits(items: list, prm: Mapping) -> None:
 
     for it in items:
         it["prof"] = phase.profile(it["prob"]["t"], it["prob"]["s"], it["prob"]["sigma"],
-                                   it["prob"]["init"])
+                                   it["prob"]["init"], **it["prob"]["errors"])
     w = phase.population([it["prof"] for it in items],
                          alpha_step=float(prm["phase"]["step_prior"]))
     for it in items:
@@ -730,9 +750,9 @@ def detect_events(kin: pd.DataFrame, prm: Mapping | None = None, region: np.ndar
         w0 = 0
         for i_high, i_stop in find_candidates(g["v"], float(p["v_min_ms"]), float(p["v_stop_ms"])):
             if pooled:
-                items.append(_candidate_item(g, tid, i_high, i_stop, w0, p, sigma))
+                items.append(_candidate_item(g, tid, i_high, i_stop, w0, p, sigma, noise))
             else:
-                row, fails = analyse_candidate(g, i_high, i_stop, w0, p, region, sigma)
+                row, fails = analyse_candidate(g, i_high, i_stop, w0, p, region, sigma, noise)
                 items.append({"tid": tid, "g": g, "w0": w0, "row": row, "fails": fails,
                               "done": True})
             w0 = i_stop
@@ -764,7 +784,7 @@ def detect_events(kin: pd.DataFrame, prm: Mapping | None = None, region: np.ndar
     return ev.reset_index(drop=True), rj.reset_index(drop=True)
 
 
-def _candidate_item(g, tid, i_high, i_stop, w0, prm, sigma) -> dict:
+def _candidate_item(g, tid, i_high, i_stop, w0, prm, sigma, noise=None) -> dict:
     """First pass of a pooled clip: threshold limits and the phase-model data of one
     candidate (its quantities come later, from the pooled fit)."""
     row, fails, k = _threshold_limits(g, i_high, i_stop, w0, prm)
@@ -772,7 +792,7 @@ def _candidate_item(g, tid, i_high, i_stop, w0, prm, sigma) -> dict:
     if fails and fails[0][0] == "no_onset":
         it["done"] = True
         return it
-    prob, fail = phase_problem(g, row, w0, prm, sigma)
+    prob, fail = phase_problem(g, row, w0, prm, sigma, noise)
     if fail:
         it["fails"].append(fail)
     else:
@@ -812,13 +832,18 @@ def noise_model(calibration: str | os.PathLike, P: Mapping) -> dict | None:
     if not cal.is_file():
         return None
     with open(cal, encoding="utf-8") as f:
-        H = json.load(f).get("H_image_to_world")
+        doc = json.load(f)
+    H = doc.get("H_image_to_world")
     if H is None:
         return None
-    tp = with_defaults(P)["trajectory"]
+    full = with_defaults(P)
+    tp = full["trajectory"]
+    n_draws = int(full["events"]["phase"]["calibration_draws"])
+    S = (doc.get("uncertainty") or {}).get("H_samples")
+    S = None if not S or n_draws == 0 else np.asarray(S, float).reshape(-1, 3, 3)[:n_draws]
     return {"H": H, "pixel_sigma_px": float(tp["pixel_sigma_px"]),
             "split_sigma_px": float(tp["split_sigma_px"]),
-            "meas_sigma_m": float(tp["rts"]["meas_sigma_m"])}
+            "meas_sigma_m": float(tp["rts"]["meas_sigma_m"]), "H_samples": S}
 
 
 def run_stage(inputs: Mapping[str, Any], params: Mapping, trajectory: Mapping | None,
@@ -850,7 +875,7 @@ def run_stage(inputs: Mapping[str, Any], params: Mapping, trajectory: Mapping | 
     kfiles = [Path(f) for f in inputs["kinematics"]]
     if len(kfiles) != len(clips):
         raise EventsError(f"{len(kfiles)} kinematics files for {len(clips)} clips {clips}")
-    noise = noise_model(cal, {"trajectory": trajectory or {}})
+    noise = noise_model(cal, {"trajectory": trajectory or {}, "events": params})
     evs, rjs, used = [], [], []
     for clip, f in zip(clips, kfiles):
         if not f.is_file():

@@ -33,7 +33,13 @@ uncorrelated in this form, which keeps the fit well conditioned. When the speed 
 the whole release it is shortened (``t_p = 0``), as the simulator does.
 
 Fit: weighted least squares of the along-track positions ``s_i`` with per-sample standard
-deviations ``sigma_i`` (scaled by one factor estimated from the residuals), a soft-L1 loss
+deviations ``sigma_i`` (scaled by one factor estimated from the residuals) or, when the
+positions' shared errors are given, generalised least squares with their covariance
+(:class:`Whitener`, eq. 10: the calibration's error, the same smooth function of the road
+position for every sample; :func:`error_whitener`, eq. 11: a box error that drifts slowly as
+the vehicle's image grows). Why: the build-up changes the positions by only ``D tau_r^2 / 24``
+(3 cm for 0.5 s at 3 m/s^2), less than these errors, which a fit with independent errors
+would read as a build-up of a second. A soft-L1 loss
 (outlying boxes), ``scipy.optimize.least_squares`` (trust-region reflective, bounds
 ``tau_r, tau_e in [0, 3] s``, ``r in [0, 1]``). Four nested variants are fitted (step onset or
 build-up, with or without release) and the one with the lowest information criterion
@@ -54,7 +60,9 @@ from typing import Mapping
 
 import numpy as np
 
-__all__ = ["PARAMS", "VARIANTS", "pieces", "evaluate", "PhaseFit", "fit_phase"]
+__all__ = ["PARAMS", "VARIANTS", "pieces", "evaluate", "PhaseFit", "fit_phase", "Whitener",
+           "white_scale", "error_whitener", "calibration_covariance", "profile", "population",
+           "posterior"]
 
 #: Parameter names, in the order of ``theta``.
 PARAMS = ("s_eq", "v0", "t_eq", "tau_r", "D", "tau_e", "r")
@@ -199,13 +207,121 @@ def _time_at_speed(theta, v_target: float) -> float:
     return float(T[-1])
 
 
+class Whitener:
+    """Whitening of position residuals with independent and shared errors.
+
+    The along-track positions of one stop carry an independent error per sample (box
+    edges), standard deviation ``k sigma_i``, and errors that samples share: the
+    calibration's, the same smooth function of the road position for every sample (a
+    homography a little off stretches or compresses the far field: a cruise looks like a slow
+    change of speed), and a slowly drifting box error (:func:`error_whitener`, eq. 11). With
+    ``C_shared`` their covariance (m^2; the calibration's from its Monte-Carlo homographies,
+    :func:`calibration_covariance`), the positions' covariance is (eq. 10)::
+
+        C = k^2 diag(sigma_i^2) + C_shared
+
+    and the residuals ``r`` are whitened as ``L^-1 r`` with ``C = L L^T`` (generalised least
+    squares). ``k`` is the factor on the given sigmas, estimated from the first differences
+    of a plain fit's whitened residuals (:func:`white_scale`; the smooth shared errors
+    cancel there). Without ``cov`` this is the plain weighting ``r / sigma``.
+    """
+
+    def __init__(self, sigma, cov=None, k: float = 1.0):
+        self.sigma = np.asarray(sigma, float)
+        self.L = None
+        if cov is not None:
+            C = np.asarray(cov, float) + np.diag((float(k) * self.sigma) ** 2)
+            try:
+                self.L = np.linalg.cholesky(C)
+            except np.linalg.LinAlgError:      # numerically singular: a relative jitter
+                jit = 1e-9 * float(np.mean(np.diag(C))) + 1e-18
+                self.L = np.linalg.cholesky(C + jit * np.eye(len(C)))
+
+    def __call__(self, r):
+        r = np.asarray(r, float)
+        if self.L is None:
+            return r / self.sigma
+        from scipy.linalg import solve_triangular
+
+        return solve_triangular(self.L, r, lower=True, check_finite=False)
+
+
+def white_scale(t, s, sigma, theta) -> float:
+    """Factor ``k`` on ``sigma`` of the independent error: ``1.4826 MAD(diff(z)) / sqrt(2)``
+    of the whitened residuals ``z = (s_model - s) / sigma`` of ``theta`` (first differences
+    remove an error shared by neighbouring samples)."""
+    z = (evaluate(t, theta)[0] - np.asarray(s, float)) / np.asarray(sigma, float)
+    d = np.diff(z)
+    if d.size < 3:
+        return 1.0
+    return max(1.4826 * float(np.median(np.abs(d - np.median(d)))) / math.sqrt(2.0), 1e-9)
+
+
+def error_whitener(t, s, sigma, init=None, cov=None, sys_share: float = 0.0,
+                   sys_time_s: float = 1.0) -> "Whitener":
+    """The :class:`Whitener` of one stop's positions (eq. 10 with eq. 11).
+
+    Besides the calibration's ``cov``, box positions carry an error that drifts slowly while
+    the vehicle's image grows and turns (the fitted cuboid is not the vehicle, a mask edge
+    follows the shading): neighbouring samples share it. It is modelled as a stationary
+    process of standard deviation ``sys_share`` times the independent one, with exponential
+    correlation over ``sys_time_s`` (eq. 11)::
+
+        C_sys,ij = (a k sigma_i)(a k sigma_j) exp(-|t_i - t_j| / T)
+
+    ``k`` is :func:`white_scale` of a first fit with build-up and release. Without ``cov`` and
+    with ``sys_share = 0`` this is the plain ``1 / sigma`` weighting.
+    """
+    sig = np.asarray(sigma, float)
+    if cov is None and not sys_share > 0:
+        return Whitener(sig)
+    flex = fit_phase(t, s, sig, init, variants=("build_up_release",))
+    k = white_scale(t, s, sig, flex.theta) if flex.ok else 1.0
+    C = np.zeros((len(sig), len(sig))) if cov is None else np.asarray(cov, float)
+    if sys_share > 0:
+        a = float(sys_share) * k * sig
+        tt = np.asarray(t, float)
+        C = C + np.outer(a, a) * np.exp(-np.abs(tt[:, None] - tt[None, :]) / float(sys_time_s))
+    return Whitener(sig, C, k)
+
+
+def calibration_covariance(xy, heading, H, H_samples) -> np.ndarray:
+    """Covariance (m^2, ``(n, n)``) of the calibration error of along-track positions.
+
+    Each road-plane position ``xy_i`` is mapped to its image point with ``H^-1`` (``H`` the
+    calibration's image -> road homography) and back with every Monte-Carlo homography
+    ``H_k``; the deviations ``d_ik = (H_k(u_i) - xy_i) . (cos h_i, sin h_i)`` along the
+    direction of travel ``h_i`` give ``C_cal = cov_k(d_i, d_j)``.
+
+    Parameters
+    ----------
+    xy : (n, 2) array
+        Road-plane positions, m.
+    heading : (n,) array
+        Direction of travel, rad.
+    H : (3, 3) array
+        The calibration's image -> road homography.
+    H_samples : (K, 3, 3) array
+        Its Monte-Carlo draws (``uncertainty.H_samples`` of ``calibration.json``).
+    """
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    Hs = np.asarray(H_samples, float).reshape(-1, 3, 3)
+    uv = np.column_stack([xy, np.ones(len(xy))]) @ np.linalg.inv(np.asarray(H, float)).T
+    w = np.einsum("kij,nj->kni", Hs, uv)
+    p = w[..., :2] / w[..., 2:3]                                  # (K, n, 2)
+    h = np.column_stack([np.cos(heading), np.sin(heading)])
+    d = np.einsum("kni,ni->kn", p - xy[None], h)
+    d = d - d.mean(axis=0, keepdims=True)
+    return d.T @ d / max(len(Hs) - 1, 1)
+
+
 def _residual_fn(t, s_obs, w, free, base):
     idx = [PARAMS.index(p) for p in free]
 
     def f(x):
         th = base.copy()
         th[idx] = x
-        return (evaluate(t, th)[0] - s_obs) * w
+        return w(evaluate(t, th)[0] - s_obs)
 
     return f, idx
 
@@ -215,7 +331,9 @@ _BOUNDS = {"s_eq": (-np.inf, np.inf), "v0": (0.2, 80.0), "t_eq": (-np.inf, np.in
 
 
 def fit_phase(t, s, sigma=None, init: Mapping | None = None, variants=tuple(VARIANTS),
-              penalty: float = 2.0, loss: str = "soft_l1", f_scale: float = 2.0) -> PhaseFit:
+              penalty: float = 2.0, loss: str = "soft_l1", f_scale: float = 2.0,
+              cov=None, sys_share: float = 0.0, sys_time_s: float = 1.0,
+              whitener: "Whitener | None" = None) -> PhaseFit:
     """Fit the stop model to along-track positions.
 
     Parameters
@@ -239,6 +357,20 @@ def fit_phase(t, s, sigma=None, init: Mapping | None = None, variants=tuple(VARI
     loss, f_scale : str, float
         Robust loss of ``scipy.optimize.least_squares`` on the whitened residuals;
         ``f_scale`` in standard deviations.
+    cov : (n, n) array, optional
+        Covariance (m^2) of an error the samples share, e.g. the calibration's
+        (:func:`calibration_covariance`): the fit is then generalised least squares
+        (:class:`Whitener`, eq. 10), and a smooth distortion of the positions that the
+        calibration can explain is no evidence for a build-up or a release. With it ``sigma``
+        must be in metres (its scale is estimated, :func:`white_scale`).
+    sys_share, sys_time_s : float
+        The slowly drifting box error of :func:`error_whitener` (eq. 11): its standard
+        deviation relative to the independent one and its correlation time (s). Raising
+        ``sys_share`` asks a build-up or release to show over more than the drift can fake.
+    whitener : Whitener, optional
+        A whitener already built for these (finite) samples by :func:`error_whitener`; it
+        replaces ``cov``, ``sys_share`` and ``sys_time_s`` (a caller fitting the same stop
+        again need not build it twice).
 
     Returns
     -------
@@ -253,6 +385,7 @@ def fit_phase(t, s, sigma=None, init: Mapping | None = None, variants=tuple(VARI
     good = np.isfinite(t) & np.isfinite(s)
     sig = np.broadcast_to(np.asarray(1.0 if sigma is None else sigma, float), t.shape)
     good &= np.isfinite(sig) & (sig > 0)
+    cv = None if cov is None else np.asarray(cov, float)[np.ix_(good, good)]
     t, s, sig = t[good], s[good], sig[good]
     n = len(t)
     if n < 8:
@@ -265,7 +398,7 @@ def fit_phase(t, s, sigma=None, init: Mapping | None = None, variants=tuple(VARI
     s0 = float(np.interp(t_on, t, s))
     base0 = np.array([s0, max(v0, 0.5), t_on, ini.get("tau_r", 0.3), D,
                       ini.get("tau_e", 0.3), ini.get("r", 0.6)], float)
-    w = 1.0 / sig
+    w = whitener or error_whitener(t, s, sig, init, cv, sys_share, sys_time_s)
     fits = []
     for name in variants:
         free = ("s_eq", "v0", "t_eq", "D") + VARIANTS[name]
@@ -380,7 +513,8 @@ class Profile:
 
 
 def profile(t, s, sigma=None, init: Mapping | None = None, tau_r_grid=TAU_R_GRID,
-            tau_e_grid=TAU_E_GRID, loss: str = "soft_l1", f_scale: float = 2.0) -> Profile:
+            tau_e_grid=TAU_E_GRID, loss: str = "soft_l1", f_scale: float = 2.0,
+            cov=None, sys_share: float = 0.0, sys_time_s: float = 1.0) -> Profile:
     """Fit the stop model at every grid point of build-up ``tau_r`` and release ``tau_e``
     durations and return the profile of the robust negative log-likelihood
     ``sum rho(r_i / scale) / 2``.
@@ -391,6 +525,8 @@ def profile(t, s, sigma=None, init: Mapping | None = None, tau_r_grid=TAU_R_GRID
     from ``D`` to ``r D`` over ``tau`` lengthens the stop by ``(1 - r) tau / 2``, as the
     ``r = 0`` release over ``(1 - r) tau`` does, and its shape differs only at second order;
     with ``r`` free the grid would be degenerate (``r -> 1`` is no release at any ``tau_e``).
+    ``cov, sys_share, sys_time_s``: the shared errors of the positions, as in
+    :func:`fit_phase`.
     """
     from scipy.optimize import least_squares
 
@@ -398,17 +534,18 @@ def profile(t, s, sigma=None, init: Mapping | None = None, tau_r_grid=TAU_R_GRID
     s = np.asarray(s, float)
     sig = np.broadcast_to(np.asarray(1.0 if sigma is None else sigma, float), t.shape)
     ok = np.isfinite(t) & np.isfinite(s) & np.isfinite(sig) & (sig > 0)
+    cv = None if cov is None else np.asarray(cov, float)[np.ix_(ok, ok)]
     t, s, sig = t[ok], s[ok], sig[ok]
     n = len(t)
     if n < 8:
         return Profile([], np.zeros(0), np.zeros((0, 7)), [], n, np.nan, 1.0, False,
                        f"{n} samples (need 8)")
-    first = fit_phase(t, s, sig, init, variants=("step",))
+    w = error_whitener(t, s, sig, init, cv, sys_share, sys_time_s)
+    first = fit_phase(t, s, sig, init, variants=("step",), whitener=w)
     if not first.ok:
         return Profile([], np.zeros(0), np.zeros((0, 7)), [], n, np.nan, 1.0, False,
                        first.message)
-    w = 1.0 / sig
-    r0 = (evaluate(t, first.theta)[0] - s) * w
+    r0 = w(evaluate(t, first.theta)[0] - s)
     sc = max(1.4826 * float(np.median(np.abs(r0))), 1e-9)
     grid, nll, thetas, qs = [], [], [], []
     lo = np.array([_BOUNDS[p][0] for p in ("s_eq", "v0", "t_eq", "D")])
@@ -419,7 +556,7 @@ def profile(t, s, sigma=None, init: Mapping | None = None, tau_r_grid=TAU_R_GRID
         for te in tau_e_grid:
             def f(x, tr=tr, te=te):
                 th = np.array([x[0], x[1], x[2], tr, x[3], te, RELEASE_RATIO if te > 0 else 1.0])
-                return (evaluate(t, th)[0] - s) * w / sc
+                return w(evaluate(t, th)[0] - s) / sc
 
             try:
                 res = least_squares(f, np.clip(x_row, lo + 1e-9, hi - 1e-9), bounds=(lo, hi),
@@ -440,7 +577,7 @@ def profile(t, s, sigma=None, init: Mapping | None = None, tau_r_grid=TAU_R_GRID
                        "no grid point converged")
     nll = np.asarray(nll)
     kb = int(np.argmin(nll))
-    rb = (evaluate(t, thetas[kb])[0] - s) * w
+    rb = w(evaluate(t, thetas[kb])[0] - s)
     rho1 = float(np.corrcoef(rb[:-1], rb[1:])[0, 1]) if n > 3 and np.std(rb) > 0 else 0.0
     temper = float(np.clip((1 - rho1) / (1 + rho1), 0.1, 1.0))
     return Profile(grid, nll * temper, np.asarray(thetas), qs, n, sc, temper)

@@ -205,10 +205,17 @@ def test_events_noise_model_takes_the_trajectory_defaults(data_root):
     tp = schema_defaults(params.section_schema("trajectory"))
     assert events.noise_model(cal, {"crossing": "x"}) == {
         "H": H, "pixel_sigma_px": tp["pixel_sigma_px"], "split_sigma_px": tp["split_sigma_px"],
-        "meas_sigma_m": tp["rts"]["meas_sigma_m"]}
+        "meas_sigma_m": tp["rts"]["meas_sigma_m"], "H_samples": None}
     nm = events.noise_model(cal, {"crossing": "x", "trajectory": {"pixel_sigma_px": 1.0,
                                                                   "rts": {"jerk_ms3": 0.3}}})
     assert nm["pixel_sigma_px"] == 1.0 and nm["meas_sigma_m"] == tp["rts"]["meas_sigma_m"]
+    # the calibration's Monte-Carlo homographies: the schema's number of draws, or none
+    draws = schema_defaults(params.section_schema("events"))["phase"]["calibration_draws"]
+    S = np.tile(np.eye(3).ravel(), (draws + 7, 1)).tolist()
+    cal.write_text(json.dumps({"H_image_to_world": H, "uncertainty": {"H_samples": S}}))
+    assert events.noise_model(cal, {"crossing": "x"})["H_samples"].shape == (draws, 3, 3)
+    off = events.noise_model(cal, {"crossing": "x", "events": {"phase": {"calibration_draws": 0}}})
+    assert off["H_samples"] is None
 
 
 def test_stats_summary_and_thresholds_use_the_schema_defaults():

@@ -105,3 +105,57 @@ def test_single_fit_sd_is_honest_on_steps():
 def test_fit_reports_too_few_samples():
     f = phase.fit_phase(np.arange(5.0), np.arange(5.0))
     assert not f.ok and "need 8" in f.message
+
+
+def test_calibration_covariance_against_a_direct_computation():
+    """eq. 10's C_cal: Monte-Carlo homographies that shift the road plane by d_k along x
+    give along-track deviations d_k cos h_i, so C_cal = var(d) cos h_i cos h_j."""
+    rng = np.random.default_rng(3)
+    H = np.array([[0.05, 0.001, -10.0], [0.0004, 0.08, -20.0], [1e-5, 2e-4, 1.0]])
+    d = rng.normal(0.0, 0.3, 40)
+    Hs = np.array([np.array([[1, 0, dk], [0, 1, 0], [0, 0, 1.0]]) @ H for dk in d])
+    xy = np.column_stack([np.linspace(0, 30, 9), np.linspace(-2, 2, 9)])
+    h = np.linspace(0.0, 1.2, 9)
+    C = phase.calibration_covariance(xy, h, H, Hs)
+    np.testing.assert_allclose(C, np.var(d, ddof=1) * np.outer(np.cos(h), np.cos(h)),
+                               rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(phase.calibration_covariance(xy, h, H, np.repeat(H[None], 5, 0)),
+                               0.0, atol=1e-18)
+
+
+def test_whitener_makes_correlated_errors_white():
+    """L^-1 r of draws from N(0, k^2 diag(sigma^2) + C) has unit covariance (eq. 10)."""
+    rng = np.random.default_rng(5)
+    t = np.linspace(0, 4, 60)
+    sig = np.linspace(0.5, 0.05, 60)
+    C = 0.04 * np.exp(-np.abs(t[:, None] - t[None, :]) / 1.0)
+    w = phase.Whitener(sig, C, k=2.0)
+    full = np.diag((2.0 * sig) ** 2) + C
+    r = rng.multivariate_normal(np.zeros(60), full, size=4000)
+    z = np.array([w(x) for x in r])
+    np.testing.assert_allclose(np.cov(z.T), np.eye(60), atol=0.12)
+    np.testing.assert_allclose(phase.Whitener(sig)(r[0]), r[0] / sig)
+
+
+def test_drift_aware_fit_resists_spurious_build_ups():
+    """Constant-deceleration stops whose positions carry a slowly drifting error (eq. 11,
+    drawn from that process) besides white noise: a fit with independent errors finds long
+    build-ups and early onsets; the drift-aware fit (sys_share 1) keeps the onset."""
+    rng = np.random.default_rng(11)
+    err_plain, err_gls = [], []
+    for _ in range(8):
+        v0, D = rng.uniform(10, 15), rng.uniform(2.4, 3.6)
+        m, t_on, t_st = _motion(v0, D)
+        t = np.arange(t_on - 2.0, t_st + 1.5, 1 / 25.0)
+        sig = 0.03 + 0.3 * np.clip((t_st - t) / (t_st - t_on + 2), 0, 1)
+        drift = sig * rng.multivariate_normal(
+            np.zeros(len(t)), np.exp(-np.abs(t[:, None] - t[None, :]) / 1.0))
+        s = m.evaluate(t)[0] + drift + rng.normal(0, 1, len(t)) * sig
+        init = {"v0": v0, "t_on": t_on + 0.2, "D": 3.0}
+        f0 = phase.fit_phase(t, s, sig, init)
+        f1 = phase.fit_phase(t, s, sig, init, sys_share=1.0, sys_time_s=1.0)
+        err_plain.append(f0.t_onset - t_on)
+        err_gls.append(f1.t_onset - t_on)
+    err_plain, err_gls = np.abs(err_plain), np.abs(err_gls)
+    assert np.max(err_plain) > 0.3, err_plain         # the drift does fake build-ups
+    assert np.max(err_gls) < 0.15, err_gls
