@@ -32,6 +32,10 @@ the frame border or a split: x1 = 1, y1 = 2, x2 = 4, y2 = 8, see :func:`edges_ma
   boxes, each outermost one moved onto the blob's measured edge (:func:`split_merged_boxes`),
   and each part was matched on its own. The row is
   ``matched=True`` (its outer edges are measured) but less exact than an unsplit detection.
+  ``split=True`` also marks a box found by the track's own image (``deepsort`` with
+  ``tracking.deepsort.template``, :func:`locate_template`): a vehicle hidden in a blob (a car
+  standing against the car ahead or beside) placed by correlating the crop of its last clean
+  detection around its prediction; all its edges count as measured.
 * ``edges``: bitmask of the box edges that were measured (:data:`EDGE_BITS`: x1 = 1, y1 = 2,
   x2 = 4, y2 = 8; 15 = a whole detection); a split part has only the blob's outer edges it
   took (the trajectory stage fits the footprint to those), a Kalman-only row has 0.
@@ -59,7 +63,7 @@ __all__ = [
     "ByteTrackTracker", "make_tracker", "track_video", "empty_tracks", "write_tracks",
     "frames_from_seconds", "mot_metrics", "track_summary", "id_switches_per_truth",
     "split_merged_boxes", "envelope_iou", "edges_code", "edges_mask", "EDGE_BITS",
-    "link_fragments",
+    "link_fragments", "locate_template",
 ]
 
 TRACK_COLUMNS = ["frame", "t", "track_id", "class", "score", "x1", "y1", "x2", "y2", "matched",
@@ -491,6 +495,71 @@ def split_merged_boxes(boxes: np.ndarray, predicted: np.ndarray, min_cover: floa
     return np.vstack(out), np.asarray(src, dtype=np.int64)
 
 
+def locate_template(image: np.ndarray, crop: np.ndarray, predicted: np.ndarray,
+                    search: float = 0.5, scales: Iterable[float] = (0.95, 1.0, 1.05)
+                    ) -> tuple[np.ndarray | None, float]:
+    """Where a vehicle's crop best matches the image near its predicted box.
+
+    The crop (the vehicle's last clean detection, ``h_c x w_c`` px) is resized to the
+    predicted box's size times each of ``scales`` and slid over the predicted box widened by
+    ``search`` times its width and height on each side (clipped to the frame); the score is
+    OpenCV's normalised cross-correlation coefficient (``TM_CCOEFF_NORMED``),
+
+    .. math:: r(u, v) = \\frac{\\sum_{x,y} T'(x, y) I'(u + x, v + y)}
+              {\\sqrt{\\sum T'^2 \\sum I'^2}},
+
+    with :math:`T'`, :math:`I'` the crop and the image window less their means (summed over
+    the colour channels): 1 for an exact copy up to brightness and contrast, near 0 for
+    unrelated texture.
+
+    Parameters
+    ----------
+    image : (H, W, 3) uint8 array
+        The frame (BGR).
+    crop : (h_c, w_c, 3) uint8 array
+        The vehicle's image.
+    predicted : (4,) array
+        Predicted box ``x1, y1, x2, y2`` (px).
+    search : float
+        Search margin (1, fraction of the predicted size per axis). Raising it finds a vehicle
+        further from its prediction, with more chance of a look-alike.
+    scales : iterable of float
+        Sizes tried, relative to the predicted box.
+
+    Returns
+    -------
+    box : (4,) array or None
+        Best box ``x1, y1, x2, y2`` (px); None when no window fits in the frame or the crop
+        is featureless (grey-level standard deviation below 1).
+    score : float
+        Its correlation coefficient (1), ``-inf`` without a box.
+    """
+    import cv2
+
+    H, W = image.shape[:2]
+    p = np.asarray(predicted, float)
+    w, h = p[2] - p[0], p[3] - p[1]
+    best, best_r = None, -np.inf
+    if not (w > 1 and h > 1) or crop.size == 0 or float(crop.std()) < 1.0:
+        return best, best_r         # nothing to place (or a featureless crop)
+    rx0 = int(max(np.floor(p[0] - search * w), 0))
+    ry0 = int(max(np.floor(p[1] - search * h), 0))
+    rx1 = int(min(np.ceil(p[2] + search * w), W))
+    ry1 = int(min(np.ceil(p[3] + search * h), H))
+    region = image[ry0:ry1, rx0:rx1]
+    for sc in scales:
+        tw, th = int(round(w * sc)), int(round(h * sc))
+        if tw < 4 or th < 4 or tw > region.shape[1] or th > region.shape[0]:
+            continue
+        tmpl = cv2.resize(crop, (tw, th), interpolation=cv2.INTER_AREA)
+        r = cv2.matchTemplate(region, tmpl, cv2.TM_CCOEFF_NORMED)
+        _, rmax, _, (u, v) = cv2.minMaxLoc(r)
+        if rmax > best_r:
+            best_r = float(rmax)
+            best = np.array([rx0 + u, ry0 + v, rx0 + u + tw, ry0 + v + th], dtype=float)
+    return best, best_r
+
+
 def envelope_iou(last_box: np.ndarray, velocity: np.ndarray, steps: float,
                  boxes: np.ndarray) -> np.ndarray:
     """IoU (N,) of detections with the best box of a lost track's motion envelope.
@@ -621,6 +690,11 @@ class DeepSortTracker(Tracker):
             "args": {"min_cover": float(sm["min_cover"]),
                      "min_growth": float(sm["min_growth"]),
                      "max_stretch": float(sm["max_stretch"])}}
+        tp = d["template"]
+        self.tmpl_cfg = None if not tp["enabled"] else {
+            k: float(tp[k]) for k in ("min_ncc", "max_gap_s", "min_growth", "min_fg", "search",
+                                      "min_px", "max_inside", "min_gain")}
+        self._tmpl: dict[str, tuple[np.ndarray, float]] = {}   # key -> (clean crop, time)
         # per deep-sort track id: buffered rows (tentative phase, or Kalman-only gap)
         self._pending: dict[str, list[tuple]] = {}
         self._ids: dict[str, int] = {}
@@ -665,7 +739,12 @@ class DeepSortTracker(Tracker):
         dets = [self._Detection([b[0], b[1], b[2] - b[0], b[3] - b[1]], float(s), f,
                                 class_name=str(c), others=i)
                 for i, (b, s, c, f) in enumerate(zip(boxes, scores, classes, feats))]
+        prior = {id(tr): (tr.mean.copy(), tr.covariance.copy()) for tr in self.ds.tracks
+                 if tr.is_confirmed()} if self.tmpl_cfg is not None else {}
         self.ds.update(dets)
+        if self.tmpl_cfg is not None:
+            boxes, scores, classes, split, edges = self._template_pass(
+                image, float(t), boxes, scores, classes, split, edges, prior)
         if self.edge_px >= 0 and len(boxes):
             # a box cut by the frame edge grows or shrinks as the vehicle enters or leaves the
             # view, not as it moves: keep that out of the Kalman size velocities (aspect,
@@ -687,6 +766,8 @@ class DeepSortTracker(Tracker):
                 # where and how fast the track was when last matched (envelope stage)
                 tr.last_box, tr.last_t = boxes[i].copy(), float(t)
                 tr.last_vel = tr.mean[4:6].copy()
+        if self.tmpl_cfg is not None:
+            self._keep_crops(image, float(t), boxes, split, edges, prior)
         for tr in self.ds.tracks:
             key = str(tr.track_id)
             buf = self._pending.setdefault(key, [])
@@ -716,6 +797,145 @@ class DeepSortTracker(Tracker):
         for key in list(self._cut):
             if key not in alive:
                 del self._cut[key]
+        for key in list(self._tmpl):
+            if key not in alive:
+                del self._tmpl[key]
+
+    def _predicted_ltrb(self, mean: np.ndarray) -> np.ndarray:
+        """Box ``x1, y1, x2, y2`` (px) of a Kalman state (centre x, y, aspect, height)."""
+        w = mean[2] * mean[3]
+        return np.array([mean[0] - w / 2, mean[1] - mean[3] / 2, mean[0] + w / 2,
+                         mean[1] + mean[3] / 2])
+
+    def _template_pass(self, image, t, boxes, scores, classes, split, edges, prior):
+        """Locate confirmed tracks hidden in merged blobs by their clean crop
+        (:func:`locate_template`; ``tracking.deepsort.template``): tracks left unmatched whose
+        crop is found in the foreground, and tracks matched to a box that is not the vehicle
+        alone (:meth:`_clean`: a blob larger than the prediction that also covers another
+        track's prediction (grown alone, it is a vehicle coming out of hiding), a box smaller
+        than the prediction, a split part, a
+        box cut by the frame edge while the prediction is inside the frame; a split part only
+        when the crop fits the found place by ``min_gain`` better than the part). A found box that
+        lies at least ``max_inside`` inside another track's lone detection is dropped: that is
+        the other vehicle, in front of this one. Each found box is appended to the frame's boxes as a split
+        row (all edges measured) and the track's Kalman state is updated with it from its
+        prediction (``prior``: states before this frame's update). Returns the extended
+        ``boxes, scores, classes, split, edges``."""
+        cfg = self.tmpl_cfg
+        H, W = image.shape[:2]
+        area = lambda b: max((b[2] - b[0]) * (b[3] - b[1]), 1e-9)  # noqa: E731
+        # the vehicles seen alone this frame: a found box mostly inside one of them is the
+        # other vehicle in front of this one (occluded), not this one
+        alone = {id(tr): boxes[int(tr.others)] for tr in self.ds.tracks
+                 if tr.is_confirmed() and tr.time_since_update == 0 and tr.others is not None
+                 and id(tr) in prior
+                 and self._clean(boxes[int(tr.others)], self._predicted_ltrb(prior[id(tr)][0]),
+                                 split[int(tr.others)], edges[int(tr.others)], W, H)}
+        found = []
+        for tr in self.ds.tracks:
+            key = str(tr.track_id)
+            if not tr.is_confirmed() or key not in self._tmpl or id(tr) not in prior:
+                continue
+            crop, t_crop = self._tmpl[key]
+            if t - t_crop > cfg["max_gap_s"]:
+                continue
+            pb = self._predicted_ltrb(prior[id(tr)][0])
+            if _cut_by_edge(pb[None, :], W, H, max(self.edge_px, 0.0))[0]:
+                continue            # entering or leaving the view: the crop is not all of it
+            if tr.time_since_update == 0 and tr.others is not None:
+                i = int(tr.others)
+                if self._clean(boxes[i], pb, split[i], edges[i], W, H):
+                    continue
+                if not split[i] and area(boxes[i]) >= cfg["min_growth"] * area(pb) \
+                        and not self._holds_another(tr, boxes[i], prior):
+                    continue        # grown alone: a vehicle coming out of hiding, not a merge
+            box, r = locate_template(image, crop, pb, cfg["search"])
+            if box is None or r < cfg["min_ncc"]:
+                continue
+            if tr.time_since_update == 0 and tr.others is not None and split[int(tr.others)]:
+                # a split part that fits the crop about as well stays: the blob's measured
+                # edges place it better than a correlation peak
+                _, r_part = locate_template(image, crop, boxes[int(tr.others)], 0.0, (1.0,))
+                if r - r_part < cfg["min_gain"]:
+                    continue
+            if len(boxes):
+                ix = np.clip(np.minimum(box[2], boxes[:, 2]) - np.maximum(box[0], boxes[:, 0]),
+                             0, None)
+                iy = np.clip(np.minimum(box[3], boxes[:, 3]) - np.maximum(box[1], boxes[:, 1]),
+                             0, None)
+                if float((ix * iy).max()) / area(box) < cfg["min_fg"]:
+                    continue
+            else:
+                continue
+            others = np.array([b for k, b in alone.items() if k != id(tr)]).reshape(-1, 4)
+            if len(others):
+                ix = np.clip(np.minimum(box[2], others[:, 2]) - np.maximum(box[0], others[:, 0]),
+                             0, None)
+                iy = np.clip(np.minimum(box[3], others[:, 3]) - np.maximum(box[1], others[:, 1]),
+                             0, None)
+                if float((ix * iy).max()) / area(box) >= cfg["max_inside"]:
+                    continue
+            found.append((tr, box, r))
+        if not found:
+            return boxes, scores, classes, split, edges
+        new = np.array([b for _, b, _ in found])
+        feats = self.embedder(image, new)
+        n0 = len(boxes)
+        for j, ((tr, b, r), f) in enumerate(zip(found, feats)):
+            tr.mean, tr.covariance = prior[id(tr)]
+            tr.update(self.ds.kf, self._Detection([b[0], b[1], b[2] - b[0], b[3] - b[1]],
+                                                  float(r), f,
+                                                  class_name=str(tr.det_class or "vehicle"),
+                                                  others=n0 + j))
+        return (np.vstack([boxes, new]) if n0 else new,
+                np.concatenate([scores, [r for _, _, r in found]]),
+                np.concatenate([classes, np.array([str(tr.det_class or "vehicle")
+                                                   for tr, _, _ in found], dtype=object)]),
+                np.concatenate([split, np.ones(len(found), dtype=bool)]),
+                np.concatenate([edges, np.full(len(found), ALL_EDGES, dtype=np.int64)]))
+
+    def _holds_another(self, tr, b, prior) -> bool:
+        """Box ``b`` covers at least half of another confirmed track's predicted box."""
+        for o in self.ds.tracks:
+            if o is tr or id(o) not in prior:
+                continue
+            p = self._predicted_ltrb(prior[id(o)][0])
+            ix = min(p[2], b[2]) - max(p[0], b[0])
+            iy = min(p[3], b[3]) - max(p[1], b[1])
+            if ix > 0 and iy > 0 and ix * iy >= 0.5 * max((p[2] - p[0]) * (p[3] - p[1]), 1e-9):
+                return True
+        return False
+
+    def _clean(self, b, pb, split, edges, W, H) -> bool:
+        """A matched box is the vehicle alone: a whole detection (all edges, not split), off
+        the frame edge, its area within ``min_growth`` of the predicted box's either way."""
+        g = self.tmpl_cfg["min_growth"]
+        if split or edges != ALL_EDGES or _cut_by_edge(b[None, :], W, H,
+                                                       max(self.edge_px, 0.0))[0]:
+            return False
+        ratio = ((b[2] - b[0]) * (b[3] - b[1])) / max((pb[2] - pb[0]) * (pb[3] - pb[1]), 1e-9)
+        return 1 / g < ratio < g
+
+    def _keep_crops(self, image, t, boxes, split, edges, prior):
+        """Store each matched confirmed track's crop when its detection is the vehicle alone
+        (:meth:`_clean`) and at least ``min_px`` on each side."""
+        cfg = self.tmpl_cfg
+        H, W = image.shape[:2]
+        for tr in self.ds.tracks:
+            if not tr.is_confirmed() or tr.time_since_update != 0 or tr.others is None \
+                    or id(tr) not in prior:
+                continue
+            i = int(tr.others)
+            b = boxes[i]
+            if not self._clean(b, self._predicted_ltrb(prior[id(tr)][0]), split[i], edges[i],
+                               W, H):
+                continue
+            if b[2] - b[0] < cfg["min_px"] or b[3] - b[1] < cfg["min_px"]:
+                continue
+            x1, y1 = int(round(max(b[0], 0))), int(round(max(b[1], 0)))
+            x2, y2 = int(round(min(b[2], W))), int(round(min(b[3], H)))
+            if x2 - x1 >= cfg["min_px"] and y2 - y1 >= cfg["min_px"]:
+                self._tmpl[str(tr.track_id)] = (image[y1:y2, x1:x2].copy(), t)
 
     def finish(self):
         self._pending.clear()

@@ -250,7 +250,8 @@ def _two_cars_merging(n=60):
 @pytest.mark.parametrize("split", [True, False])
 def test_deepsort_splits_merged_blobs_and_keeps_ids(embedder, split):
     imgs, dets, truth = _two_cars_merging()
-    prm = params.deep_merge(TRK, {"deepsort": {"split_merged": {"enabled": split}}})
+    prm = params.deep_merge(TRK, {"deepsort": {"split_merged": {"enabled": split},
+                                               "template": {"enabled": False}}})
     tr = tracking.DeepSortTracker(prm, 0.04, embedder)
     for k, (img, d) in enumerate(zip(imgs, dets)):
         d = np.asarray(d, float)
@@ -363,3 +364,86 @@ def test_deepsort_propagates_across_dropped_frames(embedder):
                   np.array(["vehicle"], dtype=object), im)
     res = tr.result()
     assert res["track_id"].nunique() == 1 and res["matched"].all() and len(res) == 20
+
+
+def test_locate_template_finds_the_crop_near_its_prediction():
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 255, (120, 200, 3), dtype=np.uint8)
+    crop = img[40:70, 90:140].copy()                      # a 50 x 30 px "vehicle"
+    box, r = tracking.locate_template(img, crop, np.array([84, 36, 134, 66.]))
+    np.testing.assert_array_equal(box, [90, 40, 140, 70])
+    assert r > 0.999
+    # the crop scaled to the prediction: a smaller prediction finds the scaled copy
+    small = cv2_resize(crop, 0.8)
+    img2 = img.copy()
+    img2[10:10 + small.shape[0], 10:10 + small.shape[1]] = small
+    b2, r2 = tracking.locate_template(img2, crop, np.array([12, 12, 52, 36.]), search=0.3)
+    np.testing.assert_allclose(b2, [10, 10, 50, 34], atol=1)
+    assert r2 > 0.9
+    # a featureless crop, or a prediction with no room in the frame: nothing
+    assert tracking.locate_template(img, np.full((30, 50, 3), 7, np.uint8),
+                                    np.array([84, 36, 134, 66.]))[0] is None
+    assert tracking.locate_template(img, crop, np.array([0, 0, 1, 1.]))[0] is None
+
+
+def cv2_resize(a, f):
+    import cv2
+
+    return cv2.resize(a, (int(round(a.shape[1] * f)), int(round(a.shape[0] * f))),
+                      interpolation=cv2.INTER_AREA)
+
+
+def _car_stops_beside_a_standing_car(n=80):
+    """Car a brakes to a standstill while its image box overlaps that of car b, which stands
+    throughout; as in MOG2, the two are one blob (one box) whenever their boxes touch. Both
+    cars and the road are textured (random patterns, fixed seed)."""
+    rng = np.random.default_rng(5)
+    road = rng.integers(60, 120, (200, 400, 3), dtype=np.uint8)
+    tex_a = rng.integers(0, 255, (40, 60, 3), dtype=np.uint8)
+    tex_b = rng.integers(0, 255, (40, 60, 3), dtype=np.uint8)
+    b = np.array([230, 70, 290, 110], float)
+    imgs, dets, truth = [], [], []
+    for k in range(n):
+        t = k * 0.04
+        x = 20 + min(300 * t - 0.5 * 160 * t * t, 300 ** 2 / (2 * 160))   # stops at t = 1.9 s
+        a = np.array([round(x), 95, round(x) + 60, 135], float)
+        img = road.copy()
+        img[70:110, 230:290] = tex_b
+        img[95:135, int(a[0]):int(a[2])] = tex_a             # a is nearer: drawn over b
+        imgs.append(img)
+        if min(a[2], b[2]) - max(a[0], b[0]) > -4:
+            dets.append([np.r_[np.minimum(a[:2], b[:2]), np.maximum(a[2:], b[2:])]])
+        else:
+            dets.append([a, b])
+        truth += [(k, t, "a", *a), (k, t, "b", *b)]
+    tr = pd.DataFrame(truth, columns=["frame", "t", "vehicle_id", "x1", "y1", "x2", "y2"])
+    return imgs, dets, tr
+
+
+@pytest.mark.parametrize("template", [True, False])
+def test_template_keeps_a_car_that_stops_inside_a_merged_blob(embedder, template):
+    imgs, dets, truth = _car_stops_beside_a_standing_car()
+    prm = params.deep_merge(TRK, {"deepsort": {"split_merged": {"enabled": False},
+                                               "template": {"enabled": template}}})
+    tr = tracking.DeepSortTracker(prm, 0.04, embedder)
+    for k, (img, d) in enumerate(zip(imgs, dets)):
+        d = np.asarray(d, float)
+        tr.update(k, k * 0.04, d, np.ones(len(d)), np.array(["vehicle"] * len(d), object), img)
+    out = tr.result()
+    merged = {k for k, d in enumerate(dets) if len(d) == 1}
+    assert len(merged) > 30                     # most of the braking and the standstill
+    m = tracking.mot_metrics(out, truth)
+    if template:
+        # merged frames: each car placed from its own crop to within a pixel, flagged split
+        cols = ["x1", "y1", "x2", "y2"]
+        rows = out[out.frame.isin(merged) & out.split]
+        for tid, g in rows.groupby("track_id"):
+            err = {v: max(np.abs(r[cols].to_numpy(float) - truth[(truth.frame == r.frame) & (
+                truth.vehicle_id == v)][cols].to_numpy(float)[0]).max() for _, r in g.iterrows())
+                for v in ("a", "b")}
+            assert min(err.values()) <= 1, (tid, err)
+        assert rows.track_id.nunique() == 2 and rows.groupby("track_id").size().min() >= len(
+            merged) - 2
+        assert m["num_switches"] == 0 and m["mota"] > 0.95
+    else:
+        assert m["mota"] < 0.8          # one box for two cars over the merged frames
