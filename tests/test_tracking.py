@@ -247,16 +247,22 @@ def _two_cars_merging(n=60):
     return imgs, dets, tr
 
 
-@pytest.mark.parametrize("split", [True, False])
-def test_deepsort_splits_merged_blobs_and_keeps_ids(embedder, split):
-    imgs, dets, truth = _two_cars_merging()
+def _run_deepsort(embedder, imgs, dets, split: bool, template: bool) -> pd.DataFrame:
+    """Tracks of DeepSORT fed frame by frame (25 fps) with blob splitting and template
+    localisation on or off."""
     prm = params.deep_merge(TRK, {"deepsort": {"split_merged": {"enabled": split},
-                                               "template": {"enabled": False}}})
+                                               "template": {"enabled": template}}})
     tr = tracking.DeepSortTracker(prm, 0.04, embedder)
     for k, (img, d) in enumerate(zip(imgs, dets)):
         d = np.asarray(d, float)
         tr.update(k, k * 0.04, d, np.ones(len(d)), np.array(["vehicle"] * len(d), object), img)
-    out = tr.result()
+    return tr.result()
+
+
+@pytest.mark.parametrize("split", [True, False])
+def test_deepsort_splits_merged_blobs_and_keeps_ids(embedder, split):
+    imgs, dets, truth = _two_cars_merging()
+    out = _run_deepsort(embedder, imgs, dets, split=split, template=False)
     merged_frames = [k for k, d in enumerate(dets) if len(d) == 1]
     assert len(merged_frames) > 10
     m = tracking.mot_metrics(out, truth)
@@ -423,13 +429,7 @@ def _car_stops_beside_a_standing_car(n=80):
 @pytest.mark.parametrize("template", [True, False])
 def test_template_keeps_a_car_that_stops_inside_a_merged_blob(embedder, template):
     imgs, dets, truth = _car_stops_beside_a_standing_car()
-    prm = params.deep_merge(TRK, {"deepsort": {"split_merged": {"enabled": False},
-                                               "template": {"enabled": template}}})
-    tr = tracking.DeepSortTracker(prm, 0.04, embedder)
-    for k, (img, d) in enumerate(zip(imgs, dets)):
-        d = np.asarray(d, float)
-        tr.update(k, k * 0.04, d, np.ones(len(d)), np.array(["vehicle"] * len(d), object), img)
-    out = tr.result()
+    out = _run_deepsort(embedder, imgs, dets, split=False, template=template)
     merged = {k for k, d in enumerate(dets) if len(d) == 1}
     assert len(merged) > 30                     # most of the braking and the standstill
     m = tracking.mot_metrics(out, truth)
