@@ -812,8 +812,7 @@ class DeepSortTracker(Tracker):
         (:func:`locate_template`; ``tracking.deepsort.template``): tracks left unmatched whose
         crop is found in the foreground, and tracks matched to a box that is not the vehicle
         alone (:meth:`_clean`: a blob larger than the prediction that also covers another
-        track's prediction (grown alone, it is a vehicle coming out of hiding), a box smaller
-        than the prediction, a split part, a
+        track's prediction (grown alone, it is a vehicle coming out of hiding), a split part, a
         box cut by the frame edge while the prediction is inside the frame; a split part only
         when the crop fits the found place by ``min_gain`` better than the part). A found box that
         lies at least ``max_inside`` inside another track's lone detection is dropped: that is
@@ -846,9 +845,13 @@ class DeepSortTracker(Tracker):
                 i = int(tr.others)
                 if self._clean(boxes[i], pb, split[i], edges[i], W, H):
                     continue
-                if not split[i] and area(boxes[i]) >= cfg["min_growth"] * area(pb) \
-                        and not self._holds_another(tr, boxes[i], prior):
-                    continue        # grown alone: a vehicle coming out of hiding, not a merge
+                if not split[i] and not _cut_by_edge(boxes[i][None, :], W, H,
+                                                     max(self.edge_px, 0.0))[0] \
+                        and (area(boxes[i]) < cfg["min_growth"] * area(pb)
+                             or not self._holds_another(tr, boxes[i], prior)):
+                    # a whole box of the vehicle alone that is smaller than predicted (the
+                    # prediction's size ran ahead), or grown alone (coming out of hiding)
+                    continue
             box, r = locate_template(image, crop, pb, cfg["search"])
             if box is None or r < cfg["min_ncc"]:
                 continue
