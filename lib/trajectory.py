@@ -20,7 +20,9 @@ Reference point of a box (params ``trajectory.ref_point``)
     (:meth:`lib.camera.PinholeCamera.from_homography`: square pixels, principal point at the
     image centre, focal length from the orthogonality of the road-plane axes, or
     ``calibration.camera.K`` when given); the
-    heading is that of the raw trajectory (bottom-centre path, then the fitted path); per box,
+    heading is that of the raw trajectory (bottom-centre path, then the fitted path; of the
+    whole boxes alone where a track has split or edge-cut ones, whose footprints depend on
+    the heading); per box,
     Gauss-Newton on the footprint centre ``(X, Y)`` minimises the pixel differences between
     the cuboid's projected bounding box and the detected box on ``x1``, ``x2``, ``y2`` (and
     ``y1`` with weight ``footprint_top_weight``, 1 by default: background-subtraction boxes
@@ -30,7 +32,10 @@ Reference point of a box (params ``trajectory.ref_point``)
     ``bottom_center`` with a warning when the camera cannot be recovered. Boxes whose width or
     height differs from the fitted nominal vehicle's by more than ``box_gate`` (relative) are
     not measured (blob merged with another vehicle, cut by an occluder, or a stopped vehicle
-    fading into a background model), with a warning naming the tracks.
+    fading into a background model), nor are boxes whose size jumps away from their own
+    track's (``size_jump``, :func:`size_jumps`: a merge the nominal-size gate lets through),
+    with a warning naming the tracks. Split rows with no measured edge (``edges == 0``) carry
+    no measurement and are dropped like Kalman-only rows.
 
 Segments and kinematics
 -----------------------
@@ -355,8 +360,9 @@ def project_tracks(tracks: pd.DataFrame, calibration, params: Mapping | None = N
     -------
     DataFrame
         ``track_id, frame, t, class, matched, x_raw, y_raw, ref_point`` sorted by track and time;
-        rows dropped: unmatched (unless ``use_unmatched``), non-finite boxes (warning naming
-        the track).
+        rows dropped: unmatched and those with no measured edge (``edges == 0``: a split part
+        inside a blob, placed by its prediction alone; unless ``use_unmatched``), non-finite
+        boxes (warning naming the track).
     """
     P = section(params)
     ref = ref_point or P["ref_point"]
@@ -371,6 +377,8 @@ def project_tracks(tracks: pd.DataFrame, calibration, params: Mapping | None = N
         df["class"] = "car"
     if not P["use_unmatched"]:
         df = df[df["matched"].astype(bool)]
+        if "edges" in df:            # a split part inside a blob: no edge of it was measured
+            df = df[df["edges"].to_numpy(np.int64) != 0]
     bad = ~np.isfinite(df[["t", "x1", "y1", "x2", "y2"]].to_numpy(float)).all(axis=1)
     if bad.any():
         ids = sorted(df.loc[bad, "track_id"].unique().tolist())
@@ -402,16 +410,30 @@ def project_tracks(tracks: pd.DataFrame, calibration, params: Mapping | None = N
         if cam is not None:
             xy, ratio = _footprints(df, boxes, xy, cam, P, calibration)
             g = float(P["box_gate"])
+            jump = np.zeros(len(df), dtype=bool)
+            if P["size_jump"]["enabled"]:
+                sj = P["size_jump"]
+                jump = size_jumps(df["track_id"].to_numpy(), df["t"].to_numpy(float), boxes,
+                                  ratio, _measured_edges(df), sj["rel"], sj["window_s"],
+                                  sj["k_sigma"] * float(P["pixel_sigma_px"]))
+                if jump.any():
+                    ids = sorted(df.loc[jump, "track_id"].unique().tolist())
+                    warnings.warn(f"{int(jump.sum())} box(es) whose size jumps away from their "
+                                  f"track's (size_jump; a blob merged with another vehicle) not "
+                                  f"measured; tracks {ids[:10]}", TrajectoryWarning, stacklevel=2)
+            bad = jump.copy()
             if g > 0:
-                bad = ~((ratio > 1.0 / (1.0 + g)) & (ratio < 1.0 + g)).all(axis=1)
-                if bad.any():
-                    ids = sorted(df.loc[bad, "track_id"].unique().tolist())
-                    warnings.warn(f"{int(bad.sum())} box(es) whose width or height differs from "
+                gate = ~((ratio > 1.0 / (1.0 + g)) & (ratio < 1.0 + g)).all(axis=1)
+                if gate.any():
+                    ids = sorted(df.loc[gate, "track_id"].unique().tolist())
+                    warnings.warn(f"{int(gate.sum())} box(es) whose width or height differs from "
                                   f"the class's nominal vehicle at the fitted position by more "
                                   f"than box_gate={g:g} (merged, truncated or fading blobs) not "
                                   f"measured; tracks {ids[:10]}", TrajectoryWarning, stacklevel=2)
-                    keep = ~bad
-                    df, boxes, xy, uv = df[keep].reset_index(drop=True), boxes[keep], xy[keep], uv[keep]
+                bad |= gate
+            if bad.any():
+                keep = ~bad
+                df, boxes, xy, uv = df[keep].reset_index(drop=True), boxes[keep], xy[keep], uv[keep]
     mpp = metres_per_pixel(_h_image_to_world(calibration), uv)
     out = pd.DataFrame({
         "track_id": df["track_id"].to_numpy(np.int64),
@@ -490,6 +512,78 @@ def _measured_edges(df: pd.DataFrame) -> np.ndarray:
     return (c & np.array([1, 2, 4, 8])) > 0
 
 
+def size_jumps(track_id: np.ndarray, t: np.ndarray, boxes: np.ndarray, ratio: np.ndarray,
+               measured: np.ndarray, rel: float = 0.25, window_s: float = 1.0,
+               edge_sigma_px: float = 6.0) -> np.ndarray:
+    """Boxes whose size jumps away from their own track's: merged blobs a nominal-size gate
+    lets through.
+
+    ``ratio`` (``(N, 2)``: detected over model box width and height at the fitted position)
+    is steady along one vehicle's track whatever its real size; a blob merged with a
+    vehicle behind or beside it for a few frames makes it jump. Per track and dimension
+    (where both of its edges were measured), with ``m`` the median of ``log ratio`` over the
+    track's rows within ``window_s / 2`` either side::
+
+        |log ratio_i - m| > log(1 + max(rel, edge_sigma_px * sqrt(2) / size_i))     (1)
+
+    flags row ``i`` (``size_i`` the box's width or height, px: the edge noise of a small box
+    allows larger relative changes). Windows with fewer than 5 measured rows are not
+    judged. Raising ``rel`` or ``edge_sigma_px`` flags fewer boxes.
+
+    Returns
+    -------
+    (N,) bool array
+        True where (1) holds for width or height.
+    """
+    n = len(t)
+    out = np.zeros(n, dtype=bool)
+    if n == 0:
+        return out
+    size = np.column_stack([boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]])
+    ok_dim = np.column_stack([measured[:, 0] & measured[:, 2], measured[:, 1] & measured[:, 3]])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lr = np.log(ratio)
+    ok_dim &= np.isfinite(lr) & (size > 0)
+    starts = np.flatnonzero(np.r_[True, track_id[1:] != track_id[:-1]])
+    ends = np.r_[starts[1:], n]
+    for a, b in zip(starts, ends):
+        tt = t[a:b]
+        lo = np.searchsorted(tt, tt - window_s / 2, side="left")
+        hi = np.searchsorted(tt, tt + window_s / 2, side="right")
+        for d in range(2):
+            ok = ok_dim[a:b, d]
+            x = lr[a:b, d]
+            for i in np.flatnonzero(ok):
+                w = x[lo[i]:hi[i]][ok[lo[i]:hi[i]]]
+                if w.size < 5:
+                    continue
+                tol = np.log1p(max(rel, edge_sigma_px * np.sqrt(2.0) / size[a + i, d]))
+                if abs(x[i] - np.median(w)) > tol:
+                    out[a + i] = True
+    return out
+
+
+def _track_heading(t: np.ndarray, xy: np.ndarray, whole: np.ndarray, window_s: float
+                   ) -> np.ndarray:
+    """Footprint heading of one track. Where it has rows with an unmeasured box edge (split
+    or edge-cut boxes), the heading is :func:`heading_from_path` of the whole rows alone
+    (four measured edges; held where they moved less than 2 m within ``window_s``), carried
+    to every row by time (the nearest earlier whole row, else the next); otherwise that of
+    all rows.
+
+    A partial box fixes only some edges, so its footprint depends on the heading; were the
+    heading taken from those footprints as well, a standing vehicle's partial boxes would
+    turn it and move their own footprints by decimetres from one frame to the next (and the
+    events stage would see a vehicle rolling on after its stop). The 2 m hold keeps the
+    direction of the last clear movement: over 0.5 m the lateral noise of a far vehicle's
+    positions turns it by degrees."""
+    if whole.sum() < 2 or whole.all():
+        return heading_from_path(t, xy, window_s)
+    hw = heading_from_path(t[whole], xy[whole], window_s, min_disp_m=2.0)
+    k = np.searchsorted(t[whole], t, side="right") - 1
+    return hw[np.clip(k, 0, len(hw) - 1)]
+
+
 def _footprints(df, boxes, xy0, cam, P, calibration) -> np.ndarray:
     boxes_u = boxes.copy()
     cam_d = getattr(calibration, "camera", None)
@@ -499,6 +593,7 @@ def _footprints(df, boxes, xy0, cam, P, calibration) -> np.ndarray:
         boxes_u = np.column_stack([c1, c2])
     dims = dims_for(df["class"].to_numpy(), P["vehicle_dims"])
     meas = _measured_edges(df)
+    whole = meas.all(axis=1)
     t = df["t"].to_numpy(float)
     tid = df["track_id"].to_numpy()
     starts = np.flatnonzero(np.r_[True, tid[1:] != tid[:-1]])
@@ -507,7 +602,7 @@ def _footprints(df, boxes, xy0, cam, P, calibration) -> np.ndarray:
     for _ in range(max(1, int(P["footprint_iterations"]))):
         heading = np.empty(len(t))
         for a, b in zip(starts, ends):
-            heading[a:b] = heading_from_path(t[a:b], xy[a:b], P["heading_window_s"])
+            heading[a:b] = _track_heading(t[a:b], xy[a:b], whole[a:b], P["heading_window_s"])
         xy = fit_footprint(cam, boxes_u, heading, dims, xy0, P["footprint_top_weight"],
                            shape=P["footprint_model"], measured=meas)
     mb = cuboid_boxes(cam, xy, heading, dims, P["footprint_model"])

@@ -313,3 +313,74 @@ def test_bridge_standstills_only_where_the_vehicle_stood():
     out2 = T.bridge_standstills(xy, seg, np.full(xy.shape, 3.0))
     assert out2.tolist() == [0] * (2 * n) + [1] * n
     assert T.bridge_standstills(xy, seg, np.full(xy.shape, 3.0), max_disp_m=10).max() == 0
+
+
+def standing_car():
+    """Camera, times, tracks with ``split``/``edges`` columns (all whole boxes) and truth of a
+    car braking from 10 m/s at 4 m/s^2 that stands from 3 s to 7 s."""
+    cam, size = make_camera(60)
+    t = np.arange(0, 7, 0.04)
+    tracks, truth = braking_scene(cam, t, v0=10.0, tb=0.5, d=4.0)
+    tracks["split"], tracks["edges"] = False, 15
+    return cam, size, t, tracks, truth
+
+
+def test_split_rows_without_a_measured_edge_are_not_measured():
+    """A split part inside a blob (``edges == 0``: placed by the tracker's prediction alone)
+    carries no measurement: the trajectory stage drops it like a Kalman-only row."""
+    cam, size, t, tracks, truth = standing_car()
+    none = (t >= 5.5) & (t < 5.8)
+    tracks.loc[none, ["split", "edges"]] = [True, 0]
+    tracks.loc[none, ["x1", "x2"]] += 30.0
+    pos = T.project_tracks(tracks, calib_of(cam, size), {"ref_point": "footprint"})
+    assert len(pos) == len(tracks) - int(none.sum())
+    assert not pos["frame"].isin(tracks.loc[none, "frame"]).any()
+    err = np.hypot(*(pos.merge(truth, on="frame")[["x_raw", "y_raw"]].to_numpy()
+                     - pos.merge(truth, on="frame")[["x", "y"]].to_numpy()).T)
+    assert float(err.max()) < 0.02
+
+
+def test_partial_boxes_of_a_standing_car_keep_its_footprint():
+    """A standing car whose box is split (only x1 and y2 measured, the other edges taken from
+    the tracker's prediction, here 8-12 px off): the partial boxes keep the footprint of the
+    whole ones, because their heading comes from the whole boxes' path (taken from their own
+    footprints, the heading turned and moved them by decimetres)."""
+    cam, size, t, tracks, truth = standing_car()
+    part = (t >= 4.0) & (t < 5.0)
+    tracks.loc[part, ["split", "edges"]] = [True, 9]
+    tracks.loc[part, "x2"] += 12.0                                  # unmeasured edges
+    tracks.loc[part, "y1"] -= 8.0
+    pos = T.project_tracks(tracks, calib_of(cam, size), {"ref_point": "footprint"})
+    assert len(pos) == len(tracks)
+    pos = pos.merge(truth[["frame", "x", "y"]], on="frame")
+    at_part = pos["frame"].isin(tracks.loc[part, "frame"]).to_numpy()
+    err = np.hypot(pos.x_raw - pos.x, pos.y_raw - pos.y).to_numpy()
+    assert float(err[at_part].max()) < 0.02
+    assert float(err[~at_part].max()) < 0.02
+
+
+def test_size_jumps_flag_merged_boxes_not_noise_or_growth():
+    """A few boxes 40 % taller than their neighbours are flagged; a 20 % jump (edge noise of a
+    background-subtraction box) is not, nor a 30 % jump on a 25 px box (within its edge
+    noise), nor a slow change of the size ratio."""
+    rng = np.random.default_rng(3)
+    n = 100
+    t = np.arange(n) * 0.04
+    ratio = np.column_stack([np.full(n, 1.05), np.full(n, 0.97)]) * (1 + rng.normal(0, 0.01, (n, 2)))
+    ratio[40:43, 1] *= 1.4
+    meas = np.ones((n, 4), dtype=bool)
+    big = np.tile([0.0, 0.0, 200.0, 100.0], (n, 1))
+    flagged = T.size_jumps(np.ones(n, int), t, big, ratio, meas)
+    assert np.flatnonzero(flagged).tolist() == [40, 41, 42]
+    noisy = ratio.copy()
+    noisy[40:43, 1] = 0.97 * 1.2
+    assert not T.size_jumps(np.ones(n, int), t, big, noisy, meas).any()
+    small = np.tile([0.0, 0.0, 50.0, 25.0], (n, 1))
+    r2 = ratio.copy()
+    r2[40:43, 1] = 0.97 * 1.3
+    assert not T.size_jumps(np.ones(n, int), t, small, r2, meas).any()
+    slow = np.column_stack([np.linspace(1.0, 1.3, n), np.ones(n)])
+    assert not T.size_jumps(np.ones(n, int), t, big, slow, meas).any()
+    # a dimension with an unmeasured edge is not judged
+    meas[40:43, 1] = False
+    assert not T.size_jumps(np.ones(n, int), t, big, ratio, meas).any()
