@@ -408,20 +408,20 @@ def project_tracks(tracks: pd.DataFrame, calibration, params: Mapping | None = N
             cam = None
             used = "bottom_center"
         if cam is not None:
-            xy, ratio = _footprints(df, boxes, xy, cam, P, calibration)
+            xy, ratio, meas = _footprints(df, boxes, xy, cam, P, calibration)
             g = float(P["box_gate"])
-            jump = np.zeros(len(df), dtype=bool)
+            bad = np.zeros(len(df), dtype=bool)
             if P["size_jump"]["enabled"]:
                 sj = P["size_jump"]
                 jump = size_jumps(df["track_id"].to_numpy(), df["t"].to_numpy(float), boxes,
-                                  ratio, _measured_edges(df), sj["rel"], sj["window_s"],
+                                  ratio, meas, sj["rel"], sj["window_s"],
                                   sj["k_sigma"] * float(P["pixel_sigma_px"]))
                 if jump.any():
                     ids = sorted(df.loc[jump, "track_id"].unique().tolist())
                     warnings.warn(f"{int(jump.sum())} box(es) whose size jumps away from their "
                                   f"track's (size_jump; a blob merged with another vehicle) not "
                                   f"measured; tracks {ids[:10]}", TrajectoryWarning, stacklevel=2)
-            bad = jump.copy()
+                bad |= jump
             if g > 0:
                 gate = ~((ratio > 1.0 / (1.0 + g)) & (ratio < 1.0 + g)).all(axis=1)
                 if gate.any():
@@ -584,7 +584,10 @@ def _track_heading(t: np.ndarray, xy: np.ndarray, whole: np.ndarray, window_s: f
     return hw[np.clip(k, 0, len(hw) - 1)]
 
 
-def _footprints(df, boxes, xy0, cam, P, calibration) -> np.ndarray:
+def _footprints(df, boxes, xy0, cam, P, calibration
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Footprint centres ``(N, 2)`` (m), detected / model box size ratios ``(N, 2)`` (width,
+    height; 1 where a dimension has an unmeasured edge) and the measured-edge mask ``(N, 4)``."""
     boxes_u = boxes.copy()
     cam_d = getattr(calibration, "camera", None)
     if cam_d and any((cam_d.get("dist") or [])):
@@ -613,7 +616,7 @@ def _footprints(df, boxes, xy0, cam, P, calibration) -> np.ndarray:
     # a size is only checked where both of its edges were measured
     ratio[~(meas[:, 0] & meas[:, 2]), 0] = 1.0
     ratio[~(meas[:, 1] & meas[:, 3]), 1] = 1.0
-    return xy, ratio
+    return xy, ratio, meas
 
 
 # ----------------------------------------------------------------------------------------------

@@ -335,9 +335,8 @@ def test_split_rows_without_a_measured_edge_are_not_measured():
     pos = T.project_tracks(tracks, calib_of(cam, size), {"ref_point": "footprint"})
     assert len(pos) == len(tracks) - int(none.sum())
     assert not pos["frame"].isin(tracks.loc[none, "frame"]).any()
-    err = np.hypot(*(pos.merge(truth, on="frame")[["x_raw", "y_raw"]].to_numpy()
-                     - pos.merge(truth, on="frame")[["x", "y"]].to_numpy()).T)
-    assert float(err.max()) < 0.02
+    pos = pos.merge(truth[["frame", "x", "y"]], on="frame")
+    assert float(np.hypot(pos.x_raw - pos.x, pos.y_raw - pos.y).max()) < 0.02
 
 
 def test_partial_boxes_of_a_standing_car_keep_its_footprint():
