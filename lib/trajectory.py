@@ -35,7 +35,10 @@ Reference point of a box (params ``trajectory.ref_point``)
     fading into a background model), nor are boxes whose size jumps away from their own
     track's (``size_jump``, :func:`size_jumps`: a merge the nominal-size gate lets through),
     with a warning naming the tracks. Split rows with no measured edge (``edges == 0``) carry
-    no measurement and are dropped like Kalman-only rows.
+    no measurement and are dropped like Kalman-only rows, and so are partial boxes whose
+    measured edges fix the position along the travel direction ``partial_sigma_ratio`` times
+    worse than a whole box (:func:`partial_sigma_ratio`; e.g. only the left edge of a car
+    coming towards the camera: its along-track position would be the tracker's prediction).
 
 Segments and kinematics
 -----------------------
@@ -408,9 +411,19 @@ def project_tracks(tracks: pd.DataFrame, calibration, params: Mapping | None = N
             cam = None
             used = "bottom_center"
         if cam is not None:
-            xy, ratio, meas = _footprints(df, boxes, xy, cam, P, calibration)
+            xy, ratio, meas, along = _footprints(df, boxes, xy, cam, P, calibration)
             g = float(P["box_gate"])
             bad = np.zeros(len(df), dtype=bool)
+            pr = float(P["partial_sigma_ratio"])
+            if pr > 0:
+                weak = along > pr
+                if weak.any():
+                    ids = sorted(df.loc[weak, "track_id"].unique().tolist())
+                    warnings.warn(f"{int(weak.sum())} partial box(es) whose measured edges do not "
+                                  f"fix the position along the travel direction (partial_sigma_"
+                                  f"ratio={pr:g}) not measured; tracks {ids[:10]}",
+                                  TrajectoryWarning, stacklevel=2)
+                bad |= weak
             if P["size_jump"]["enabled"]:
                 sj = P["size_jump"]
                 jump = size_jumps(df["track_id"].to_numpy(), df["t"].to_numpy(float), boxes,
@@ -563,6 +576,52 @@ def size_jumps(track_id: np.ndarray, t: np.ndarray, boxes: np.ndarray, ratio: np
     return out
 
 
+def partial_sigma_ratio(camera: PinholeCamera, xy: np.ndarray, heading: np.ndarray,
+                        dims: np.ndarray, measured: np.ndarray, top_weight: float = 1.0,
+                        shape: str = "sedan", eps: float = 1e-3) -> np.ndarray:
+    """How much worse a partial box fixes the position along the direction of travel than a
+    whole box of the same vehicle at the same place (``(N,)``, 1 for a whole box).
+
+    With ``J`` the ``(4, 2)`` Jacobian of the projected box ``(x1, y1, x2, y2)`` with respect
+    to the footprint centre (px/m, numerical), rotated into along-track / cross-track axes
+    ``(h, n)`` (``h`` the unit heading), and ``W = diag(w * m)`` the fit's edge weights
+    ``w = (1, top_weight, 1, 1)`` times the measured-edge mask ``m``, the information matrix
+    of the footprint fit is ``A = J^T W J / sigma_px^2`` and the along-track variance, the
+    cross-track position being fitted as well, is the inverse of its Schur complement::
+
+        var_h = sigma_px^2 / (A_hh - A_hn^2 / A_nn)                                  (1)
+
+    The ratio returned is ``sqrt(var_h(m) / var_h(all four edges))``; ``inf`` where the
+    measured edges do not fix the along-track position at all (one measured edge, or edges
+    that only move across the travel direction): such a part is placed by the tracker's
+    predicted inner edges, which run ahead of a braking vehicle.
+    """
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    N = len(xy)
+    heading = np.broadcast_to(np.asarray(heading, float), (N,))
+    dims = np.broadcast_to(np.asarray(dims, float), (N, 3))
+    h = np.column_stack([np.cos(heading), np.sin(heading)])
+    n = np.column_stack([-h[:, 1], h[:, 0]])
+    b0 = cuboid_boxes(camera, xy, heading, dims, shape)
+    J = np.empty((N, 4, 2))
+    for k, d in enumerate((h, n)):
+        J[:, :, k] = (cuboid_boxes(camera, xy + eps * d, heading, dims, shape) - b0) / eps
+    w = np.array([1.0, float(top_weight), 1.0, 1.0])
+
+    def var_h(wt):
+        A = np.einsum("nik,ni,nil->nkl", J, wt, J)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            schur = A[:, 0, 0] - np.where(A[:, 1, 1] > 0, A[:, 0, 1] ** 2 / A[:, 1, 1], 0.0)
+            tol = 1e-9 * np.maximum(A[:, 0, 0], 1e-12)
+            return np.where(schur > tol, 1.0 / schur, np.inf)
+
+    v_all = var_h(np.broadcast_to(w, (N, 4)))
+    v_m = var_h(w[None, :] * np.asarray(measured, dtype=bool).reshape(N, 4))
+    with np.errstate(invalid="ignore"):
+        r = np.sqrt(v_m / v_all)
+    return np.where(np.isfinite(r), r, np.inf)
+
+
 def _track_heading(t: np.ndarray, xy: np.ndarray, whole: np.ndarray, window_s: float
                    ) -> np.ndarray:
     """Footprint heading of one track. Where it has rows with an unmeasured box edge (split
@@ -585,9 +644,10 @@ def _track_heading(t: np.ndarray, xy: np.ndarray, whole: np.ndarray, window_s: f
 
 
 def _footprints(df, boxes, xy0, cam, P, calibration
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Footprint centres ``(N, 2)`` (m), detected / model box size ratios ``(N, 2)`` (width,
-    height; 1 where a dimension has an unmeasured edge) and the measured-edge mask ``(N, 4)``."""
+    height; 1 where a dimension has an unmeasured edge), the measured-edge mask ``(N, 4)`` and
+    the along-track sigma ratio of partial boxes (:func:`partial_sigma_ratio`, ``(N,)``)."""
     boxes_u = boxes.copy()
     cam_d = getattr(calibration, "camera", None)
     if cam_d and any((cam_d.get("dist") or [])):
@@ -616,7 +676,12 @@ def _footprints(df, boxes, xy0, cam, P, calibration
     # a size is only checked where both of its edges were measured
     ratio[~(meas[:, 0] & meas[:, 2]), 0] = 1.0
     ratio[~(meas[:, 1] & meas[:, 3]), 1] = 1.0
-    return xy, ratio, meas
+    along = np.ones(len(t))
+    part = ~whole
+    if part.any():
+        along[part] = partial_sigma_ratio(cam, xy[part], heading[part], dims[part], meas[part],
+                                          P["footprint_top_weight"], P["footprint_model"])
+    return xy, ratio, meas, along
 
 
 # ----------------------------------------------------------------------------------------------

@@ -383,3 +383,57 @@ def test_size_jumps_flag_merged_boxes_not_noise_or_growth():
     # a dimension with an unmeasured edge is not judged
     meas[40:43, 1] = False
     assert not T.size_jumps(np.ones(n, int), t, big, ratio, meas).any()
+
+
+def test_partial_sigma_ratio_is_the_along_track_sd_of_the_footprint_fit():
+    """Eq. (1) against the full least-squares covariance: ``h^T (J^T W J)^-1 h`` with the
+    Jacobian taken in world x / y; a whole box gives 1, a single measured edge does not fix
+    the along-track position (inf), two edges fix it worse than four."""
+    cam, _ = make_camera(160.0)
+    xy = np.array([[-12.0, -1.75], [5.0, -1.75], [20.0, 1.75]])
+    hd = np.array([0.0, 0.0, 0.3])
+    meas = np.array([[True, True, True, True], [True, False, False, True],
+                     [True, False, False, False]])
+    r = T.partial_sigma_ratio(cam, xy, hd, CAR_DIMS, meas, top_weight=1.0)
+    assert r[0] == pytest.approx(1.0)
+    assert np.isinf(r[2])
+
+    def var_h(i, m):
+        eps = 1e-4
+        def box(p):
+            return T.cuboid_boxes(cam, p, hd[i], CAR_DIMS, "sedan")[0]
+
+        J = np.column_stack([(box(xy[i:i + 1] + eps * e) - box(xy[i:i + 1] - eps * e)) / (2 * eps)
+                             for e in (np.array([1.0, 0]), np.array([0, 1.0]))])
+        A = J.T @ np.diag(m.astype(float)) @ J
+        h = np.array([np.cos(hd[i]), np.sin(hd[i])])
+        return float(h @ np.linalg.solve(A, h))
+
+    ref = np.sqrt(var_h(1, meas[1]) / var_h(1, np.ones(4, bool)))
+    assert r[1] == pytest.approx(ref, rel=1e-3)
+    assert 1.0 < r[1] < 3.0
+
+
+def test_partial_boxes_that_do_not_fix_the_along_track_position_are_not_measured():
+    """A car coming towards the camera brakes while its box is split with only the left edge
+    measured and the others from a constant-velocity prediction (a tracker running ahead):
+    those rows are dropped, so no footprint runs ahead of the car (fitted to the measured edge
+    alone, the previous code placed them up to metres ahead)."""
+    cam, size = make_camera(160.0)
+    t = np.arange(0, 6, 0.04)
+    tracks, truth = braking_scene(cam, t, v0=10.0, tb=1.5, d=3.0, x0=-20.0)
+    ahead, _ = braking_scene(cam, t, v0=10.0, tb=99.0, x0=-20.0)
+    part = (t >= 2.0) & (t < 3.5)
+    tracks["split"], tracks["edges"] = False, 15
+    tracks.loc[part, ["split", "edges"]] = [True, 1]
+    tracks.loc[part, ["y1", "x2", "y2"]] = ahead.loc[part, ["y1", "x2", "y2"]].to_numpy()
+    calib = calib_of(cam, size)
+    with pytest.warns(T.TrajectoryWarning, match="partial_sigma_ratio"):
+        pos = T.project_tracks(tracks, calib, {"ref_point": "footprint"})
+    assert not pos["frame"].isin(tracks.loc[part, "frame"]).any()
+    assert len(pos) == len(tracks) - int(part.sum())
+    pos = pos.merge(truth[["frame", "x", "y"]], on="frame")
+    assert float(np.hypot(pos.x_raw - pos.x, pos.y_raw - pos.y).max()) < 0.02
+    kept = T.project_tracks(tracks, calib, {"ref_point": "footprint", "partial_sigma_ratio": 0})
+    kept = kept.merge(truth[["frame", "x", "y"]], on="frame")
+    assert float(np.hypot(kept.x_raw - kept.x, kept.y_raw - kept.y).max()) > 0.5
