@@ -45,7 +45,10 @@ Segments and kinematics
 A track is split where ``dt > max(gap_alpha * median(dt), gap_s)``
 (:func:`lib.smoothing.split_segments`),
 except across a gap where the vehicle stood (positions before and after agree within the
-noise, :func:`bridge_standstills`); each segment is smoothed alone. ``s`` is the cumulative path length of the
+noise, :func:`bridge_standstills`) or one no longer than ``bridge_motion.max_gap_s`` that the
+vehicle's own motion explains (the smoothed states of the two sides agree,
+:func:`bridge_motion`; a tracker that switched to another vehicle keeps its gap); each
+segment is smoothed alone. ``s`` is the cumulative path length of the
 smoothed positions (across a gap it continues by the straight-line distance between the
 segment ends: a lower bound, flagged by the ``segment`` column); ``v = |dx/dt|`` (= ds/dt of
 the smoothed path), then the second pass smooths ``v`` again with the same smoother and takes
@@ -751,11 +754,18 @@ def kinematics(positions: pd.DataFrame, params: Mapping | None = None) -> pd.Dat
             bs = P["bridge_standstill"]
             seg = bridge_standstills(xy, seg, sig_xy, bs["n_samples"], bs["k_sigma"],
                                      bs["max_disp_m"])
+        spt = sp
+        if method == "rts" and sig_xy is not None:
+            spt = {**sp, "meas_sigma_m": sig_xy}
+        bm = P["bridge_motion"]
+        if bm["enabled"] and seg.size and seg.max() > seg.min():
+            with warnings.catch_warnings():          # the final pass below reports them
+                warnings.simplefilter("ignore")
+                xs0, vv0, _, seg0 = smooth_track_sigma(t, xy, method, spt, tid, seg)
+            seg = bridge_motion(t, xs0, vv0, seg0, bm["max_gap_s"], bm["max_accel_change_ms2"],
+                                bm["speed_error_ms"], bm["pos_error_m"], bm["min_speed_ms"])
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", smoothing.SegmentSkipped)
-            spt = sp
-            if method == "rts" and sig_xy is not None:
-                spt = {**sp, "meas_sigma_m": sig_xy}
             xs, vv, aa, seg = smooth_track_sigma(t, xy, method, spt, tid, seg)
         for w in caught:
             warnings.warn(str(w.message), TrajectoryWarning, stacklevel=2)
@@ -857,6 +867,75 @@ def bridge_standstills(xy: np.ndarray, seg: np.ndarray, sigma: np.ndarray | None
         tol = k * np.sqrt((sig[b] ** 2).mean(0) / len(b) + (sig[a] ** 2).mean(0) / len(a))
         if np.all(d <= tol) and float(np.hypot(*d)) <= max_disp_m:
             keep[c_i] = False
+    out = np.zeros(len(seg), dtype=np.int64)
+    for c in cuts[keep]:
+        out[c:] += 1
+    return out
+
+
+def bridge_motion(t: np.ndarray, xs: np.ndarray, vv: np.ndarray, seg: np.ndarray,
+                  max_gap_s: float = 1.5, max_accel_change_ms2: float = 8.0,
+                  speed_error_ms: float = 5.0, pos_error_m: float = 2.0,
+                  min_speed_ms: float = 2.0) -> np.ndarray:
+    """Join segments across short gaps that the vehicle's own motion explains.
+
+    For a gap of ``dt <= max_gap_s`` between the last sample ``b`` of one segment and the
+    first sample ``a`` of the next, with ``p, v`` the smoothed positions and velocities of
+    each segment smoothed alone (m, m/s), the trapezoid rule predicts the displacement::
+
+        d = p_a - p_b - (v_a + v_b) dt / 2                                            (1)
+
+    which is exact for a constant acceleration; a change of acceleration by ``da`` within the
+    gap moves it by at most ``da dt^2 / 8`` (a step in the middle). With ``u`` the direction
+    of ``v_a + v_b`` and ``n`` its normal, the gap is bridged when::
+
+        |d . u| <= max_accel_change_ms2 dt^2 / 8 + speed_error_ms dt / 2 + pos_error_m   (2)
+        |d . n| <= pos_error_m                                                          (3)
+
+    and the vehicle does not reverse (``v_a . v_b >= 0`` where both speeds exceed
+    ``min_speed_ms``). ``speed_error_ms`` and ``pos_error_m`` allow for the smoothed end
+    states' errors (a segment end next to a merged blob). A tracker that switched to another
+    vehicle across the gap (the car behind in the same lane, one in the next lane, one
+    coming the other way) keeps its gap: (2), (3) or the reversal test fails. A bridged gap
+    is smoothed through by the motion model; the events stage's phase model is fitted to the
+    raw positions on either side. Raising the tolerances bridges more gaps, also switches.
+
+    Parameters
+    ----------
+    t : (m,) array
+        Times, s.
+    xs, vv : (m, 2) arrays
+        Positions (m) and velocities (m/s) smoothed per segment (NaN where a segment was
+        skipped: its gaps are kept).
+    seg : (m,) int array
+        Segment index of each sample (consecutive integers).
+
+    Returns
+    -------
+    (m,) int64 array
+        Renumbered segments (0, 1, ... in order).
+    """
+    seg = np.asarray(seg, dtype=np.int64)
+    if seg.size == 0 or seg.max() == seg.min():
+        return seg
+    cuts = np.flatnonzero(np.diff(seg) != 0) + 1
+    keep = np.ones(len(cuts), dtype=bool)
+    for i, c in enumerate(cuts):
+        dt = float(t[c] - t[c - 1])
+        pb, pa, vb, va = xs[c - 1], xs[c], vv[c - 1], vv[c]
+        if dt > max_gap_s or not np.isfinite(np.r_[pb, pa, vb, va]).all():
+            continue
+        if min(np.hypot(*vb), np.hypot(*va)) > min_speed_ms and float(vb @ va) < 0:
+            continue
+        w = va + vb
+        nw = float(np.hypot(*w))
+        u = w / nw if nw > 1e-6 else np.array([1.0, 0.0])
+        d = pa - pb - 0.5 * (va + vb) * dt
+        along = abs(float(d @ u))
+        cross = abs(float(d[1] * u[0] - d[0] * u[1]))
+        if along <= max_accel_change_ms2 * dt ** 2 / 8 + speed_error_ms * dt / 2 + pos_error_m \
+                and cross <= pos_error_m:
+            keep[i] = False
     out = np.zeros(len(seg), dtype=np.int64)
     for c in cuts[keep]:
         out[c:] += 1

@@ -437,3 +437,55 @@ def test_partial_boxes_that_do_not_fix_the_along_track_position_are_not_measured
     kept = T.project_tracks(tracks, calib, {"ref_point": "footprint", "partial_sigma_ratio": 0})
     kept = kept.merge(truth[["frame", "x", "y"]], on="frame")
     assert float(np.hypot(kept.x_raw - kept.x, kept.y_raw - kept.y).max()) > 0.5
+
+
+def test_a_short_miss_while_braking_is_bridged_not_split():
+    """0.8 s without a measured box while the car brakes (a blob merged with the car ahead,
+    dropped by box_gate) is longer than gap_s, but the car's own motion explains it
+    (bridge_motion): the track stays one segment and the smoother carries the speed through
+    the miss; without bridge_motion it splits, and a 2 s miss (> max_gap_s) splits."""
+    cam, size = make_camera(45)
+    t = np.arange(0, 7, 0.04)
+    tracks, truth = braking_scene(cam, t, v0=12.0, tb=1.5, d=3.0)
+    miss = (t > 2.4) & (t < 3.2)
+    cal = calib_of(cam, size)
+    kin = T.build_kinematics(tracks[~miss], cal, {})
+    assert kin["segment"].nunique() == 1
+    k = kin.merge(truth[["frame", "v"]], on="frame", suffixes=("", "_true"))
+    around = (k.t > 2.0) & (k.t < 3.6)
+    assert float(np.abs(k.v - k.v_true)[around].max()) < 0.3
+    off = {"bridge_motion": {"enabled": False}}
+    assert T.build_kinematics(tracks[~miss], cal, off)["segment"].nunique() == 2
+    long = (t > 2.4) & (t < 4.4)
+    assert T.build_kinematics(tracks[~long], cal, {})["segment"].nunique() == 2
+
+
+@pytest.mark.parametrize("other", ["next_lane", "oncoming", "behind"])
+def test_a_gap_where_the_tracker_switched_vehicles_is_kept(other):
+    """The track follows one car, misses 1 s, then continues on another vehicle: one in the
+    next lane at the same speed (3.5 m across), one coming the other way, or the car 15 m
+    behind in the same lane. The motion does not explain the gap (eqs. 2-3 or the reversal
+    test of bridge_motion), so the track stays split there."""
+    t = np.arange(0, 6, 0.04)
+    x = -30 + 10.0 * t
+    y = np.full_like(t, -1.75)
+    vx = np.full_like(t, 10.0)
+    after = t >= 3.0
+    if other == "next_lane":
+        y[after] = 1.75
+    elif other == "oncoming":
+        x[after] = 40 - 10.0 * (t[after] - 3.0)
+        vx[after] = -10.0
+    else:
+        x[after] -= 15.0
+    xs = np.column_stack([x, y])
+    vv = np.column_stack([vx, np.zeros_like(t)])
+    miss = (t > 2.0) & (t < 3.0)
+    keep = ~miss
+    seg = (t[keep] >= 3.0).astype(np.int64)
+    out = T.bridge_motion(t[keep], xs[keep], vv[keep], seg)
+    assert out.max() == 1
+    same = np.column_stack([-30 + 10.0 * t, np.full_like(t, -1.75)])
+    assert T.bridge_motion(t[keep], same[keep], np.column_stack([np.full_like(t, 10.0),
+                                                                  np.zeros_like(t)])[keep],
+                           seg).max() == 0
