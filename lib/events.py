@@ -490,15 +490,18 @@ def _standstill_check(prob: dict, t_stop: float, prm) -> tuple[str, str] | None:
     return None
 
 
-def _consistency_check(row: Mapping, q: Mapping, prm) -> tuple[str, str] | None:
+def _consistency_check(row: Mapping, q: Mapping, prm, decel: float) -> tuple[str, str] | None:
     """The model's limits must agree with the threshold limits of the smoothed series to
     within ``phase.max_shift_s`` (or a third of the braking phase): a model far from them fits
-    a different manoeuvre (two vehicles in one track, a window cut by a gap)."""
+    a different manoeuvre (two vehicles in one track, a window cut by a gap). The smoothed
+    speed's crossing of ``v_stop_ms`` is carried to the standstill with the model's own
+    plateau deceleration ``decel`` (m/s^2): ``t_stop_s + v_stop_ms / decel`` (the threshold
+    figure, the median deceleration between 80 % and 20 % of the track's top speed, is
+    near 0 when a speed spike elsewhere in the track sets that top speed)."""
     ph = prm["phase"]
     d0 = float(row["t_stop_s"]) - float(row["t_onset_s"])
     tol = max(float(ph["max_shift_s"]), d0 / 3)
-    t_stop0 = float(row["t_stop_s"]) + float(prm["v_stop_ms"]) / max(
-        float(row.get("developed_decel_ms2") or 3.0), 0.5)
+    t_stop0 = float(row["t_stop_s"]) + float(prm["v_stop_ms"]) / max(float(decel), 0.5)
     for name, a, b in (("onset", q["t_onset_s"], row["t_onset_s"]), ("stop", q["t_stop_s"], t_stop0)):
         if not abs(float(a) - float(b)) <= tol:
             return ("fit", f"phase model {name} {float(a):.2f} s is {float(a) - float(b):+.2f} s "
@@ -539,7 +542,8 @@ def _fit_limits(g, row, w0, i_stop, prm, sigma, noise=None) -> tuple[str, str] |
     if not f.ok:
         return ("fit", f"phase model: {f.message}")
     q = f.quantities()
-    fail = _standstill_check(prob, q["t_stop_s"], prm) or _consistency_check(row, q, prm)
+    fail = _standstill_check(prob, q["t_stop_s"], prm) or \
+        _consistency_check(row, q, prm, float(f.theta[4]))
     if fail:
         return fail
     apply_phase(row, prob, q, f.sd, {
@@ -566,8 +570,9 @@ def _pooled_limits(items: list, prm: Mapping) -> None:
             it["fails"].append(("fit", f"phase model: {pr.message}"))
             continue
         q, sd, pk = phase.posterior(pr, w)
+        dev = float(sum(p * x[4] for p, x in zip(pk, pr.theta)))
         fail = _standstill_check(it["prob"], q["t_stop_s"], prm) or \
-            _consistency_check(it["row"], q, prm)
+            _consistency_check(it["row"], q, prm, dev)
         if fail:
             it["fails"].append(fail)
             continue
@@ -575,7 +580,7 @@ def _pooled_limits(items: list, prm: Mapping) -> None:
         th = pr.theta[kb]
         res = (phase.evaluate(it["prob"]["t"], th)[0] - it["prob"]["s"])
         apply_phase(it["row"], it["prob"], q, sd, {
-            "developed_decel_ms2": float(sum(p * x[4] for p, x in zip(pk, pr.theta))),
+            "developed_decel_ms2": dev,
             "phase_model": "pooled", "build_up_s": float(sum(p * g[0] for p, g in
                                                              zip(pk, pr.grid))),
             "release_s": float(sum(p * g[1] for p, g in zip(pk, pr.grid))),

@@ -232,3 +232,20 @@ def test_match_events_to_truth():
                           {"id": "v03", "source": "braking_study", "decel_ms2": 3.05}]}
     assert list(E.generated_braking_sample(scene)) == [2.7, 3.05]
     assert list(E.generated_braking_table(scene).vehicle_id) == ["v01", "v03"]
+
+
+def test_a_speed_spike_elsewhere_in_the_track_does_not_reject_a_clean_stop():
+    """A merge artefact long before the braking (smoothed speed 40 m/s for 0.2 s in an earlier
+    segment) sets the track's top speed, so the threshold figure of the developed deceleration
+    (median -a between 80 % and 20 % of it) is about 0; the model-vs-smoothed consistency
+    check carries the smoothed stop with the model's own deceleration and keeps the stop
+    (with the threshold figure it put the smoothed stop 2 s late and rejected it as fit)."""
+    k = make_track(1, 0.0, 14.0, v0=12.0, decel=3.0, t_brake=5.0, rng=np.random.default_rng(4))
+    spike = (k.t >= 0.4) & (k.t < 0.6)
+    k.loc[spike, "v"] = 40.0
+    k.loc[k.t >= 1.0, "segment"] = 1
+    ev, rj = E.detect_events(k, PRM)
+    assert len(ev) == 1, rj.to_dict("records")
+    t_stop = 5.0 + 0.3 + (12.0 - 0.5 * 3.0 * 0.3) / 3.0
+    assert abs(float(ev.t_stop_s.iloc[0]) - t_stop) < 0.05
+    assert abs(float(ev.developed_decel_ms2.iloc[0]) - 3.0) < 0.1
