@@ -42,7 +42,9 @@ Reference point of a box (params ``trajectory.ref_point``)
 
 Segments and kinematics
 -----------------------
-A track is split where ``dt > max(gap_alpha * median(dt), gap_s)``
+Before smoothing, a track that starts shortly after another ends, where that vehicle's motion
+leads and with no other candidate, is joined to it (:func:`link_tracks`, ``link_tracks``: a
+vehicle the tracker lost for a few frames and started again under a new id). A track is split where ``dt > max(gap_alpha * median(dt), gap_s)``
 (:func:`lib.smoothing.split_segments`),
 except across a gap where the vehicle stood (positions before and after agree within the
 noise, :func:`bridge_standstills`) or one no longer than ``bridge_motion.max_gap_s`` that the
@@ -758,11 +760,21 @@ def kinematics(positions: pd.DataFrame, params: Mapping | None = None) -> pd.Dat
         if method == "rts" and sig_xy is not None:
             spt = {**sp, "meas_sigma_m": sig_xy}
         bm = P["bridge_motion"]
-        if bm["enabled"] and seg.size and seg.max() > seg.min():
+        cuts = np.flatnonzero(np.diff(seg) != 0) + 1 if seg.size else np.zeros(0, int)
+        near = cuts[(t[cuts] - t[cuts - 1]) <= bm["max_gap_s"]] if cuts.size else cuts
+        if bm["enabled"] and near.size:
+            # only the segments on either side of a gap bm may bridge are smoothed alone
+            need = np.isin(seg, np.unique(np.r_[seg[near - 1], seg[near]]))
+            xs0 = np.full(xy.shape, np.nan)
+            vv0 = xs0.copy()
+            sp_need = spt
+            if method == "rts" and np.ndim(spt["meas_sigma_m"]) > 0:
+                sp_need = {**spt, "meas_sigma_m": np.asarray(spt["meas_sigma_m"])[need]}
             with warnings.catch_warnings():          # the final pass below reports them
                 warnings.simplefilter("ignore")
-                xs0, vv0, _, seg0 = smooth_track_sigma(t, xy, method, spt, tid, seg)
-            seg = bridge_motion(t, xs0, vv0, seg0, bm["max_gap_s"], bm["max_accel_change_ms2"],
+                xs0[need], vv0[need], _, _ = smooth_track_sigma(t[need], xy[need], method,
+                                                                sp_need, tid, seg[need])
+            seg = bridge_motion(t, xs0, vv0, seg, bm["max_gap_s"], bm["max_accel_change_ms2"],
                                 bm["speed_error_ms"], bm["pos_error_m"], bm["min_speed_ms"])
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", smoothing.SegmentSkipped)
@@ -942,6 +954,90 @@ def bridge_motion(t: np.ndarray, xs: np.ndarray, vv: np.ndarray, seg: np.ndarray
     return out
 
 
+def _line_state(t: np.ndarray, xy: np.ndarray, at: float) -> tuple[np.ndarray, np.ndarray]:
+    """Position at time ``at`` and velocity of a least-squares straight line through
+    ``xy (n, 2)`` over ``t`` (m, m/s)."""
+    A = np.column_stack([np.ones_like(t), t - at])
+    coef, *_ = np.linalg.lstsq(A, xy, rcond=None)
+    return coef[0], coef[1]
+
+
+def link_tracks(positions: pd.DataFrame, max_gap_s: float = 1.5, window_s: float = 1.0,
+                max_accel_change_ms2: float = 8.0, speed_error_ms: float = 5.0,
+                pos_error_m: float = 2.0, min_speed_ms: float = 2.0,
+                min_samples: int = 5) -> tuple[pd.DataFrame, list[tuple[int, int]]]:
+    """Join a track that ends to one that starts shortly after where the first vehicle's
+    motion leads (a tracker that lost a vehicle for a few frames and started it again under a
+    new id).
+
+    Each track's end and start states are the position and velocity of a straight line
+    fitted to its raw positions over its last / first ``window_s`` (at least
+    ``min_samples``). A track ``A`` that ends at ``t_A`` and a track ``B`` that starts at
+    ``t_B`` with ``0 < t_B - t_A <= max_gap_s`` are candidates when the gap passes the test of
+    :func:`bridge_motion` (eqs. 1-3, the same tolerances) with ``A``'s end and ``B``'s start
+    states. A pair is joined only when each is the other's only candidate (two vehicles
+    close together leave it to the tracker); chains ``A -> B -> C`` become one track. The
+    joined track takes the id of its first track; the kinematics stage then treats the gap
+    like any other (:func:`bridge_motion` on the smoothed states, else a segment break).
+
+    Returns
+    -------
+    (DataFrame, list of (int, int))
+        The positions with joined tracks renumbered (sorted by track and time) and the
+        joined ``(first, second)`` track ids.
+    """
+    if len(positions) == 0 or max_gap_s <= 0:
+        return positions, []
+    ends, starts = {}, {}
+    for tid, g in positions.groupby("track_id", sort=True):
+        t = g["t"].to_numpy(float)
+        xy = g[["x_raw", "y_raw"]].to_numpy(float)
+        ok = np.isfinite(xy).all(axis=1)
+        t, xy = t[ok], xy[ok]
+        if len(t) < min_samples:
+            continue
+        e = t >= t[-1] - window_s
+        if e.sum() < min_samples:
+            e = np.arange(len(t)) >= len(t) - min_samples
+        b = t <= t[0] + window_s
+        if b.sum() < min_samples:
+            b = np.arange(len(t)) < min_samples
+        ends[tid] = (float(t[-1]),) + _line_state(t[e], xy[e], float(t[-1]))
+        starts[tid] = (float(t[0]),) + _line_state(t[b], xy[b], float(t[0]))
+    cand: dict = {}
+    back: dict = {}
+    for a, (ta, pa, va) in ends.items():
+        for b, (tb, pb, vb) in starts.items():
+            dt = tb - ta
+            if a == b or not 0 < dt <= max_gap_s:
+                continue
+            tt = np.array([ta, tb])
+            seg = bridge_motion(tt, np.vstack([pa, pb]), np.vstack([va, vb]),
+                                np.array([0, 1]), max_gap_s, max_accel_change_ms2,
+                                speed_error_ms, pos_error_m, min_speed_ms)
+            if seg[1] == 0:
+                cand.setdefault(a, []).append(b)
+                back.setdefault(b, []).append(a)
+    pairs = sorted((a, bs[0]) for a, bs in cand.items()
+                   if len(bs) == 1 and len(back.get(bs[0], [])) == 1)
+    if not pairs:
+        return positions, []
+    root = {}
+    for a, b in pairs:
+        root[b] = root.get(a, a)
+    # resolve chains (a -> b -> c): follow roots until fixed
+    for b in list(root):
+        r = root[b]
+        while r in root:
+            r = root[r]
+        root[b] = r
+    out = positions.copy()
+    tid = out["track_id"].to_numpy()
+    out["track_id"] = np.array([root.get(x, x) for x in tid], dtype=tid.dtype)
+    out = out.sort_values(["track_id", "t"], kind="stable").reset_index(drop=True)
+    return out, [(int(a), int(b)) for a, b in pairs]
+
+
 def smooth_track_sigma(t, xy, method, sp, tid, seg):
     """:func:`lib.smoothing.smooth_track`, slicing a per-sample ``meas_sigma_m`` array per
     segment (RTS with distance-dependent measurement noise)."""
@@ -989,7 +1085,17 @@ def build_kinematics(tracks: pd.DataFrame, calibration, params: Mapping | None =
         Kinematics contract table (:data:`KINEMATICS_COLUMNS`), SI units.
     """
     P = section(params)
-    return kinematics(project_tracks(tracks, calibration, P), P)
+    pos = project_tracks(tracks, calibration, P)
+    lk = P["link_tracks"]
+    if lk["enabled"]:
+        bm = P["bridge_motion"]
+        pos, pairs = link_tracks(pos, lk["max_gap_s"], lk["window_s"],
+                                 bm["max_accel_change_ms2"], bm["speed_error_ms"],
+                                 bm["pos_error_m"], bm["min_speed_ms"])
+        if pairs:
+            warnings.warn(f"{len(pairs)} track(s) joined to the track they continue "
+                          f"(link_tracks): {pairs[:10]}", TrajectoryWarning, stacklevel=2)
+    return kinematics(pos, P)
 
 
 def with_smoother(params: Mapping | None, method: str, values: Mapping | None = None) -> dict:

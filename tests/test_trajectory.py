@@ -489,3 +489,27 @@ def test_a_gap_where_the_tracker_switched_vehicles_is_kept(other):
     assert T.bridge_motion(t[keep], same[keep], np.column_stack([np.full_like(t, 10.0),
                                                                   np.zeros_like(t)])[keep],
                            seg).max() == 0
+
+
+def _pos(tid, t, x, y):
+    return pd.DataFrame({"track_id": tid, "frame": np.round(t / 0.04).astype(int), "t": t,
+                         "x_raw": x, "y_raw": y, "matched": True})
+
+
+def test_link_tracks_joins_a_restarted_track_and_nothing_else():
+    """A car braking at 3 m/s^2 is lost for 0.4 s and started again under id 2: joined to
+    id 1. A car in the next lane (id 3) and an oncoming one (id 4) that start at the same
+    time are not candidates; with a second plausible continuation (id 5, 1 m behind id 2)
+    the tracker's ids are left alone."""
+    t = np.arange(0, 6, 0.04)
+    x = -30 + 12.0 * t - 1.5 * t ** 2
+    a, b = t < 3.0, t >= 3.4
+    pos = pd.concat([_pos(1, t[a], x[a], -1.75), _pos(2, t[b], x[b], -1.75),
+                     _pos(3, t[b], x[b], 1.75), _pos(4, t[b], 20 - 12.0 * (t[b] - 3.4), 1.75)],
+                    ignore_index=True)
+    out, pairs = T.link_tracks(pos)
+    assert pairs == [(1, 2)]
+    assert sorted(out.track_id.unique()) == [1, 3, 4]
+    assert (out[out.track_id == 1].t.diff().dropna() > 0).all()
+    amb = pd.concat([pos, _pos(5, t[b], x[b] - 1.0, -1.75)], ignore_index=True)
+    assert T.link_tracks(amb)[1] == []
