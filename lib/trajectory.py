@@ -760,7 +760,7 @@ def kinematics(positions: pd.DataFrame, params: Mapping | None = None) -> pd.Dat
         if method == "rts" and sig_xy is not None:
             spt = {**sp, "meas_sigma_m": sig_xy}
         bm = P["bridge_motion"]
-        cuts = np.flatnonzero(np.diff(seg) != 0) + 1 if seg.size else np.zeros(0, int)
+        cuts = _cuts(seg)
         near = cuts[(t[cuts] - t[cuts - 1]) <= bm["max_gap_s"]] if cuts.size else cuts
         if bm["enabled"] and near.size:
             # only the segments on either side of a gap bm may bridge are smoothed alone
@@ -862,11 +862,10 @@ def bridge_standstills(xy: np.ndarray, seg: np.ndarray, sigma: np.ndarray | None
     (m,) int64 array
         Renumbered segments (0, 1, ... in order).
     """
-    seg = np.asarray(seg, dtype=np.int64)
-    if seg.size == 0 or seg.max() == seg.min():
-        return seg
+    cuts = _cuts(seg)                                     # first sample after each gap
+    if not cuts.size:
+        return _renumber(len(seg), cuts)
     sig = np.full(xy.shape, 0.05) if sigma is None else np.asarray(sigma, float)
-    cuts = np.flatnonzero(np.diff(seg) != 0) + 1          # first sample after each gap
     keep = np.ones(len(cuts), dtype=bool)
     for c_i, c in enumerate(cuts):
         lo = cuts[c_i - 1] if c_i > 0 else 0
@@ -879,8 +878,19 @@ def bridge_standstills(xy: np.ndarray, seg: np.ndarray, sigma: np.ndarray | None
         tol = k * np.sqrt((sig[b] ** 2).mean(0) / len(b) + (sig[a] ** 2).mean(0) / len(a))
         if np.all(d <= tol) and float(np.hypot(*d)) <= max_disp_m:
             keep[c_i] = False
-    out = np.zeros(len(seg), dtype=np.int64)
-    for c in cuts[keep]:
+    return _renumber(len(seg), cuts[keep])
+
+
+def _cuts(seg: np.ndarray) -> np.ndarray:
+    """Index of the first sample after each segment change of ``seg``."""
+    seg = np.asarray(seg, dtype=np.int64)
+    return np.flatnonzero(np.diff(seg) != 0) + 1 if seg.size else np.zeros(0, dtype=np.int64)
+
+
+def _renumber(n: int, cuts: np.ndarray) -> np.ndarray:
+    """Segments 0, 1, ... of ``n`` samples that change at ``cuts``."""
+    out = np.zeros(n, dtype=np.int64)
+    for c in cuts:
         out[c:] += 1
     return out
 
@@ -927,10 +937,7 @@ def bridge_motion(t: np.ndarray, xs: np.ndarray, vv: np.ndarray, seg: np.ndarray
     (m,) int64 array
         Renumbered segments (0, 1, ... in order).
     """
-    seg = np.asarray(seg, dtype=np.int64)
-    if seg.size == 0 or seg.max() == seg.min():
-        return seg
-    cuts = np.flatnonzero(np.diff(seg) != 0) + 1
+    cuts = _cuts(seg)
     keep = np.ones(len(cuts), dtype=bool)
     for i, c in enumerate(cuts):
         dt = float(t[c] - t[c - 1])
@@ -948,10 +955,7 @@ def bridge_motion(t: np.ndarray, xs: np.ndarray, vv: np.ndarray, seg: np.ndarray
         if along <= max_accel_change_ms2 * dt ** 2 / 8 + speed_error_ms * dt / 2 + pos_error_m \
                 and cross <= pos_error_m:
             keep[i] = False
-    out = np.zeros(len(seg), dtype=np.int64)
-    for c in cuts[keep]:
-        out[c:] += 1
-    return out
+    return _renumber(len(seg), cuts[keep])
 
 
 def _line_state(t: np.ndarray, xy: np.ndarray, at: float) -> tuple[np.ndarray, np.ndarray]:
