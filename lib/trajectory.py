@@ -422,32 +422,22 @@ def project_tracks(tracks: pd.DataFrame, calibration, params: Mapping | None = N
             pr = float(P["partial_sigma_ratio"])
             if pr > 0:
                 weak = along > pr
-                if weak.any():
-                    ids = sorted(df.loc[weak, "track_id"].unique().tolist())
-                    warnings.warn(f"{int(weak.sum())} partial box(es) whose measured edges do not "
-                                  f"fix the position along the travel direction (partial_sigma_"
-                                  f"ratio={pr:g}) not measured; tracks {ids[:10]}",
-                                  TrajectoryWarning, stacklevel=2)
+                _warn_dropped(df, weak, "partial box(es) whose measured edges do not fix the "
+                              f"position along the travel direction (partial_sigma_ratio={pr:g})")
                 bad |= weak
             if P["size_jump"]["enabled"]:
                 sj = P["size_jump"]
                 jump = size_jumps(df["track_id"].to_numpy(), df["t"].to_numpy(float), boxes,
                                   ratio, meas, sj["rel"], sj["window_s"],
                                   sj["k_sigma"] * float(P["pixel_sigma_px"]))
-                if jump.any():
-                    ids = sorted(df.loc[jump, "track_id"].unique().tolist())
-                    warnings.warn(f"{int(jump.sum())} box(es) whose size jumps away from their "
-                                  f"track's (size_jump; a blob merged with another vehicle) not "
-                                  f"measured; tracks {ids[:10]}", TrajectoryWarning, stacklevel=2)
+                _warn_dropped(df, jump, "box(es) whose size jumps away from their track's "
+                              "(size_jump; a blob merged with another vehicle)")
                 bad |= jump
             if g > 0:
                 gate = ~((ratio > 1.0 / (1.0 + g)) & (ratio < 1.0 + g)).all(axis=1)
-                if gate.any():
-                    ids = sorted(df.loc[gate, "track_id"].unique().tolist())
-                    warnings.warn(f"{int(gate.sum())} box(es) whose width or height differs from "
-                                  f"the class's nominal vehicle at the fitted position by more "
-                                  f"than box_gate={g:g} (merged, truncated or fading blobs) not "
-                                  f"measured; tracks {ids[:10]}", TrajectoryWarning, stacklevel=2)
+                _warn_dropped(df, gate, "box(es) whose width or height differs from the "
+                              "class's nominal vehicle at the fitted position by more than "
+                              f"box_gate={g:g} (merged, truncated or fading blobs)")
                 bad |= gate
             if bad.any():
                 keep = ~bad
@@ -466,6 +456,14 @@ def project_tracks(tracks: pd.DataFrame, calibration, params: Mapping | None = N
     })
     out["ref_point"] = used
     return out
+
+
+def _warn_dropped(df: pd.DataFrame, mask: np.ndarray, what: str) -> None:
+    """Warn that the ``mask`` rows of ``df`` (``what``) are not measured, naming their tracks."""
+    if mask.any():
+        ids = sorted(df.loc[mask, "track_id"].unique().tolist())
+        warnings.warn(f"{int(mask.sum())} {what} not measured; tracks {ids[:10]}",
+                      TrajectoryWarning, stacklevel=3)
 
 
 def metres_per_pixel(H_image_to_world: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -938,24 +936,31 @@ def bridge_motion(t: np.ndarray, xs: np.ndarray, vv: np.ndarray, seg: np.ndarray
         Renumbered segments (0, 1, ... in order).
     """
     cuts = _cuts(seg)
+    tol = (max_accel_change_ms2, speed_error_ms, pos_error_m, min_speed_ms)
     keep = np.ones(len(cuts), dtype=bool)
     for i, c in enumerate(cuts):
         dt = float(t[c] - t[c - 1])
-        pb, pa, vb, va = xs[c - 1], xs[c], vv[c - 1], vv[c]
-        if dt > max_gap_s or not np.isfinite(np.r_[pb, pa, vb, va]).all():
-            continue
-        if min(np.hypot(*vb), np.hypot(*va)) > min_speed_ms and float(vb @ va) < 0:
-            continue
-        w = va + vb
-        nw = float(np.hypot(*w))
-        u = w / nw if nw > 1e-6 else np.array([1.0, 0.0])
-        d = pa - pb - 0.5 * (va + vb) * dt
-        along = abs(float(d @ u))
-        cross = abs(float(d[1] * u[0] - d[0] * u[1]))
-        if along <= max_accel_change_ms2 * dt ** 2 / 8 + speed_error_ms * dt / 2 + pos_error_m \
-                and cross <= pos_error_m:
-            keep[i] = False
+        keep[i] = not (dt <= max_gap_s and
+                       _motion_explains(dt, xs[c - 1], xs[c], vv[c - 1], vv[c], *tol))
     return _renumber(len(seg), cuts[keep])
+
+
+def _motion_explains(dt: float, pb, pa, vb, va, max_accel_change_ms2: float,
+                     speed_error_ms: float, pos_error_m: float, min_speed_ms: float) -> bool:
+    """Eqs. (1)-(3) and the reversal test of :func:`bridge_motion` for one gap of ``dt`` s
+    from state ``(pb, vb)`` to ``(pa, va)`` (m, m/s; False when any is not finite)."""
+    if not np.isfinite(np.r_[pb, pa, vb, va]).all():
+        return False
+    if min(np.hypot(*vb), np.hypot(*va)) > min_speed_ms and float(vb @ va) < 0:
+        return False
+    w = va + vb
+    nw = float(np.hypot(*w))
+    u = w / nw if nw > 1e-6 else np.array([1.0, 0.0])
+    d = pa - pb - 0.5 * (va + vb) * dt
+    along = abs(float(d @ u))
+    cross = abs(float(d[1] * u[0] - d[0] * u[1]))
+    return along <= max_accel_change_ms2 * dt ** 2 / 8 + speed_error_ms * dt / 2 + pos_error_m \
+        and cross <= pos_error_m
 
 
 def _line_state(t: np.ndarray, xy: np.ndarray, at: float) -> tuple[np.ndarray, np.ndarray]:
@@ -1008,18 +1013,13 @@ def link_tracks(positions: pd.DataFrame, max_gap_s: float = 1.5, window_s: float
             b = np.arange(len(t)) < min_samples
         ends[tid] = (float(t[-1]),) + _line_state(t[e], xy[e], float(t[-1]))
         starts[tid] = (float(t[0]),) + _line_state(t[b], xy[b], float(t[0]))
+    tol = (max_accel_change_ms2, speed_error_ms, pos_error_m, min_speed_ms)
     cand: dict = {}
     back: dict = {}
     for a, (ta, pa, va) in ends.items():
         for b, (tb, pb, vb) in starts.items():
             dt = tb - ta
-            if a == b or not 0 < dt <= max_gap_s:
-                continue
-            tt = np.array([ta, tb])
-            seg = bridge_motion(tt, np.vstack([pa, pb]), np.vstack([va, vb]),
-                                np.array([0, 1]), max_gap_s, max_accel_change_ms2,
-                                speed_error_ms, pos_error_m, min_speed_ms)
-            if seg[1] == 0:
+            if a != b and 0 < dt <= max_gap_s and _motion_explains(dt, pa, pb, va, vb, *tol):
                 cand.setdefault(a, []).append(b)
                 back.setdefault(b, []).append(a)
     pairs = sorted((a, bs[0]) for a, bs in cand.items()
