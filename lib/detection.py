@@ -501,12 +501,41 @@ class Mog2Detector(Detector):
         return out
 
     def _detect_raw(self, image):
-        import cv2
-
         fg, s = self.foreground(image)
         if self.n_seen <= int(self.m["warmup_frames"]):
             self.last_mask = np.zeros_like(fg)
             return Detections.empty()
+        b, f = self.boxes_from_mask(fg, s)
+        return Detections(b, f.astype(np.float64), np.full(len(f), MOG2_CLASS, dtype=object))
+
+    def boxes_from_mask(self, fg: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Vehicle boxes from a binary foreground mask in two passes.
+
+        Pass 1 (``large``) cleans the mask with coarse morphology and keeps blobs of at least
+        ``large.min_area_px``; pass 2 (``small``) blanks those boxes (with
+        ``small.exclusion_margin_px``) and keeps the remaining blobs of at least
+        ``small.min_area_px`` after finer morphology, whatever their size: a ragged blob
+        (a light car on a light road, ~40 x 14 px at processing size) that the coarse
+        opening shrinks below ``large.min_area_px`` is still a vehicle (an upper limit on
+        pass 2 dropped it in both passes).
+
+        Parameters
+        ----------
+        fg : (h, w) uint8 array
+            Foreground mask (0 / 255) at processing size.
+        s : float
+            Processing scale (processing px per frame px); areas and kernels in the params
+            are frame px.
+
+        Returns
+        -------
+        boxes : (N, 4) array
+            ``x1, y1, x2, y2`` in frame px.
+        fill : (N,) array
+            Foreground fraction of each box (1), the mog2 score.
+        """
+        import cv2
+
         s2 = s * s
         large = self.m["large"]
         mask_l = self._morph(fg, large, s)
@@ -524,7 +553,6 @@ class Mog2Detector(Detector):
                 rest[max(0, y1 - pad):y2 + pad, max(0, x1 - pad):x2 + pad] = 0
             mask_s = self._morph(rest, small, s)
             boxes_s, fill_s = _components(mask_s, float(small["min_area_px"]) * s2,
-                                          float(large["min_area_px"]) * s2,
                                           min_side=side)
             boxes.append(boxes_s)
             fills.append(fill_s)
@@ -535,7 +563,7 @@ class Mog2Detector(Detector):
         frac = float(self.m["merge_contained"])
         if frac > 0 and len(b) > 1:
             b, f = merge_contained(b, f, frac)
-        return Detections(b, f.astype(np.float64), np.full(len(f), MOG2_CLASS, dtype=object))
+        return b, f
 
 
 # ---------------------------------------------------------------------------------------------

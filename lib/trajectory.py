@@ -971,6 +971,55 @@ def _line_state(t: np.ndarray, xy: np.ndarray, at: float) -> tuple[np.ndarray, n
     return coef[0], coef[1]
 
 
+def _end_states(t: np.ndarray, xy: np.ndarray, window_s: float, min_samples: int):
+    """Start and end states ``(t, position, velocity)`` of one track or segment: straight
+    lines fitted to its raw positions over its first / last ``window_s`` (at least
+    ``min_samples``; None when it has fewer finite samples)."""
+    ok = np.isfinite(xy).all(axis=1)
+    t, xy = t[ok], xy[ok]
+    if len(t) < min_samples:
+        return None
+    e = t >= t[-1] - window_s
+    if e.sum() < min_samples:
+        e = np.arange(len(t)) >= len(t) - min_samples
+    b = t <= t[0] + window_s
+    if b.sum() < min_samples:
+        b = np.arange(len(t)) < min_samples
+    return ((float(t[0]),) + _line_state(t[b], xy[b], float(t[0])),
+            (float(t[-1]),) + _line_state(t[e], xy[e], float(t[-1])))
+
+
+def _unique_links(ends: dict, starts: dict, max_gap_s: float, tol: tuple,
+                  allowed=lambda a, b: a != b) -> list:
+    """Pairs ``(a, b)`` where piece ``a`` ends at most ``max_gap_s`` before piece ``b``
+    starts, :func:`_motion_explains` (tolerances ``tol``) accepts the gap, and each is the
+    other's only candidate (sorted)."""
+    cand: dict = {}
+    back: dict = {}
+    for a, (ta, pa, va) in ends.items():
+        for b, (tb, pb, vb) in starts.items():
+            dt = tb - ta
+            if allowed(a, b) and 0 < dt <= max_gap_s \
+                    and _motion_explains(dt, pa, pb, va, vb, *tol):
+                cand.setdefault(a, []).append(b)
+                back.setdefault(b, []).append(a)
+    return sorted((a, bs[0]) for a, bs in cand.items()
+                  if len(bs) == 1 and len(back.get(bs[0], [])) == 1)
+
+
+def _chain_roots(pairs: list) -> dict:
+    """``{piece: first piece of its chain}`` for linked pairs ``a -> b -> c``."""
+    root: dict = {}
+    for a, b in pairs:
+        root[b] = root.get(a, a)
+    for b in list(root):
+        r = root[b]
+        while r in root:
+            r = root[r]
+        root[b] = r
+    return root
+
+
 def link_tracks(positions: pd.DataFrame, max_gap_s: float = 1.5, window_s: float = 1.0,
                 max_accel_change_ms2: float = 8.0, speed_error_ms: float = 5.0,
                 pos_error_m: float = 2.0, min_speed_ms: float = 2.0,
@@ -999,47 +1048,127 @@ def link_tracks(positions: pd.DataFrame, max_gap_s: float = 1.5, window_s: float
         return positions, []
     ends, starts = {}, {}
     for tid, g in positions.groupby("track_id", sort=True):
-        t = g["t"].to_numpy(float)
-        xy = g[["x_raw", "y_raw"]].to_numpy(float)
-        ok = np.isfinite(xy).all(axis=1)
-        t, xy = t[ok], xy[ok]
-        if len(t) < min_samples:
-            continue
-        e = t >= t[-1] - window_s
-        if e.sum() < min_samples:
-            e = np.arange(len(t)) >= len(t) - min_samples
-        b = t <= t[0] + window_s
-        if b.sum() < min_samples:
-            b = np.arange(len(t)) < min_samples
-        ends[tid] = (float(t[-1]),) + _line_state(t[e], xy[e], float(t[-1]))
-        starts[tid] = (float(t[0]),) + _line_state(t[b], xy[b], float(t[0]))
+        st = _end_states(g["t"].to_numpy(float), g[["x_raw", "y_raw"]].to_numpy(float),
+                         window_s, min_samples)
+        if st is not None:
+            starts[tid], ends[tid] = st
     tol = (max_accel_change_ms2, speed_error_ms, pos_error_m, min_speed_ms)
-    cand: dict = {}
-    back: dict = {}
-    for a, (ta, pa, va) in ends.items():
-        for b, (tb, pb, vb) in starts.items():
-            dt = tb - ta
-            if a != b and 0 < dt <= max_gap_s and _motion_explains(dt, pa, pb, va, vb, *tol):
-                cand.setdefault(a, []).append(b)
-                back.setdefault(b, []).append(a)
-    pairs = sorted((a, bs[0]) for a, bs in cand.items()
-                   if len(bs) == 1 and len(back.get(bs[0], [])) == 1)
+    pairs = _unique_links(ends, starts, max_gap_s, tol)
     if not pairs:
         return positions, []
-    root = {}
-    for a, b in pairs:
-        root[b] = root.get(a, a)
-    # resolve chains (a -> b -> c): follow roots until fixed
-    for b in list(root):
-        r = root[b]
-        while r in root:
-            r = root[r]
-        root[b] = r
+    root = _chain_roots(pairs)
     out = positions.copy()
     tid = out["track_id"].to_numpy()
     out["track_id"] = np.array([root.get(x, x) for x in tid], dtype=tid.dtype)
     out = out.sort_values(["track_id", "t"], kind="stable").reset_index(drop=True)
     return out, [(int(a), int(b)) for a, b in pairs]
+
+
+def link_segments(positions: pd.DataFrame, kin: pd.DataFrame, max_gap_s: float = 1.5,
+                  window_s: float = 1.0, max_accel_change_ms2: float = 8.0,
+                  speed_error_ms: float = 5.0, pos_error_m: float = 2.0,
+                  min_speed_ms: float = 2.0, min_samples: int = 5
+                  ) -> tuple[pd.DataFrame, list[tuple[tuple[int, int], tuple[int, int]]]]:
+    """Join a segment of one track to a segment of another that continues its motion (a
+    tracker that swapped two vehicles: track ``A`` loses vehicle X, coasts and later takes
+    another vehicle; track ``B``, which had followed a vehicle now gone, takes X).
+
+    The pieces are the ``(track_id, segment)`` pairs of a first kinematics pass ``kin``;
+    their start and end states, the candidate test and the uniqueness rule are those of
+    :func:`link_tracks` (eqs. 1-3 of :func:`bridge_motion` on straight lines fitted to the
+    first / last ``window_s`` of raw positions), for pieces of different tracks only (a gap
+    inside one track was already left to :func:`bridge_motion`). A track is cut at each
+    segment that is linked out or in; the parts are re-joined along the chains. A chain
+    keeps the id of its first part when that part starts its track, every other part gets a
+    new id (above the largest one, in time order).
+
+    Parameters
+    ----------
+    positions : DataFrame
+        The positions ``kin`` was computed from (``track_id, t, ...``).
+    kin : DataFrame
+        :func:`kinematics` of ``positions`` (``track_id, segment, t, x_raw, y_raw``).
+
+    Returns
+    -------
+    (DataFrame, list)
+        ``positions`` with new track ids (sorted by track and time; unchanged when nothing
+        is linked) and the linked ``((track, segment), (track, segment))`` pairs.
+    """
+    if len(kin) == 0 or max_gap_s <= 0:
+        return positions, []
+    ends, starts, t0 = {}, {}, {}
+    for (tid, sid), g in kin.groupby(["track_id", "segment"], sort=True):
+        st = _end_states(g["t"].to_numpy(float), g[["x_raw", "y_raw"]].to_numpy(float),
+                         window_s, min_samples)
+        key = (int(tid), int(sid))
+        t0[key] = float(g["t"].iloc[0])
+        if st is not None:
+            starts[key], ends[key] = st
+    tol = (max_accel_change_ms2, speed_error_ms, pos_error_m, min_speed_ms)
+    pairs = _unique_links(ends, starts, max_gap_s, tol, lambda a, b: a[0] != b[0])
+    if not pairs:
+        return positions, []
+    # parts: runs of a track's segments between cuts (after a segment linked out, before
+    # one linked in); a part is named by its first segment
+    cut_after = {a for a, _ in pairs}
+    cut_before = {b for _, b in pairs}
+    part_of: dict = {}
+    first_seg: dict = {}
+    for tid in sorted({k[0] for k in t0}):
+        segs = sorted(k[1] for k in t0 if k[0] == tid)
+        first_seg[tid] = segs[0]
+        head = (tid, segs[0])
+        for i, sid in enumerate(segs):
+            if i and ((tid, segs[i - 1]) in cut_after or (tid, sid) in cut_before):
+                head = (tid, sid)
+            part_of[(tid, sid)] = head
+    root = _chain_roots([(part_of[a], part_of[b]) for a, b in pairs])
+    heads = sorted(set(part_of.values()), key=lambda k: (t0[k], k))
+    next_id = int(positions["track_id"].max()) + 1
+    new_id: dict = {}
+    for h in heads:                       # chain roots first (they start before their parts)
+        r = root.get(h, h)
+        if r not in new_id:
+            if r[1] == first_seg[r[0]]:
+                new_id[r] = r[0]
+            else:
+                new_id[r] = next_id
+                next_id += 1
+        new_id[h] = new_id[r]
+    # a position row goes to the part of its track whose span (first to last sample of the
+    # first pass) holds it; rows before the first part or after the last go with it, unless
+    # that part is linked in / out; the rows between two parts (samples the first pass had
+    # dropped, next to a link) are dropped
+    t1: dict = {}
+    for key, g in kin.groupby(["track_id", "segment"], sort=True):
+        h = part_of[(int(key[0]), int(key[1]))]
+        t1[h] = max(t1.get(h, -np.inf), float(g["t"].iloc[-1]))
+    linked_in = {part_of[b] for _, b in pairs}
+    linked_out = {part_of[a] for a, _ in pairs}
+    out = positions.copy()
+    tid = out["track_id"].to_numpy()
+    t = out["t"].to_numpy(float)
+    ids = tid.copy()
+    keep = np.ones(len(out), dtype=bool)
+    for track in np.unique(tid):
+        hs = sorted((t0[h], h) for h in set(part_of.values()) if h[0] == track)
+        if not hs or (len(hs) == 1 and new_id[hs[0][1]] == track
+                      and hs[0][1] not in linked_in | linked_out):
+            continue
+        rows = np.flatnonzero(tid == track)
+        inside = np.zeros(rows.size, dtype=bool)
+        for j, (a, h) in enumerate(hs):
+            lo = -np.inf if j == 0 and h not in linked_in else a
+            hi = np.inf if j == len(hs) - 1 and h not in linked_out else t1[h]
+            r = (t[rows] >= lo) & (t[rows] <= hi)
+            ids[rows[r]] = new_id[h]
+            inside |= r
+        keep[rows[~inside]] = False
+    out["track_id"] = ids.astype(tid.dtype)
+    out = out[keep]
+    out = out.sort_values(["track_id", "t"], kind="stable").reset_index(drop=True)
+    return out, [((int(a[0]), int(a[1])), (int(b[0]), int(b[1]))) for a, b in pairs]
 
 
 def smooth_track_sigma(t, xy, method, sp, tid, seg):
@@ -1091,15 +1220,31 @@ def build_kinematics(tracks: pd.DataFrame, calibration, params: Mapping | None =
     P = section(params)
     pos = project_tracks(tracks, calibration, P)
     lk = P["link_tracks"]
+    bm = P["bridge_motion"]
     if lk["enabled"]:
-        bm = P["bridge_motion"]
         pos, pairs = link_tracks(pos, lk["max_gap_s"], lk["window_s"],
                                  bm["max_accel_change_ms2"], bm["speed_error_ms"],
                                  bm["pos_error_m"], bm["min_speed_ms"])
         if pairs:
             warnings.warn(f"{len(pairs)} track(s) joined to the track they continue "
                           f"(link_tracks): {pairs[:10]}", TrajectoryWarning, stacklevel=2)
-    return kinematics(pos, P)
+    if not (lk["enabled"] and lk["segments"]):
+        return kinematics(pos, P)
+    with warnings.catch_warnings(record=True) as first:
+        warnings.simplefilter("always", TrajectoryWarning)
+        kin = kinematics(pos, P)
+    pos2, spairs = link_segments(pos, kin, lk["max_gap_s"], lk["window_s"],
+                                 bm["max_accel_change_ms2"], bm["speed_error_ms"],
+                                 bm["pos_error_m"], bm["min_speed_ms"])
+    if not spairs:
+        for w in first:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+        return kin
+    warnings.warn(f"{len(spairs)} segment(s) joined to the segment of another track they "
+                  f"continue (link_tracks.segments; (track, segment) pairs of the first "
+                  f"pass): {spairs[:10]}", TrajectoryWarning, stacklevel=2)
+    kin = kinematics(pos2, P)       # its warnings name the new track ids
+    return kin
 
 
 def with_smoother(params: Mapping | None, method: str, values: Mapping | None = None) -> dict:

@@ -457,3 +457,21 @@ def test_modal_background_keeps_a_car_that_arrives_and_stands_foreground():
     assert np.abs(early.astype(float) - 95).max() < 6                          # the road
     det = detection.make_detector({"backend": "mog2", "mog2": {"max_width_px": 0}})
     assert det.m["init_background_early_weight"] == 4.0
+
+
+def test_mog2_keeps_a_ragged_blob_between_the_passes():
+    """A car-sized blob (80 x 28 px) with a ragged outline: the pass-1 opening (5 px) eats its
+    teeth and leaves less than large.min_area_px, the pass-2 opening (2 px) keeps more than
+    that. It is one detection (an upper area limit on pass 2 dropped it in both passes)."""
+    det = detection.Mog2Detector({"backend": "mog2", "mog2": {}})
+    m = np.zeros((120, 200), np.uint8)
+    m[50:62, 60:140] = 255                       # body core: 80 x 12 = 960 px^2
+    for x in range(60, 140, 4):                  # 2-px teeth above and below
+        m[40:50, x:x + 2] = 255
+        m[62:68, x:x + 2] = 255
+    a_large = int((det._morph(m, det.m["large"], 1.0) > 0).sum())
+    a_small = int((det._morph(m, det.m["small"], 1.0) > 0).sum())
+    assert a_large < det.m["large"]["min_area_px"] <= a_small
+    boxes, fill = det.boxes_from_mask(m, 1.0)
+    assert boxes.shape == (1, 4)
+    assert boxes[0, 0] <= 62 and boxes[0, 2] >= 138 and boxes[0, 1] <= 50 and boxes[0, 3] >= 62

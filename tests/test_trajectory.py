@@ -513,3 +513,38 @@ def test_link_tracks_joins_a_restarted_track_and_nothing_else():
     assert (out[out.track_id == 1].t.diff().dropna() > 0).all()
     amb = pd.concat([pos, _pos(5, t[b], x[b] - 1.0, -1.75)], ignore_index=True)
     assert T.link_tracks(amb)[1] == []
+
+
+def test_link_segments_undoes_a_tracker_swap():
+    """Track 1 follows a car braking at 3 m/s^2 (X) until 3.0 s, misses it and takes the
+    car behind (Y) from 5.0 s; track 2 follows a car that stands at the stop line (W) until
+    2.0 s and takes X at 3.3 s. The kinematics cut track 1 at its 2 s gap and track 2 where
+    it jumps 9 m back (segments of their own). link_segments joins X's two pieces
+    (track 1 segment 0 -> track 2 segment 1) and leaves W and Y on tracks of their own."""
+    t = np.arange(0, 8, 0.04)
+    x = np.where(t < 4.0, -30 + 12.0 * t - 1.5 * t ** 2, -30 + 12.0 * 4 - 1.5 * 16)
+    xy_y = -45 + 11.0 * t
+    a, b, c, d = t < 3.0, t >= 5.0, t < 2.0, t >= 3.3
+    pos = pd.concat([_pos(1, t[a], x[a], -1.75), _pos(1, t[b], xy_y[b], -1.75),
+                     _pos(2, t[c], np.full(c.sum(), 27.0), -1.75),
+                     _pos(2, t[d], x[d], -1.75)], ignore_index=True)
+    pos = pos.sort_values(["track_id", "t"]).reset_index(drop=True)
+    seg = np.r_[np.zeros(a.sum()), np.ones(b.sum()), np.zeros(c.sum()), np.ones(d.sum())]
+    kin = pos.assign(segment=seg.astype(int))
+    # rows the first pass dropped (not measured) while track 1 coasted after losing X: they
+    # go with neither part (they overlap X's second piece in time)
+    lost = (t >= 3.0) & (t < 3.6)
+    pos = pd.concat([pos, _pos(1, t[lost], np.nan, np.nan)], ignore_index=True)
+    out, pairs = T.link_segments(pos, kin)
+    assert not out.duplicated(["track_id", "t"]).any()
+    assert pairs == [((1, 0), (2, 1))]
+    ids = {tid: g for tid, g in out.groupby("track_id")}
+    assert sorted(ids) == [1, 2, 3]
+    np.testing.assert_allclose(ids[1].x_raw, np.r_[x[a], x[d]])      # X, one track
+    np.testing.assert_allclose(ids[2].x_raw, 27.0)                   # W
+    assert set(ids[3].t) == set(t[b])                                # Y, a new id
+    # a second car that could continue X as well: left alone
+    amb = pd.concat([pos, _pos(5, t[d], x[d] - 1.0, -1.75)], ignore_index=True)
+    kin2 = pd.concat([kin, _pos(5, t[d], x[d] - 1.0, -1.75).assign(segment=0)],
+                     ignore_index=True)
+    assert T.link_segments(amb, kin2)[1] == []
