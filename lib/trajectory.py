@@ -63,6 +63,7 @@ from the homography's Jacobian at the box reference point. ``heading`` is
 """
 from __future__ import annotations
 
+import bisect
 import json
 import os
 import warnings
@@ -993,11 +994,18 @@ def _unique_links(ends: dict, starts: dict, max_gap_s: float, tol: tuple,
                   allowed=lambda a, b: a != b) -> list:
     """Pairs ``(a, b)`` where piece ``a`` ends at most ``max_gap_s`` before piece ``b``
     starts, :func:`_motion_explains` (tolerances ``tol``) accepts the gap, and each is the
-    other's only candidate (sorted)."""
+    other's only candidate (sorted). Starts are searched by time (bisection), so the cost
+    grows with the pieces times the starts within ``max_gap_s`` of each end, not with the
+    square of the pieces (hours of video)."""
+    order = sorted(starts, key=lambda k: starts[k][0])
+    t_start = [starts[k][0] for k in order]
     cand: dict = {}
     back: dict = {}
     for a, (ta, pa, va) in ends.items():
-        for b, (tb, pb, vb) in starts.items():
+        lo = bisect.bisect_right(t_start, ta)
+        hi = bisect.bisect_right(t_start, ta + max_gap_s + 1e-9)   # dt tested below
+        for b in order[lo:hi]:
+            tb, pb, vb = starts[b]
             dt = tb - ta
             if allowed(a, b) and 0 < dt <= max_gap_s \
                     and _motion_explains(dt, pa, pb, va, vb, *tol):
