@@ -516,8 +516,7 @@ class Mog2Detector(Detector):
         ``small.exclusion_margin_px``) and keeps the remaining blobs of at least
         ``small.min_area_px`` after finer morphology, whatever their size: a ragged blob
         (a light car on a light road, ~40 x 14 px at processing size) that the coarse
-        opening shrinks below ``large.min_area_px`` is still a vehicle (an upper limit on
-        pass 2 dropped it in both passes).
+        opening shrinks below ``large.min_area_px`` is still a vehicle, and pass 2 keeps it.
 
         Parameters
         ----------

@@ -462,7 +462,7 @@ def test_modal_background_keeps_a_car_that_arrives_and_stands_foreground():
 def test_mog2_keeps_a_ragged_blob_between_the_passes():
     """A car-sized blob (80 x 28 px) with a ragged outline: the pass-1 opening (5 px) eats its
     teeth and leaves less than large.min_area_px, the pass-2 opening (2 px) keeps more than
-    that. It is one detection (an upper area limit on pass 2 dropped it in both passes)."""
+    that. It is one detection."""
     det = detection.Mog2Detector({"backend": "mog2", "mog2": {}})
     m = np.zeros((120, 200), np.uint8)
     m[50:62, 60:140] = 255                       # body core: 80 x 12 = 960 px^2
