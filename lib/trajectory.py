@@ -44,7 +44,10 @@ Segments and kinematics
 -----------------------
 Before smoothing, a track that starts shortly after another ends, where that vehicle's motion
 leads and with no other candidate, is joined to it (:func:`link_tracks`, ``link_tracks``: a
-vehicle the tracker lost for a few frames and started again under a new id). A track is split where ``dt > max(gap_alpha * median(dt), gap_s)``
+vehicle the tracker lost for a few frames and started again under a new id); after a first
+pass the same test joins segments of different tracks (:func:`link_segments`,
+``link_tracks.segments``: a tracker that swapped two vehicles) and the tracks it cut or joined
+are computed again. A track is split where ``dt > max(gap_alpha * median(dt), gap_s)``
 (:func:`lib.smoothing.split_segments`),
 except across a gap where the vehicle stood (positions before and after agree within the
 noise, :func:`bridge_standstills`) or one no longer than ``bridge_motion.max_gap_s`` that the
@@ -1105,12 +1108,14 @@ def link_segments(positions: pd.DataFrame, kin: pd.DataFrame, max_gap_s: float =
     """
     if len(kin) == 0 or max_gap_s <= 0:
         return positions, []
-    ends, starts, t0 = {}, {}, {}
+    ends, starts, t0, t_last = {}, {}, {}, {}
+    segs_of: dict = {}                    # track -> its segments, in order
     for (tid, sid), g in kin.groupby(["track_id", "segment"], sort=True):
-        st = _end_states(g["t"].to_numpy(float), g[["x_raw", "y_raw"]].to_numpy(float),
-                         window_s, min_samples)
+        tt = g["t"].to_numpy(float)
+        st = _end_states(tt, g[["x_raw", "y_raw"]].to_numpy(float), window_s, min_samples)
         key = (int(tid), int(sid))
-        t0[key] = float(g["t"].iloc[0])
+        t0[key], t_last[key] = float(tt[0]), float(tt[-1])
+        segs_of.setdefault(key[0], []).append(key[1])
         if st is not None:
             starts[key], ends[key] = st
     tol = (max_accel_change_ms2, speed_error_ms, pos_error_m, min_speed_ms)
@@ -1122,10 +1127,7 @@ def link_segments(positions: pd.DataFrame, kin: pd.DataFrame, max_gap_s: float =
     cut_after = {a for a, _ in pairs}
     cut_before = {b for _, b in pairs}
     part_of: dict = {}
-    first_seg: dict = {}
-    for tid in sorted({k[0] for k in t0}):
-        segs = sorted(k[1] for k in t0 if k[0] == tid)
-        first_seg[tid] = segs[0]
+    for tid, segs in segs_of.items():
         head = (tid, segs[0])
         for i, sid in enumerate(segs):
             if i and ((tid, segs[i - 1]) in cut_after or (tid, sid) in cut_before):
@@ -1138,7 +1140,7 @@ def link_segments(positions: pd.DataFrame, kin: pd.DataFrame, max_gap_s: float =
     for h in heads:                       # chain roots first (they start before their parts)
         r = root.get(h, h)
         if r not in new_id:
-            if r[1] == first_seg[r[0]]:
+            if r[1] == segs_of[r[0]][0]:
                 new_id[r] = r[0]
             else:
                 new_id[r] = next_id
@@ -1148,10 +1150,12 @@ def link_segments(positions: pd.DataFrame, kin: pd.DataFrame, max_gap_s: float =
     # first pass) holds it; rows before the first part or after the last go with it, unless
     # that part is linked in / out; the rows between two parts (samples the first pass had
     # dropped, next to a link) are dropped
-    t1: dict = {}
-    for key, g in kin.groupby(["track_id", "segment"], sort=True):
-        h = part_of[(int(key[0]), int(key[1]))]
-        t1[h] = max(t1.get(h, -np.inf), float(g["t"].iloc[-1]))
+    t1: dict = {}                         # part -> its last sample time
+    for key, tl in t_last.items():
+        t1[part_of[key]] = max(t1.get(part_of[key], -np.inf), tl)
+    heads_of: dict = {}                   # track -> [(start time, part)] in time order
+    for h in heads:
+        heads_of.setdefault(h[0], []).append((t0[h], h))
     linked_in = {part_of[b] for _, b in pairs}
     linked_out = {part_of[a] for a, _ in pairs}
     out = positions.copy()
@@ -1160,9 +1164,9 @@ def link_segments(positions: pd.DataFrame, kin: pd.DataFrame, max_gap_s: float =
     ids = tid.copy()
     keep = np.ones(len(out), dtype=bool)
     for track in np.unique(tid):
-        hs = sorted((t0[h], h) for h in set(part_of.values()) if h[0] == track)
+        hs = heads_of.get(int(track), [])
         if not hs or (len(hs) == 1 and new_id[hs[0][1]] == track
-                      and hs[0][1] not in linked_in | linked_out):
+                      and hs[0][1] not in linked_in and hs[0][1] not in linked_out):
             continue
         rows = np.flatnonzero(tid == track)
         inside = np.zeros(rows.size, dtype=bool)
@@ -1248,11 +1252,19 @@ def build_kinematics(tracks: pd.DataFrame, calibration, params: Mapping | None =
         for w in first:
             warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
         return kin
+    for w in first:
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     warnings.warn(f"{len(spairs)} segment(s) joined to the segment of another track they "
                   f"continue (link_tracks.segments; (track, segment) pairs of the first "
                   f"pass): {spairs[:10]}", TrajectoryWarning, stacklevel=2)
-    kin = kinematics(pos2, P)       # its warnings name the new track ids
-    return kin
+    # kinematics are per track: only the tracks cut or joined are computed again (their
+    # warnings name the new ids); every other track keeps its first-pass rows
+    touched = {a[0] for a, _ in spairs} | {b[0] for _, b in spairs}
+    kept = set(pos["track_id"].unique().tolist()) - touched
+    redo = ~pos2["track_id"].isin(kept)
+    kin = pd.concat([kin[~kin["track_id"].isin(touched)], kinematics(pos2[redo], P)],
+                    ignore_index=True)
+    return kin.sort_values("track_id", kind="stable").reset_index(drop=True)
 
 
 def with_smoother(params: Mapping | None, method: str, values: Mapping | None = None) -> dict:
