@@ -28,7 +28,13 @@ Reference point of a box (params ``trajectory.ref_point``)
     ``y1`` with weight ``footprint_top_weight``, 1 by default: background-subtraction boxes
     come out about a pixel too large on every side, and fitting the top edge as well cancels
     that in the far field, where a pixel is decimetres; 0 for detectors whose top edge is
-    unreliable). Two passes (heading from the first fit). Falls back to
+    unreliable). Two passes (heading from the first fit). A track whose footprints lie on a
+    straight line (:func:`straight_path`, ``straight_path``: lateral RMS and maximum
+    deviation bounded, at least ``min_length_m`` long) is then fitted on that line, one
+    unknown per box (:func:`fit_footprint_on_line`): with two, noise and bias of the top and
+    bottom edges move the footprint along the line of sight, which off the image centre has
+    a component along the road (13 cm per pixel at 62 m range, 28 deg off-axis, in a side
+    view). Tracks that turn or change lane keep the free fit. Falls back to
     ``bottom_center`` with a warning when the camera cannot be recovered. Boxes whose width or
     height differs from the fitted nominal vehicle's by more than ``box_gate`` (relative) are
     not measured (blob merged with another vehicle, cut by an occluder, or a stopped vehicle
@@ -68,6 +74,7 @@ from __future__ import annotations
 
 import bisect
 import json
+import math
 import os
 import warnings
 from pathlib import Path
@@ -239,6 +246,97 @@ def fit_footprint(camera: PinholeCamera, boxes, heading, dims, init_xy, top_weig
         if np.all(np.abs(alpha[:, None] * step) < 1e-4):
             break
     return xy
+
+
+def fit_footprint_on_line(camera: PinholeCamera, boxes, p0, u, dims, top_weight: float = 0.0,
+                          iterations: int = 10, shape: str = "sedan", measured=None
+                          ) -> np.ndarray:
+    """Footprint centres ``(N, 2)`` [m] constrained to a straight path: ``xy = p0 + lam u``
+    with ``p0 (N, 2)`` the starting points on the path and ``u (2,)`` its unit direction (also
+    the cuboid's heading); one unknown ``lam`` per box, fitted like :func:`fit_footprint`
+    (pixel residuals of ``x1, y1, x2, y2`` with weights ``(1, top_weight, 1, 1)``, zero for
+    unmeasured edges; Gauss-Newton with step halving).
+
+    Why: with two free unknowns, an error of the box's top or bottom edge moves the footprint
+    along the line of sight. Where the line of sight is oblique to the road, that has a
+    component along the travel direction of ``dr sin(theta)`` (``dr`` the range error, about
+    ``r^2 / (f h)`` per pixel: 0.27 m at 62 m range, focal 1400 px and 10 m height, so 13 cm
+    per pixel 28 deg off the travel normal). On the path the lateral position is fixed, and
+    the same pixel error moves ``lam`` only by what the box's own along-path change in that
+    edge allows (0.5 px of top / bottom noise: 4.8 cm -> 0.4 cm along the road in the test
+    geometry). A *bias* of the edges common to the whole track still shifts the line itself
+    sideways, and that shift reaches the along-path positions in proportion to the tangent
+    of the off-axis angle, which changes as the vehicle crosses the image.
+    """
+    boxes = np.asarray(boxes, float).reshape(-1, 4)
+    N = len(boxes)
+    p0 = np.asarray(p0, float).reshape(N, 2)
+    u = np.asarray(u, float).reshape(2)
+    heading = np.full(N, math.atan2(u[1], u[0]))
+    dims = np.broadcast_to(np.asarray(dims, float), (N, 3))
+    wts = np.array([1.0, float(top_weight), 1.0, 1.0])
+    if measured is not None:
+        wts = wts[None, :] * np.asarray(measured, dtype=bool).reshape(N, 4)
+    lam = np.zeros(N)
+
+    def resid(x):
+        return (cuboid_boxes(camera, p0 + x[:, None] * u[None, :], heading, dims, shape)
+                - boxes) * wts
+
+    r = resid(lam)
+    cost = np.nansum(r * r, axis=1)
+    eps = 1e-3
+    for _ in range(iterations):
+        J = (resid(lam + eps) - r) / eps
+        jj = np.nansum(J * J, axis=1) + 1e-9
+        step = -np.nansum(J * r, axis=1) / jj
+        step = np.where(np.isfinite(step), step, 0.0)
+        alpha = np.ones(N)
+        for _h in range(6):
+            cc = np.nansum(resid(lam + alpha * step) ** 2, axis=1)
+            ok = cc <= cost
+            if ok.all():
+                break
+            alpha = np.where(ok, alpha, alpha / 2)
+        cand = lam + alpha * step
+        rc = resid(cand)
+        cc = np.nansum(rc * rc, axis=1)
+        better = cc <= cost
+        lam = np.where(better, cand, lam)
+        r = np.where(better[:, None], rc, r)
+        cost = np.where(better, cc, cost)
+        if np.all(np.abs(alpha * step) < 1e-4):
+            break
+    return p0 + lam[:, None] * u[None, :]
+
+
+def straight_path(xy: np.ndarray, whole: np.ndarray, min_length_m: float, max_rms_m: float,
+                  max_dev_m: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """A track's straight path, when it drove one: the total-least-squares line through the
+    footprints of its whole boxes (one pass that leaves out those beyond 3 robust sigma).
+    Returns ``(point, unit direction)`` when the line is at least ``min_length_m`` long and
+    the lateral deviations of the kept footprints have an RMS <= ``max_rms_m`` and a maximum
+    <= ``max_dev_m`` (a turning or lane-changing vehicle fails these), else None."""
+    P = xy[whole & np.isfinite(xy).all(axis=1)]
+    if len(P) < 10:
+        return None
+    keep = np.ones(len(P), dtype=bool)
+    for _ in range(2):
+        if keep.sum() < 10:
+            return None
+        c = P[keep].mean(axis=0)
+        _, _, vt = np.linalg.svd(P[keep] - c, full_matrices=False)
+        u, n = vt[0], np.array([-vt[0][1], vt[0][0]])
+        lat = (P - c) @ n
+        med = float(np.median(lat[keep]))
+        mad = 1.4826 * float(np.median(np.abs(lat[keep] - med)))
+        keep = np.abs(lat - med) <= max(3 * mad, 0.05)
+    if keep.sum() < 10 or np.ptp((P[keep] - c) @ u) < min_length_m:
+        return None
+    lat = (P[keep] - c) @ n
+    if float(np.sqrt(np.mean(lat ** 2))) > max_rms_m or float(np.abs(lat).max()) > max_dev_m:
+        return None
+    return c, u
 
 
 def dims_for(classes, overrides: Mapping | None = None) -> np.ndarray:
@@ -675,6 +773,21 @@ def _footprints(df, boxes, xy0, cam, P, calibration
             heading[a:b] = _track_heading(t[a:b], xy[a:b], whole[a:b], P["heading_window_s"])
         xy = fit_footprint(cam, boxes_u, heading, dims, xy0, P["footprint_top_weight"],
                            shape=P["footprint_model"], measured=meas)
+    sp = P["straight_path"]
+    if sp["enabled"]:
+        for a, b in zip(starts, ends):
+            line = straight_path(xy[a:b], whole[a:b], float(sp["min_length_m"]),
+                                 float(sp["max_rms_m"]), float(sp["max_dev_m"]))
+            if line is None:
+                continue
+            c, u = line
+            if float(np.median(np.cos(heading[a:b]) * u[0] + np.sin(heading[a:b]) * u[1])) < 0:
+                u = -u                      # the direction of travel
+            p0 = c + ((xy[a:b] - c) @ u)[:, None] * u[None, :]
+            xy[a:b] = fit_footprint_on_line(cam, boxes_u[a:b], p0, u, dims[a:b],
+                                            P["footprint_top_weight"],
+                                            shape=P["footprint_model"], measured=meas[a:b])
+            heading[a:b] = math.atan2(u[1], u[0])
     mb = cuboid_boxes(cam, xy, heading, dims, P["footprint_model"])
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.column_stack([(boxes_u[:, 2] - boxes_u[:, 0]) / (mb[:, 2] - mb[:, 0]),

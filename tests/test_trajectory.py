@@ -92,6 +92,59 @@ def test_footprint_fit_recovers_centre():
     np.testing.assert_allclose(fit, xy, atol=1e-3)
 
 
+def test_footprint_on_line_recovers_positions_along_the_path():
+    cam, size = make_camera(80, height=10.0, dist=60.0, f=1400.0)
+    s = np.linspace(-30.0, 30.0, 25)
+    u = np.array([1.0, 0.0])
+    xy = np.column_stack([s, np.full_like(s, -1.75)])
+    dims = np.tile(CAR_DIMS, (len(s), 1))
+    boxes = T.cuboid_boxes(cam, xy, np.zeros(len(s)), dims, "sedan")
+    p0 = np.column_stack([s + 1.5, np.full_like(s, -1.75)])   # start 1.5 m off, on the line
+    fit = T.fit_footprint_on_line(cam, boxes, p0, u, dims, 1.0, shape="sedan")
+    np.testing.assert_allclose(fit, xy, atol=1e-3)
+
+
+def test_straight_path_keeps_a_lane_and_refuses_a_turn():
+    rng = np.random.default_rng(7)
+    s = np.linspace(0.0, 40.0, 200)
+    lane = np.column_stack([s, 1.75 + rng.normal(0, 0.1, s.size)])
+    whole = np.ones(s.size, dtype=bool)
+    line = T.straight_path(lane, whole, 10.0, 0.35, 1.5)
+    assert line is not None
+    c, u = line
+    assert abs(abs(u[0]) - 1.0) < 1e-3 and abs(c[1] - 1.75) < 0.03
+    a = np.linspace(0.0, np.pi / 2, 200)                  # a right turn of radius 12 m
+    turn = np.column_stack([12 * np.sin(a), 12 * (1 - np.cos(a))])
+    assert T.straight_path(turn, whole, 10.0, 0.35, 1.5) is None
+    change = lane.copy()                                   # a lane change of 3.5 m
+    change[100:, 1] += 3.5
+    assert T.straight_path(change, whole, 10.0, 0.35, 1.5) is None
+    assert T.straight_path(lane[:20], whole[:20], 10.0, 0.35, 1.5) is None   # 3.5 m long
+
+
+def test_footprint_on_line_is_deaf_to_vertical_edge_noise_along_the_road():
+    """Side view 28 deg off the travel normal at 60 m: box top / bottom noise of 0.5 px moves
+    a free footprint along the road by centimetres (along the line of sight); on the line it
+    stays near the pixel-limited x-edge precision."""
+    cam, size = make_camera(90, height=10.0, dist=62.0, f=1400.0)
+    rng = np.random.default_rng(3)
+    s = np.linspace(25.0, 35.0, 300)
+    xy = np.column_stack([s, np.full_like(s, 1.75)])
+    dims = np.tile(CAR_DIMS, (len(s), 1))
+    head = np.zeros(len(s))
+    boxes = T.cuboid_boxes(cam, xy, head, dims, "sedan")
+    noisy = boxes.copy()
+    noisy[:, [1, 3]] += rng.normal(0, 0.5, (len(s), 2))
+    free = T.fit_footprint(cam, noisy, head, dims, xy, 1.0, shape="sedan")
+    c, u = T.straight_path(free, np.ones(len(s), dtype=bool), 5.0, 0.35, 1.5)
+    p0 = c + ((free - c) @ u)[:, None] * u[None, :]
+    on = T.fit_footprint_on_line(cam, noisy, p0, u, dims, 1.0, shape="sedan")
+    err_free = np.std(free[:, 0] - s)
+    err_on = np.std(on[:, 0] - s)
+    assert err_free > 0.03
+    assert err_on < 0.2 * err_free
+
+
 def test_reference_point_errors_footprint_best():
     """Noise-free boxes: footprint error ~0; centre and bottom-centre err by metres."""
     cam, size = make_camera(30)
@@ -418,7 +471,8 @@ def test_partial_boxes_that_do_not_fix_the_along_track_position_are_not_measured
     """A car coming towards the camera brakes while its box is split with only the left edge
     measured and the others from a constant-velocity prediction (a tracker running ahead):
     those rows are dropped, so no footprint runs ahead of the car (fitted to the measured edge
-    alone, the previous code placed them up to metres ahead)."""
+    alone with two free unknowns they lie up to metres ahead; on the track's straight path,
+    where one unknown is left, they do not)."""
     cam, size = make_camera(160.0)
     t = np.arange(0, 6, 0.04)
     tracks, truth = braking_scene(cam, t, v0=10.0, tb=1.5, d=3.0, x0=-20.0)
@@ -434,9 +488,14 @@ def test_partial_boxes_that_do_not_fix_the_along_track_position_are_not_measured
     assert len(pos) == len(tracks) - int(part.sum())
     pos = pos.merge(truth[["frame", "x", "y"]], on="frame")
     assert float(np.hypot(pos.x_raw - pos.x, pos.y_raw - pos.y).max()) < 0.02
-    kept = T.project_tracks(tracks, calib, {"ref_point": "footprint", "partial_sigma_ratio": 0})
-    kept = kept.merge(truth[["frame", "x", "y"]], on="frame")
+    free = {"ref_point": "footprint", "partial_sigma_ratio": 0,
+            "straight_path": {"enabled": False}}
+    kept = T.project_tracks(tracks, calib, free).merge(truth[["frame", "x", "y"]], on="frame")
     assert float(np.hypot(kept.x_raw - kept.x, kept.y_raw - kept.y).max()) > 0.5
+    # on the track's straight path the one measured edge is enough (one unknown per box)
+    on = T.project_tracks(tracks, calib, {**free, "straight_path": {"enabled": True}})
+    on = on.merge(truth[["frame", "x", "y"]], on="frame")
+    assert float(np.hypot(on.x_raw - on.x, on.y_raw - on.y).max()) < 0.02
 
 
 def test_a_short_miss_while_braking_is_bridged_not_split():
