@@ -496,7 +496,9 @@ class Profile:
     """Profile likelihood of one stop over the (build-up, release) grid.
 
     ``nll[k]``: tempered negative log-likelihood of grid point ``k`` (the other parameters
-    fitted), ``q[k]``: its event quantities, ``theta[k]``: its parameters. ``temper`` is the
+    fitted), ``q[k]``: its event quantities, ``theta[k]``: its parameters, ``sd[k]``: the
+    standard deviations of its quantities with the build-up and release held at the grid
+    point (delta method on the fit's covariance, inflated by ``1 / temper``). ``temper`` is the
     factor applied for correlated residuals (``(1 - rho_1) / (1 + rho_1)``, the lag-1
     autocorrelation of the best fit's residuals, clipped to [0.1, 1]).
     """
@@ -510,6 +512,7 @@ class Profile:
     temper: float
     ok: bool = True
     message: str = ""
+    sd: list = field(default_factory=list)
 
 
 def profile(t, s, sigma=None, init: Mapping | None = None, tau_r_grid=TAU_R_GRID,
@@ -547,7 +550,8 @@ def profile(t, s, sigma=None, init: Mapping | None = None, tau_r_grid=TAU_R_GRID
                        first.message)
     r0 = w(evaluate(t, first.theta)[0] - s)
     sc = max(1.4826 * float(np.median(np.abs(r0))), 1e-9)
-    grid, nll, thetas, qs = [], [], [], []
+    grid, nll, thetas, qs, sds = [], [], [], [], []
+    free_idx = [PARAMS.index(p) for p in ("s_eq", "v0", "t_eq", "D")]   # fitted at each point
     lo = np.array([_BOUNDS[p][0] for p in ("s_eq", "v0", "t_eq", "D")])
     hi = np.array([_BOUNDS[p][1] for p in ("s_eq", "v0", "t_eq", "D")])
     start = first.theta[[0, 1, 2, 4]].copy()
@@ -569,6 +573,13 @@ def profile(t, s, sigma=None, init: Mapping | None = None, tau_r_grid=TAU_R_GRID
             nll.append(float(res.cost))          # = sum rho / 2 at the common scale
             thetas.append(th)
             qs.append(_quantities(th))
+            # residuals are whitened and divided by the common scale: unit variance
+            cv = np.zeros((7, 7))
+            try:
+                cv[np.ix_(free_idx, free_idx)] = np.linalg.pinv(res.jac.T @ res.jac)
+            except np.linalg.LinAlgError:
+                cv[:] = np.nan
+            sds.append(cv)
             x_row = x
             if te == tau_e_grid[0]:
                 start = x
@@ -580,7 +591,8 @@ def profile(t, s, sigma=None, init: Mapping | None = None, tau_r_grid=TAU_R_GRID
     rb = w(evaluate(t, thetas[kb])[0] - s)
     rho1 = float(np.corrcoef(rb[:-1], rb[1:])[0, 1]) if n > 3 and np.std(rb) > 0 else 0.0
     temper = float(np.clip((1 - rho1) / (1 + rho1), 0.1, 1.0))
-    return Profile(grid, nll * temper, np.asarray(thetas), qs, n, sc, temper)
+    sd = [_delta_sd(th, cv / temper, free_idx) for th, cv in zip(thetas, sds)]
+    return Profile(grid, nll * temper, np.asarray(thetas), qs, n, sc, temper, sd=sd)
 
 
 def population(profiles: list, alpha: float = 1.0, iterations: int = 300,
@@ -615,7 +627,16 @@ def population(profiles: list, alpha: float = 1.0, iterations: int = 300,
 def posterior(prof: Profile, weights: np.ndarray | None = None) -> tuple[dict, dict, np.ndarray]:
     """Event quantities of one stop averaged over the grid with its posterior
     ``p_k ∝ w_k exp(-nll_k)`` (uniform ``w`` when None). Returns the posterior means, their
-    posterior standard deviations and ``p``."""
+    posterior standard deviations and ``p``.
+
+    The variance is the law of total variance over the grid (eq. 12)::
+
+        Var q = sum_k p_k sd_k^2  +  sum_k p_k (q_k - E q)^2                              (12)
+
+    the first term the quantity's uncertainty at a fixed build-up and release
+    (``Profile.sd``: onset, level and speed fitted), the second the uncertainty of the
+    build-up and release themselves. Without the first a stop whose posterior sits on one
+    grid point would be stated exact."""
     K = len(prof.grid)
     w = np.full(K, 1.0 / K) if weights is None or len(weights) != K else np.asarray(weights)
     lp = np.log(np.maximum(w, 1e-300)) - (prof.nll - prof.nll.min())
@@ -623,6 +644,11 @@ def posterior(prof: Profile, weights: np.ndarray | None = None) -> tuple[dict, d
     p /= p.sum()
     keys = list(prof.q[0])
     mean = {k: float(sum(pi * q[k] for pi, q in zip(p, prof.q))) for k in keys}
-    sd = {k: float(np.sqrt(max(sum(pi * (q[k] - mean[k]) ** 2 for pi, q in zip(p, prof.q)),
-                               0.0))) for k in keys}
+    within = prof.sd if len(prof.sd) == K else [{} for _ in range(K)]
+    sd = {}
+    for k in keys:
+        w2 = [d.get(k, 0.0) ** 2 for d in within]
+        var = sum(pi * (wi if np.isfinite(wi) else 0.0) for pi, wi in zip(p, w2)) \
+            + sum(pi * (q[k] - mean[k]) ** 2 for pi, q in zip(p, prof.q))
+        sd[k] = float(np.sqrt(max(var, 0.0)))
     return mean, sd, p

@@ -90,6 +90,39 @@ def test_pooled_phase_limits_have_no_lean(law):
     assert np.sqrt(np.mean(np.square(err))) < 0.1
 
 
+def test_posterior_sd_is_the_total_variance_over_the_grid():
+    """Eq. 12: the posterior variance adds each grid point's own variance (onset, level and
+    speed fitted at a fixed build-up) to the spread between grid points; a posterior on one
+    grid point keeps that point's sd instead of stating the stop exact."""
+    q = [{"mean_decel_ms2": 3.0, "t_onset_s": 10.0}, {"mean_decel_ms2": 3.2, "t_onset_s": 9.8}]
+    sd = [{"mean_decel_ms2": 0.05, "t_onset_s": 0.02}, {"mean_decel_ms2": 0.10, "t_onset_s": 0.04}]
+    prof = phase.Profile([(0.0, 0.0), (0.5, 0.0)], np.array([0.0, np.log(3.0)]),
+                         np.zeros((2, 7)), q, 100, 0.05, 1.0, sd=sd)
+    m, s, p = phase.posterior(prof)                       # p = (3/4, 1/4)
+    np.testing.assert_allclose(p, [0.75, 0.25])
+    assert m["mean_decel_ms2"] == pytest.approx(3.05)
+    var = 0.75 * 0.05 ** 2 + 0.25 * 0.10 ** 2 + 0.75 * 0.05 ** 2 + 0.25 * 0.15 ** 2
+    assert s["mean_decel_ms2"] == pytest.approx(np.sqrt(var))
+    one = phase.Profile(prof.grid, np.array([0.0, 800.0]), prof.theta, q, 100, 0.05, 1.0, sd=sd)
+    assert phase.posterior(one)[1]["t_onset_s"] == pytest.approx(0.02)
+
+
+def test_profile_states_each_grid_points_own_sd():
+    rng = np.random.default_rng(5)
+    (t, s, t_on, t_st, dm, v0, D), = _stops(rng, 1, lambda r: {}, 0.05)
+    prof = phase.profile(t, s, 0.05, init={"v0": v0 + 0.3, "t_on": t_on + 0.15, "D": D})
+    assert len(prof.sd) == len(prof.grid)
+    k = int(np.argmin(prof.nll))
+    step = phase.fit_phase(t, s, 0.05, init={"v0": v0 + 0.3, "t_on": t_on + 0.15, "D": D},
+                           variants=("step",))
+    # at the step grid point the profile's sd is that of the step fit (same model), inflated
+    # by 1 / sqrt(temper) for the residuals' autocorrelation
+    assert prof.grid[0] == (0.0, 0.0)
+    assert prof.sd[0]["mean_decel_ms2"] == pytest.approx(
+        step.sd["mean_decel_ms2"] / np.sqrt(prof.temper), rel=0.05)
+    assert 0 < prof.sd[k]["t_onset_s"] < 0.05
+
+
 def test_single_fit_sd_is_honest_on_steps():
     """One stop at a time (fit_phase, step variant): the stated sd of the mean deceleration
     matches the scatter of the errors over 30 draws (normalised errors' sd 0.6-1.6)."""
