@@ -19,11 +19,12 @@ onset ``t_onset`` and stop ``t_stop`` (``phase.method: fit``, the default)
     (generalised least squares, :func:`lib.phase.error_whitener`). With ``phase.pooled``
     the build-up and release durations are pooled over the clip's stops (empirical Bayes,
     :func:`lib.phase.population`): each stop's figures are posterior means, with posterior
-    standard deviations (``*_sd_*`` columns; :func:`lib.phase.posterior`, eq. 12: the fit's own
-    uncertainty at each build-up / release plus their spread). Why not thresholds on the smoothed series: a
-    smoother turns the step at the onset into an S-curve and rounds the kink at the
-    standstill, so a threshold crossing leans one way (onset late, stop ``v_stop / D`` early)
-    by an amount that depends on the bandwidth and the noise; the model has no threshold.
+    standard deviations (``*_sd_*`` columns; :func:`lib.phase.posterior`, eq. 12: the fit's
+    own uncertainty at each build-up / release plus their spread). Why not thresholds on the
+    smoothed series: a smoother turns the step at the onset into an S-curve and rounds the
+    kink at the standstill, so a threshold crossing leans one way (onset late, stop
+    ``v_stop / D`` early) by an amount that depends on the bandwidth and the noise; the model
+    has no threshold.
 onset and stop (``phase.method: threshold``)
     ``t_stop``: the first time, after being above ``v_min_ms``, at which ``v`` falls below
     ``v_stop_ms`` (linear interpolation). ``t_onset``: the braking run is the stretch of

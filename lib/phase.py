@@ -550,11 +550,12 @@ def profile(t, s, sigma=None, init: Mapping | None = None, tau_r_grid=TAU_R_GRID
                        first.message)
     r0 = w(evaluate(t, first.theta)[0] - s)
     sc = max(1.4826 * float(np.median(np.abs(r0))), 1e-9)
-    grid, nll, thetas, qs, sds = [], [], [], [], []
-    free_idx = [PARAMS.index(p) for p in ("s_eq", "v0", "t_eq", "D")]   # fitted at each point
-    lo = np.array([_BOUNDS[p][0] for p in ("s_eq", "v0", "t_eq", "D")])
-    hi = np.array([_BOUNDS[p][1] for p in ("s_eq", "v0", "t_eq", "D")])
-    start = first.theta[[0, 1, 2, 4]].copy()
+    grid, nll, thetas, qs, covs = [], [], [], [], []
+    free = ("s_eq", "v0", "t_eq", "D")                 # fitted at each grid point
+    free_idx = [PARAMS.index(p) for p in free]
+    lo = np.array([_BOUNDS[p][0] for p in free])
+    hi = np.array([_BOUNDS[p][1] for p in free])
+    start = first.theta[free_idx].copy()
     for tr in tau_r_grid:
         x_row = start.copy()
         for te in tau_e_grid:
@@ -579,7 +580,7 @@ def profile(t, s, sigma=None, init: Mapping | None = None, tau_r_grid=TAU_R_GRID
                 cv[np.ix_(free_idx, free_idx)] = np.linalg.pinv(res.jac.T @ res.jac)
             except np.linalg.LinAlgError:
                 cv[:] = np.nan
-            sds.append(cv)
+            covs.append(cv)
             x_row = x
             if te == tau_e_grid[0]:
                 start = x
@@ -591,7 +592,7 @@ def profile(t, s, sigma=None, init: Mapping | None = None, tau_r_grid=TAU_R_GRID
     rb = w(evaluate(t, thetas[kb])[0] - s)
     rho1 = float(np.corrcoef(rb[:-1], rb[1:])[0, 1]) if n > 3 and np.std(rb) > 0 else 0.0
     temper = float(np.clip((1 - rho1) / (1 + rho1), 0.1, 1.0))
-    sd = [_delta_sd(th, cv / temper, free_idx) for th, cv in zip(thetas, sds)]
+    sd = [_delta_sd(th, cv / temper, free_idx) for th, cv in zip(thetas, covs)]
     return Profile(grid, nll * temper, np.asarray(thetas), qs, n, sc, temper, sd=sd)
 
 

@@ -206,46 +206,58 @@ def fit_footprint(camera: PinholeCamera, boxes, heading, dims, init_xy, top_weig
     N = len(boxes)
     heading = np.broadcast_to(np.asarray(heading, float), (N,))
     dims = np.broadcast_to(np.asarray(dims, float), (N, 3))
+    wts = _edge_weights(top_weight, measured, N)
+    xy = np.asarray(init_xy, float).reshape(-1, 2).copy()
+    return _fit_boxes(lambda p: (cuboid_boxes(camera, p, heading, dims, shape) - boxes) * wts,
+                      xy, iterations)
+
+
+def _edge_weights(top_weight: float, measured, n: int) -> np.ndarray:
+    """Weights of the ``x1, y1, x2, y2`` pixel residuals: ``(1, top_weight, 1, 1)``, zero
+    for edges that were not measured (``measured (n, 4)`` bool, None = all)."""
     wts = np.array([1.0, float(top_weight), 1.0, 1.0])
     if measured is not None:
-        wts = wts[None, :] * np.asarray(measured, dtype=bool).reshape(N, 4)
-    xy = np.asarray(init_xy, float).reshape(-1, 2).copy()
+        wts = wts[None, :] * np.asarray(measured, dtype=bool).reshape(n, 4)
+    return wts
 
-    def resid(p):
-        return (cuboid_boxes(camera, p, heading, dims, shape) - boxes) * wts
 
-    r = resid(xy)
+def _fit_boxes(resid, x: np.ndarray, iterations: int, eps: float = 1e-3) -> np.ndarray:
+    """Per-box Gauss-Newton on pixel residuals ``resid(x) (N, 4)`` of unknowns ``x (N, k)``:
+    numerical Jacobian (step ``eps``), normal equations ``(J^T J + 1e-9 I) dx = -J^T r``,
+    up to 6 halvings of a step that raises a box's cost (a box keeps its value where none
+    lowers it); stops when every step is below 1e-4."""
+    N, k = x.shape
+    r = resid(x)
     cost = np.nansum(r * r, axis=1)
-    eps = 1e-3
     for _ in range(iterations):
-        J = np.empty((N, 4, 2))
-        for k in range(2):
-            d = np.zeros(2)
-            d[k] = eps
-            J[:, :, k] = (resid(xy + d) - r) / eps
-        JtJ = np.einsum("nik,nil->nkl", J, J) + 1e-9 * np.eye(2)
+        J = np.empty((N, r.shape[1], k))
+        for j in range(k):
+            d = np.zeros(k)
+            d[j] = eps
+            J[:, :, j] = (resid(x + d) - r) / eps
+        JtJ = np.einsum("nik,nil->nkl", J, J) + 1e-9 * np.eye(k)
         Jtr = np.einsum("nik,ni->nk", J, r)
         step = -np.linalg.solve(JtJ, Jtr[..., None])[..., 0]
         step = np.where(np.isfinite(step), step, 0.0)
         alpha = np.ones(N)
         for _h in range(6):
-            cand = xy + alpha[:, None] * step
+            cand = x + alpha[:, None] * step
             rc = resid(cand)
             cc = np.nansum(rc * rc, axis=1)
             ok = cc <= cost
             if ok.all():
                 break
             alpha = np.where(ok, alpha, alpha / 2)
-        cand = xy + alpha[:, None] * step
+        cand = x + alpha[:, None] * step
         rc = resid(cand)
         cc = np.nansum(rc * rc, axis=1)
         better = cc <= cost
-        xy = np.where(better[:, None], cand, xy)
+        x = np.where(better[:, None], cand, x)
         r = np.where(better[:, None], rc, r)
         cost = np.where(better, cc, cost)
         if np.all(np.abs(alpha[:, None] * step) < 1e-4):
             break
-    return xy
+    return x
 
 
 def fit_footprint_on_line(camera: PinholeCamera, boxes, p0, u, dims, top_weight: float = 0.0,
@@ -274,40 +286,10 @@ def fit_footprint_on_line(camera: PinholeCamera, boxes, p0, u, dims, top_weight:
     u = np.asarray(u, float).reshape(2)
     heading = np.full(N, math.atan2(u[1], u[0]))
     dims = np.broadcast_to(np.asarray(dims, float), (N, 3))
-    wts = np.array([1.0, float(top_weight), 1.0, 1.0])
-    if measured is not None:
-        wts = wts[None, :] * np.asarray(measured, dtype=bool).reshape(N, 4)
-    lam = np.zeros(N)
-
-    def resid(x):
-        return (cuboid_boxes(camera, p0 + x[:, None] * u[None, :], heading, dims, shape)
-                - boxes) * wts
-
-    r = resid(lam)
-    cost = np.nansum(r * r, axis=1)
-    eps = 1e-3
-    for _ in range(iterations):
-        J = (resid(lam + eps) - r) / eps
-        jj = np.nansum(J * J, axis=1) + 1e-9
-        step = -np.nansum(J * r, axis=1) / jj
-        step = np.where(np.isfinite(step), step, 0.0)
-        alpha = np.ones(N)
-        for _h in range(6):
-            cc = np.nansum(resid(lam + alpha * step) ** 2, axis=1)
-            ok = cc <= cost
-            if ok.all():
-                break
-            alpha = np.where(ok, alpha, alpha / 2)
-        cand = lam + alpha * step
-        rc = resid(cand)
-        cc = np.nansum(rc * rc, axis=1)
-        better = cc <= cost
-        lam = np.where(better, cand, lam)
-        r = np.where(better[:, None], rc, r)
-        cost = np.where(better, cc, cost)
-        if np.all(np.abs(alpha * step) < 1e-4):
-            break
-    return p0 + lam[:, None] * u[None, :]
+    wts = _edge_weights(top_weight, measured, N)
+    lam = _fit_boxes(lambda x: (cuboid_boxes(camera, p0 + x * u[None, :], heading, dims, shape)
+                                - boxes) * wts, np.zeros((N, 1)), iterations)
+    return p0 + lam * u[None, :]
 
 
 def straight_path(xy: np.ndarray, whole: np.ndarray, min_length_m: float, max_rms_m: float,
@@ -1361,12 +1343,10 @@ def build_kinematics(tracks: pd.DataFrame, calibration, params: Mapping | None =
     pos2, spairs = link_segments(pos, kin, lk["max_gap_s"], lk["window_s"],
                                  bm["max_accel_change_ms2"], bm["speed_error_ms"],
                                  bm["pos_error_m"], bm["min_speed_ms"])
-    if not spairs:
-        for w in first:
-            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
-        return kin
     for w in first:
         warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    if not spairs:
+        return kin
     warnings.warn(f"{len(spairs)} segment(s) joined to the segment of another track they "
                   f"continue (link_tracks.segments; (track, segment) pairs of the first "
                   f"pass): {spairs[:10]}", TrajectoryWarning, stacklevel=2)
