@@ -351,7 +351,7 @@ def _cut_by_edge(boxes: np.ndarray, width: int, height: int, edge_px: float) -> 
 
 
 def _fit_to_blob(p: np.ndarray, b: np.ndarray, cut: np.ndarray | None = None,
-                 tol: float = 0.05) -> np.ndarray:
+                 tol: float = 0.05, frame_side: np.ndarray | None = None) -> np.ndarray:
     """Fit predicted boxes ``p`` (K, 4) into blob ``b`` (4,): per axis, the box whose side is
     outermost on one side gets that side measured (the blob's) and keeps its predicted size
     (a shift); a box outermost on both sides gets both (stretched); the others keep their
@@ -363,6 +363,13 @@ def _fit_to_blob(p: np.ndarray, b: np.ndarray, cut: np.ndarray | None = None,
     visible vehicle's prediction is good to a few pixels); otherwise the cut box takes that
     side as its own edge (without a shift: its size is what is unknown). A loose ``tol`` lets
     a stopped car be dragged along by the edge of a bus entering past it.
+
+    ``frame_side`` (4,) flags blob sides (x1, y1, x2, y2) that lie on the frame edge: there
+    the blob ends because the image does, not because a vehicle does. Such a side goes to a
+    cut box (a vehicle entering or leaving the view) as above, or to an uncut outermost box
+    only if its predicted side lies within ``tol`` of its size of it; otherwise no box takes
+    it (all keep their predictions on that side). Without this a car standing near the edge, merged with whatever enters
+    there, is shifted onto the frame edge and then taken for a vehicle leaving the view.
 
     Returns the fitted boxes ``(K, 4)`` and which of their edges are the blob's (measured)
     ones, ``(K, 4)`` bool in the order x1, y1, x2, y2; the other edges are predictions."""
@@ -381,6 +388,9 @@ def _fit_to_blob(p: np.ndarray, b: np.ndarray, cut: np.ndarray | None = None,
                     k = int(cc[pick(p[cc, side])])
             else:
                 k = int(pick(p[:, side]))
+            if frame_side is not None and frame_side[side] and not cut[k] \
+                    and abs(p[k, side] - b[side]) > tol * size[k]:
+                k = -1
             claim[side] = k
         for k in range(len(p)):
             lo, hi = claim[lo_i] == k, claim[hi_i] == k
@@ -400,8 +410,8 @@ def _fit_to_blob(p: np.ndarray, b: np.ndarray, cut: np.ndarray | None = None,
 def split_merged_boxes(boxes: np.ndarray, predicted: np.ndarray, min_cover: float = 0.6,
                        min_growth: float = 1.3, max_stretch: float = 1.35,
                        frame_size: tuple[int, int] | None = None, edge_px: float = 2.0,
-                       predicted_cut: np.ndarray | None = None, with_edges: bool = False
-                       ) -> tuple[np.ndarray, ...]:
+                       predicted_cut: np.ndarray | None = None, with_edges: bool = False,
+                       split_at_edge: bool = False) -> tuple[np.ndarray, ...]:
     """Split detections that are one blob of several tracked vehicles into per-vehicle boxes.
 
     A detection *covers* a predicted track box when at least ``min_cover`` of the predicted
@@ -415,7 +425,9 @@ def split_merged_boxes(boxes: np.ndarray, predicted: np.ndarray, min_cover: floa
     vehicles, or much less), the detection is kept whole; with a member cut by the frame edge
     (``predicted_cut``) only the lower bound applies. So is a detection cut by the frame
     edge (within ``edge_px`` of it, when ``frame_size`` is given): a vehicle entering or leaving
-    the view has no reliable predicted size.
+    the view has no reliable predicted size; with ``split_at_edge`` such a detection is split
+    too, and its sides on the frame edge are measured only for a box predicted there (see
+    ``_fit_to_blob``'s ``frame_side``).
 
     Parameters
     ----------
@@ -432,12 +444,16 @@ def split_merged_boxes(boxes: np.ndarray, predicted: np.ndarray, min_cover: floa
     max_stretch : float
         Largest accepted scale (1) between the union of the predicted boxes and the blob.
     frame_size : (width, height), optional
-        Frame size (px); with it, detections within ``edge_px`` of the edge are not split.
+        Frame size (px); with it, detections within ``edge_px`` of the edge are not split
+        (``split_at_edge`` false) or split with their frame-edge sides unmeasured (true).
     edge_px : float
         Distance (px) from the frame edge within which a box counts as cut by it.
     predicted_cut : (M,) bool array, optional
         Tracks whose vehicle is cut by the frame edge (last matched box at the edge): their
         predicted size is not trusted when fitting (see ``_fit_to_blob``).
+    split_at_edge : bool
+        Split detections cut by the frame edge as well (needs ``frame_size`` to know which of
+        their sides are the frame's).
 
     Returns
     -------
@@ -471,7 +487,7 @@ def split_merged_boxes(boxes: np.ndarray, predicted: np.ndarray, min_cover: floa
     for j in range(n):
         members = np.flatnonzero(ok & (best == j))
         b = boxes[j]
-        if len(members) >= 2 and not cut[j]:
+        if len(members) >= 2 and (split_at_edge or not cut[j]):
             p = predicted[members]
             area = (b[2] - b[0]) * (b[3] - b[1])
             u = np.array([p[:, 0].min(), p[:, 1].min(), p[:, 2].max(), p[:, 3].max()])
@@ -482,7 +498,12 @@ def split_merged_boxes(boxes: np.ndarray, predicted: np.ndarray, min_cover: floa
             if mcut is not None and mcut.any():
                 hi = np.inf      # a vehicle cut by the frame edge is larger than predicted
             if area >= min_growth * parea[members].max() and lo <= sx <= hi and lo <= sy <= hi:
-                q, m = _fit_to_blob(p, b, mcut)
+                fs = None
+                if cut[j]:
+                    fs = np.array([b[0] <= edge_px, b[1] <= edge_px,
+                                   b[2] >= frame_size[0] - edge_px,
+                                   b[3] >= frame_size[1] - edge_px])
+                q, m = _fit_to_blob(p, b, mcut, frame_side=fs)
                 out.append(q)
                 meas.append(m)
                 src.extend([j] * len(p))
@@ -728,8 +749,8 @@ class DeepSortTracker(Tracker):
                 pred = np.array([tr.to_ltrb(orig=False) for tr in live], dtype=np.float64)
                 pcut = np.array([self._cut.get(str(tr.track_id), False) for tr in live])
                 boxes, src, meas = split_merged_boxes(
-                    boxes, pred, frame_size=None if self.split_cfg["at_edge"] else
-                    (image.shape[1], image.shape[0]),
+                    boxes, pred, frame_size=(image.shape[1], image.shape[0]),
+                    split_at_edge=self.split_cfg["at_edge"],
                     edge_px=max(self.edge_px, 0.0), predicted_cut=pcut, with_edges=True,
                     **self.split_cfg["args"])
                 split = np.bincount(src, minlength=len(scores))[src] > 1

@@ -310,6 +310,34 @@ def test_split_edge_cut_bus_passing_a_stopped_car_does_not_drag_it():
     np.testing.assert_allclose(out[1], [1610, 416, 1920, 496])
 
 
+def test_split_blob_on_the_frame_edge_keeps_a_standing_car_inside_the_frame():
+    """A blob reaching the top frame edge (sweep-03: a car standing 12 px below the edge,
+    merged with the car behind it and with whatever enters at the top). The blob's top is
+    the frame's, not the standing car's: the car keeps its predicted top instead of being
+    shifted 12 px up onto the edge (and then taken for a vehicle leaving the view)."""
+    blob = np.array([[1586, 0, 1666, 94.0]])
+    pred = np.array([[1630, 12, 1666, 38],          # standing car, fully inside the frame
+                     [1584, 59, 1636, 97.0]])       # the car arriving behind it
+    out, src, meas = tracking.split_merged_boxes(blob, pred, frame_size=(1920, 1080),
+                                                 split_at_edge=True, with_edges=True)
+    np.testing.assert_array_equal(src, [0, 0])
+    np.testing.assert_allclose(out[0], [1630, 12, 1666, 38])          # not [1630, 0, 1666, 26]
+    np.testing.assert_array_equal(meas[0], [False, False, True, False])  # right side only
+    np.testing.assert_allclose(out[1], [1586, 56, 1638, 94])
+    np.testing.assert_array_equal(meas[1], [True, False, False, True])
+    # a vehicle predicted at the edge (entering) does take the frame-edge side
+    pred2 = np.array([[1630, 1, 1666, 27], [1584, 59, 1636, 97.0]])
+    out2, _, meas2 = tracking.split_merged_boxes(blob, pred2, frame_size=(1920, 1080),
+                                                 split_at_edge=True, with_edges=True)
+    np.testing.assert_allclose(out2[0], [1630, 0, 1666, 26])
+    assert meas2[0, 1]
+    # without frame_size (the old call at at_edge = true) the standing car is shifted up
+    out3, _ = tracking.split_merged_boxes(blob, pred)
+    np.testing.assert_allclose(out3[0], [1630, 0, 1666, 26])
+    # without split_at_edge a blob on the frame edge stays whole
+    assert len(tracking.split_merged_boxes(blob, pred, frame_size=(1920, 1080))[0]) == 1
+
+
 def test_envelope_iou_finds_a_vehicle_that_stopped_while_unmatched():
     last = np.array([100, 50, 140, 70.0])
     vel = np.array([4.0, 0.0])                      # px per frame when last matched
