@@ -344,10 +344,16 @@ def _fast_gating(kf):
     return gating_distance
 
 
+def _frame_sides(boxes: np.ndarray, width: int, height: int, edge_px: float) -> np.ndarray:
+    """(N, 4) bool: which sides ``x1, y1, x2, y2`` of the boxes (px) lie within ``edge_px``
+    of the frame edge."""
+    return np.column_stack([boxes[:, 0] <= edge_px, boxes[:, 1] <= edge_px,
+                            boxes[:, 2] >= width - edge_px, boxes[:, 3] >= height - edge_px])
+
+
 def _cut_by_edge(boxes: np.ndarray, width: int, height: int, edge_px: float) -> np.ndarray:
     """(N,) bool: boxes ``x1, y1, x2, y2`` (px) within ``edge_px`` of the frame edge."""
-    return ((boxes[:, 0] <= edge_px) | (boxes[:, 1] <= edge_px)
-            | (boxes[:, 2] >= width - edge_px) | (boxes[:, 3] >= height - edge_px))
+    return _frame_sides(boxes, width, height, edge_px).any(axis=1)
 
 
 def _fit_to_blob(p: np.ndarray, b: np.ndarray, cut: np.ndarray | None = None,
@@ -368,8 +374,9 @@ def _fit_to_blob(p: np.ndarray, b: np.ndarray, cut: np.ndarray | None = None,
     the blob ends because the image does, not because a vehicle does. Such a side goes to a
     cut box (a vehicle entering or leaving the view) as above, or to an uncut outermost box
     only if its predicted side lies within ``tol`` of its size of it; otherwise no box takes
-    it (all keep their predictions on that side). Without this a car standing near the edge, merged with whatever enters
-    there, is shifted onto the frame edge and then taken for a vehicle leaving the view.
+    it (all keep their predictions on that side). Without this a car standing near the edge,
+    merged with whatever enters there, is shifted onto the frame edge and then taken for a
+    vehicle leaving the view.
 
     Returns the fitted boxes ``(K, 4)`` and which of their edges are the blob's (measured)
     ones, ``(K, 4)`` bool in the order x1, y1, x2, y2; the other edges are predictions."""
@@ -481,8 +488,9 @@ def split_merged_boxes(boxes: np.ndarray, predicted: np.ndarray, min_cover: floa
     cover = ix * iy / parea[:, None]
     best = cover.argmax(axis=1)
     ok = cover[np.arange(len(predicted)), best] >= min_cover
-    cut = (_cut_by_edge(boxes, frame_size[0], frame_size[1], edge_px) if frame_size is not None
-           else np.zeros(n, dtype=bool))
+    sides = (_frame_sides(boxes, frame_size[0], frame_size[1], edge_px)
+             if frame_size is not None else np.zeros((n, 4), dtype=bool))
+    cut = sides.any(axis=1)
     out, src, meas = [], [], []
     for j in range(n):
         members = np.flatnonzero(ok & (best == j))
@@ -498,12 +506,7 @@ def split_merged_boxes(boxes: np.ndarray, predicted: np.ndarray, min_cover: floa
             if mcut is not None and mcut.any():
                 hi = np.inf      # a vehicle cut by the frame edge is larger than predicted
             if area >= min_growth * parea[members].max() and lo <= sx <= hi and lo <= sy <= hi:
-                fs = None
-                if cut[j]:
-                    fs = np.array([b[0] <= edge_px, b[1] <= edge_px,
-                                   b[2] >= frame_size[0] - edge_px,
-                                   b[3] >= frame_size[1] - edge_px])
-                q, m = _fit_to_blob(p, b, mcut, frame_side=fs)
+                q, m = _fit_to_blob(p, b, mcut, frame_side=sides[j] if cut[j] else None)
                 out.append(q)
                 meas.append(m)
                 src.extend([j] * len(p))
