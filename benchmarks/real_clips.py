@@ -24,7 +24,7 @@ def main(argv=None) -> int:
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--tracker", default="deepsort")
-    ap.add_argument("--backends", nargs="*", default=["mog2", "ssd-mobilenet-coco"])
+    ap.add_argument("--backends", nargs="*", default=["mog2", "yolox"])
     ap.add_argument("--max-frames", type=int, default=None)
     ap.add_argument("--yolo-weights", default=None)
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "out")

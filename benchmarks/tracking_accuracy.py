@@ -8,12 +8,18 @@ defaults), tracked, and compared with ``truth/cam1.csv`` with py-motmetrics (IoU
 * MOTA, IDF1, precision, recall, identity switches (all truth rows),
 * identity switches of vehicles while their visibility is >= 50 % (truth rows below 50 %
   visibility are left out of that count),
-* for the occlusion scene: whether the occluded car keeps its track id after reappearing.
+* for the occlusion scene: whether the occluded car keeps its track id after reappearing,
+* the detector's own recall (a detection with IoU >= 0.5) of truth boxes at least
+  ``--min-px`` tall and at least 50 % visible (``det_recall``): whether the detector sees the
+  rendered vehicles at all (a CNN trained on real images may not).
+
+Cached detections and tracks of another detector or tracker backend are recomputed.
 
 Usage::
 
     python benchmarks/tracking_accuracy.py [--data DIR] [--scenes sim-brake4-60 ...]
-        [--backend mog2] [--tracker deepsort] [--out benchmarks/out/tracking_accuracy.csv]
+        [--backend mog2|yolox|...] [--tracker deepsort] [--min-px 30]
+        [--out benchmarks/out/tracking_accuracy.csv]
 """
 from __future__ import annotations
 
@@ -103,8 +109,37 @@ def apply_overrides(P: dict, sets: list[str]) -> dict:
     return P
 
 
+def detection_recall(det: pd.DataFrame, truth: pd.DataFrame, min_px: float = 30.0,
+                     min_visibility: float = 0.5, iou: float = 0.5) -> tuple[int, int]:
+    """(found, total) truth boxes at least ``min_px`` tall and ``min_visibility`` visible that
+    a detection of the same frame overlaps with IoU >= ``iou``."""
+    from lib.tracking import box_iou
+
+    gt = truth[(truth.visibility >= min_visibility) & ((truth.y2 - truth.y1) >= min_px)]
+    by_frame = dict(tuple(det.groupby("frame")))
+    hit = 0
+    for f, g in gt.groupby("frame"):
+        d = by_frame.get(f)
+        if d is not None and len(d):
+            m = box_iou(g[["x1", "y1", "x2", "y2"]].to_numpy(float),
+                        d[["x1", "y1", "x2", "y2"]].to_numpy(float))
+            hit += int((m.max(axis=1) >= iou).sum())
+    return hit, len(gt)
+
+
+def _cached(path: Path, key: str, value: str) -> bool:
+    """A cached stage table whose provenance params say ``key == value``."""
+    from lib import provenance
+
+    if not path.is_file():
+        return False
+    rec = provenance.read_parquet_provenance(path) or {}
+    return (rec.get("params") or {}).get(key) == value
+
+
 def evaluate_scene(name: str, data: Path, det_backend: str, tracker: str, jobs_log=print,
-                   sets: list[str] | None = None, raw: Path | None = None) -> dict:
+                   sets: list[str] | None = None, raw: Path | None = None,
+                   min_px: float = 30.0) -> dict:
     from lib import detection, params, paths, tracking
 
     os.environ["WORKBENCH_DATA"] = str(data)
@@ -128,26 +163,29 @@ def evaluate_scene(name: str, data: Path, det_backend: str, tracker: str, jobs_l
     # detections and tracks are cached in the data root (reused when present)
     dfile, tfile = paths.detections_file(name, "cam1"), paths.tracks_file(name, "cam1")
     t0 = time.perf_counter()
-    if dfile.is_file():
+    fresh = not _cached(dfile, "backend", det_backend)
+    if not fresh:
         det = pd.read_parquet(dfile)
     else:
         det = detection.detect_video(vp, dp)
         detection.write_detections(dfile, det, dp, [vp])
     t_det = time.perf_counter() - t0
     t0 = time.perf_counter()
-    if tfile.is_file():
+    if not fresh and _cached(tfile, "backend", tracker):
         tr = pd.read_parquet(tfile)
     else:
         tr = tracking.track_video(vp, det, tp)
         tracking.write_tracks(tfile, tr, tp, [vp, dfile])
     t_trk = time.perf_counter() - t0
     truth = pd.read_csv(paths.truth_file(name, "cam1"))
+    hit, tot = detection_recall(det, truth, min_px)
     mm_all = tracking.mot_metrics(tr, truth, iou=0.5)
     sw = tracking.id_switches_per_truth(tr, truth, iou=0.5, min_visibility=0.5)
     row = {"scene": name, "mota": mm_all["mota"], "idf1": mm_all["idf1"],
            "precision": mm_all["precision"], "recall": mm_all["recall"],
            "id_switches": mm_all["num_switches"],
            "id_switches_vis50": int(sw.switches.sum()),
+           "det_recall": hit / tot if tot else float("nan"), "det_boxes": tot,
            "vehicles": int(truth.vehicle_id.nunique()), "tracks": int(tr.track_id.nunique()),
            "t_sim_s": round(t_sim, 1), "t_detect_s": round(t_det, 1), "t_track_s": round(t_trk, 1)}
     mm50 = tracking.mot_metrics(tr, truth, iou=0.5, min_visibility=0.5)
@@ -169,6 +207,8 @@ def main(argv=None) -> int:
     ap.add_argument("--scenes", nargs="*", default=MATRIX + ["sim-occlusion-60"])
     ap.add_argument("--backend", default="mog2")
     ap.add_argument("--tracker", default="deepsort")
+    ap.add_argument("--min-px", type=float, default=30.0,
+                    help="truth boxes at least this tall (px) count in det_recall")
     ap.add_argument("--set", dest="sets", action="append", default=[],
                     help="override a detection/tracking param, e.g. "
                          "detection.mog2.freeze_max_frames=250 (repeatable; YAML value)")
@@ -184,10 +224,11 @@ def main(argv=None) -> int:
         data = Path(tmp.name)
     rows = []
     for name in a.scenes:
-        rows.append(evaluate_scene(name, data, a.backend, a.tracker, sets=a.sets, raw=a.raw))
+        rows.append(evaluate_scene(name, data, a.backend, a.tracker, sets=a.sets, raw=a.raw,
+                                   min_px=a.min_px))
     df = pd.DataFrame(rows)
-    cols = ["scene", "mota", "idf1", "precision", "recall", "id_switches", "id_switches_vis50",
-            "mota_vis50", "idf1_vis50", "vehicles", "tracks"]
+    cols = ["scene", "det_recall", "mota", "idf1", "precision", "recall", "id_switches",
+            "id_switches_vis50", "mota_vis50", "idf1_vis50", "vehicles", "tracks"]
     pd.set_option("display.width", 200)
     print(df[[c for c in cols if c in df]].to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     mat = df[df.scene.isin(MATRIX)]
@@ -197,6 +238,10 @@ def main(argv=None) -> int:
         print(f"\nyaw >= 30: min MOTA {ok.mota.min():.3f}, min IDF1 {ok.idf1.min():.3f}, "
               f"ID switches (vis >= 50 %) {int(ok.id_switches_vis50.sum())}; target MOTA >= 0.90, "
               "IDF1 >= 0.90, 0 switches")
+    if len(mat):
+        print(f"{a.backend} recall of truth boxes >= {a.min_px:g} px tall (>= 50 % visible) over "
+              f"the matrix scenes: {(mat.det_recall * mat.det_boxes).sum() / mat.det_boxes.sum():.3f}"
+              f" of {int(mat.det_boxes.sum())}")
     if "occ_kept" in df:
         for _, r in df[df.occ_kept.notna()].iterrows():
             print(f"{r.scene}: occluded car v01 hidden {r.get('occ_occluded_s', float('nan')):.2f} s "

@@ -5,10 +5,15 @@ On a synthetic 1920x1080 25 fps clip (moving box "vehicles" on a textured road, 
 
 * decode-only fps (PyAV, BGR conversion at full size, as the pipeline does),
 * ``mog2`` + ``deepsort`` fps (decode, detect, embed, track),
-* ``ssd-mobilenet-coco`` + ``deepsort`` fps,
+* ``yolox`` + ``deepsort`` and ``ssd-mobilenet-coco`` + ``deepsort`` fps,
+* one YOLOX-Nano network pass through ``cv2.dnn`` and through ``onnxruntime`` (the runtime
+  the ``yolox`` backend uses; :func:`yolox_runtimes`),
 
 prints each with its ratio to decode-only speed and a cProfile summary of where the time
-goes. ``--quick`` uses a shorter clip. Results depend on the machine and on other load.
+goes. A CNN finds nothing on the box "vehicles", so its tracker has no work there: with
+``--real CLIP`` (default ``../shared/data/videos/residential-street.mp4`` when present) the
+CNN + DeepSORT rows are timed again on that real clip scaled to the same frame size
+(:func:`scaled_clip`), with real cars to detect, embed and track. ``--quick`` uses a shorter clip. Results depend on the machine and on other load.
 
 :func:`synthetic_clip` is also used by the unit tests (small sizes) to make clips with exact
 timestamps, optional dropped frames and truth boxes.
@@ -30,7 +35,7 @@ import pandas as pd
 
 from . import video as _video
 
-__all__ = ["synthetic_clip", "run_pipeline", "main"]
+__all__ = ["synthetic_clip", "scaled_clip", "run_pipeline", "yolox_runtimes", "main"]
 
 
 def synthetic_clip(path: str | os.PathLike, width: int = 320, height: int = 180,
@@ -196,6 +201,64 @@ def _profile(fn, top=12) -> str:
     return "\n".join(lines[start:start + top + 1])
 
 
+def yolox_runtimes(clip: str | os.PathLike, sizes: tuple[int, ...] = (416,), repeat: int = 20,
+                   threads: int = 2) -> dict[int, tuple[float, float, float]]:
+    """Time one YOLOX-Nano pass on the first frame of ``clip`` through ``cv2.dnn`` and through
+    ``onnxruntime`` (the runtime :class:`lib.detection.YoloxDetector` uses), both on
+    ``threads`` threads; returns ``{input_px: (cv2_ms, onnxruntime_ms, max_abs_output_diff)}``
+    (median of ``repeat`` passes each, after one warm-up)."""
+    import cv2
+
+    from .detection import YoloxDetector, yolox_model_file
+    from .params import validate
+
+    frame = next(_video.iter_frames(clip))[2]
+    out = {}
+    for px in sizes:
+        det = YoloxDetector(validate({"crossing": "bench", "detection": {
+            "backend": "yolox", "threads": threads, "yolox": {"input_px": px}}})["detection"])
+        blob, _ = det._letterbox(frame)
+        cv2.setNumThreads(threads)
+        net = cv2.dnn.readNetFromONNX(str(yolox_model_file()))
+
+        def run_cv():
+            net.setInput(blob)
+            return net.forward()
+
+        def run_ort():
+            return det.session.run(None, {det.input_name: blob})[0]
+
+        res = []
+        for f in (run_cv, run_ort):
+            f()
+            ts = []
+            for _ in range(repeat):
+                t0 = time.perf_counter()
+                y = f()
+                ts.append(time.perf_counter() - t0)
+            res.append((1000 * float(np.median(ts)), y))
+        out[px] = (res[0][0], res[1][0], float(np.abs(res[0][1] - res[1][1]).max()))
+    return out
+
+
+def scaled_clip(src: str | os.PathLike, dst: str | os.PathLike, width: int, height: int,
+                duration_s: float) -> Path:
+    """The first ``duration_s`` seconds of video ``src`` resized to ``width x height`` (px,
+    aspect not kept) and written to ``dst`` with the source's frame times."""
+    import cv2
+
+    def frames():
+        for fr in _video.iter_frames(src):
+            if fr.t - t0[0] > duration_s:
+                return
+            yield cv2.resize(fr.image, (width, height), interpolation=cv2.INTER_LINEAR)
+
+    t = _video.frame_times(src)
+    t0 = [float(t[0])]
+    times = [float(x) for x in t if x - t[0] <= duration_s]
+    return _video.write_video(dst, frames(), times, crf=18)
+
+
 def main(argv=None) -> int:
     from . import params as _params
 
@@ -207,6 +270,10 @@ def main(argv=None) -> int:
     ap.add_argument("--vehicles", type=int, default=4)
     ap.add_argument("--no-profile", action="store_true")
     ap.add_argument("--quick", action="store_true", help="4 s clip")
+    ap.add_argument("--real", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"
+                                          / "videos" / "residential-street.mp4"),
+                    help="real clip for the CNN + tracker rows (scaled to --width x --height); "
+                         "'' = none")
     a = ap.parse_args(argv)
     if a.quick:
         a.duration = 4.0
@@ -223,7 +290,11 @@ def main(argv=None) -> int:
         print(f"decode-only (PyAV, BGR, threads AUTO): {dec:7.1f} fps  [cpu {dec_cpu * 1000:.1f} ms "
               "per frame]")
         results = {"decode": dec}
+        for px, (t_cv, t_ort, diff) in yolox_runtimes(clip).items():
+            print(f"YOLOX-Nano pass at {px} px: cv2.dnn {t_cv:6.1f} ms, onnxruntime {t_ort:6.1f} ms "
+                  f"({t_cv / t_ort:.2f} x), outputs agree to {diff:.1e}")
         cfgs = [("mog2+deepsort", dict(P["detection"], backend="mog2"), P["tracking"]),
+                ("yolox+deepsort", dict(P["detection"], backend="yolox"), P["tracking"]),
                 ("ssd-mobilenet-coco+deepsort", dict(P["detection"], backend="ssd-mobilenet-coco"),
                  P["tracking"]),
                 ("mog2+bytetrack", dict(P["detection"], backend="mog2"),
@@ -234,6 +305,16 @@ def main(argv=None) -> int:
             part = ", ".join(f"{k} {v:.1f} ms" for k, v in parts.items())
             print(f"{name:28s}: {fps:7.1f} fps  ratio to decode {fps / dec:5.2f}  "
                   f"[{part} per frame; {tracks.track_id.nunique()} tracks]")
+        if a.real and Path(a.real).is_file():
+            real = scaled_clip(a.real, Path(tmp) / "real.mp4", a.width, a.height, a.duration)
+            print(f"\nreal clip {Path(a.real).name} scaled to {a.width}x{a.height}, "
+                  f"{_video.probe(real).n_frames} frames:")
+            for name, dp, tp in cfgs[:3]:
+                fps, tracks, parts = run_pipeline(real, dp, tp)
+                results[name + " (real)"] = fps
+                part = ", ".join(f"{k} {v:.1f} ms" for k, v in parts.items())
+                print(f"{name + ' (real)':28s}: {fps:7.1f} fps  [{part} per frame; "
+                      f"{tracks.track_id.nunique()} tracks]")
         if not a.no_profile:
             for name, dp, tp in cfgs[:2]:
                 print(f"\n--- cProfile of {name} (first 100 frames, by own time) ---")
@@ -241,7 +322,8 @@ def main(argv=None) -> int:
         print(f"load average after the runs: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores "
               "(other processes share the cores: fps are lower bounds; cpu ms/frame is this "
               "process's own CPU time, 2 cores = 2000 ms of CPU per wall second)")
-        tgt = {"mog2+deepsort": 25.0, "ssd-mobilenet-coco+deepsort": 10.0}
+        tgt = {"mog2+deepsort": 25.0, "yolox+deepsort": 10.0, "ssd-mobilenet-coco+deepsort": 10.0}
+        tgt.update({k + " (real)": tgt[k] for k in list(tgt) if k + " (real)" in results})
         print("\ntargets:", ", ".join(f"{k} >= {v:g} fps: {'met' if results[k] >= v else 'NOT met'}"
                                       f" ({results[k]:.1f})" for k, v in tgt.items()))
     return 0

@@ -260,6 +260,130 @@ def test_yolo_onnx_random_model_matches_torch(tmp_path, layout):
         detection.decode_yolo(ref, nc + 7, "auto", 0.3)
 
 
+# ---------------------------------------------------------------- YOLOX-Nano (bundled) --------
+
+def _demo_postprocess(outputs, img_size, p6=False):
+    """YOLOX's own reference decode (yolox/utils/demo_utils.py, demo_postprocess), verbatim
+    but for names: the implementation :func:`lib.detection.decode_yolox` is checked against."""
+    grids, expanded_strides = [], []
+    strides = [8, 16, 32] if not p6 else [8, 16, 32, 64]
+    hsizes = [img_size[0] // stride for stride in strides]
+    wsizes = [img_size[1] // stride for stride in strides]
+    for hsize, wsize, stride in zip(hsizes, wsizes, strides):
+        xv, yv = np.meshgrid(np.arange(wsize), np.arange(hsize))
+        grid = np.stack((xv, yv), 2).reshape(1, -1, 2)
+        grids.append(grid)
+        expanded_strides.append(np.full((*grid.shape[:2], 1), stride))
+    grids = np.concatenate(grids, 1)
+    expanded_strides = np.concatenate(expanded_strides, 1)
+    outputs = outputs.copy()
+    outputs[..., :2] = (outputs[..., :2] + grids) * expanded_strides
+    outputs[..., 2:4] = np.exp(outputs[..., 2:4]) * expanded_strides
+    return outputs
+
+
+def test_decode_yolox_matches_the_yolox_reference_decode():
+    rng = np.random.default_rng(3)
+    S = 416
+    n = sum((S // s) ** 2 for s in (8, 16, 32))
+    raw = np.concatenate([rng.normal(0, 1, (1, n, 4)), rng.uniform(0, 1, (1, n, 81))], -1)
+    raw[..., 4] **= 4                      # most cells empty, as in a real head
+    ref = _demo_postprocess(raw, (S, S))[0]
+    cls = ref[:, 5:].argmax(1)
+    score = ref[:, 4] * ref[np.arange(n), 5 + cls]
+    keep = score >= 0.3
+    want = np.column_stack([ref[:, 0] - ref[:, 2] / 2, ref[:, 1] - ref[:, 3] / 2,
+                            ref[:, 0] + ref[:, 2] / 2, ref[:, 1] + ref[:, 3] / 2])[keep]
+    b, sc, c = detection.decode_yolox(raw, S, 80, 0.3)
+    assert 50 < len(b) < n / 2
+    np.testing.assert_allclose(b, want, rtol=1e-6, atol=1e-4)     # decode_yolo works in float32
+    np.testing.assert_allclose(sc, score[keep], rtol=1e-6)
+    np.testing.assert_array_equal(c, cls[keep])
+    with pytest.raises(detection.DetectionError, match=r"detection\.yolox.*320 px"):
+        detection.decode_yolox(raw, 320)
+
+
+class _OneBox:
+    """Stands in for the onnxruntime session: a raw head with one car in a known cell."""
+
+    def __init__(self, S, cell, stride, box_wh, score=0.9):
+        n = sum((S // s) ** 2 for s in (8, 16, 32))
+        self.out = np.zeros((1, n, 85), np.float32)
+        self.out[0, :, 2:4] = np.log(4.0 / 8)     # empty cells: tiny boxes, zero objectness
+        k = (sum((S // s) ** 2 for s in (8, 16, 32) if s < stride)
+             + cell[1] * (S // stride) + cell[0])
+        self.out[0, k, :5] = [0.5, 0.5, *np.log(np.asarray(box_wh) / stride), 1.0]
+        self.out[0, k, 5 + 2] = score
+        self.blobs = []
+
+    def run(self, _names, feed):
+        self.blobs.append(next(iter(feed.values())))
+        return [self.out]
+
+
+def test_yolox_letterbox_and_tiles_map_a_box_back_to_frame_pixels():
+    det = detection.make_detector(P(backend="yolox", classes=["car"]))
+    assert det.input_px == 416 and det.confidence == pytest.approx(0.3)
+    # a 832 x 416 frame is scaled by 0.5 into the top half of the canvas; a car centred in
+    # cell (10, 5) at stride 16 ((10.5, 5.5) * 16 = (168, 88) px) of 64 x 32 px is at
+    # (336, 176) px, 128 x 64 px, in the frame
+    det.session = _OneBox(416, (10, 5), 16, (64, 32))
+    img = np.full((416, 832, 3), 40, np.uint8)
+    d = det.detect(img)
+    assert len(d) == 1 and d.classes[0] == "car" and d.scores[0] == pytest.approx(0.9)
+    np.testing.assert_allclose(d.boxes[0], [272, 144, 400, 208], atol=1e-3)
+    blob = det.session.blobs[0]
+    assert blob.shape == (1, 3, 416, 416) and blob.dtype == np.float32
+    assert (blob[0, :, :208] == 40).all() and (blob[0, :, 208:] == 114).all()   # BGR 0..255
+    # two tiles side by side (no full pass): each 416 x 416 tile fills the canvas (r = 1); the
+    # same raw head puts a car at (168, 88) px of each tile
+    det2 = detection.make_detector(P(backend="yolox", classes=["car"], nms_iou=0.9,
+                                     yolox={"tiles": [2, 1], "tile_overlap": 0.0,
+                                            "full_frame_pass": False}))
+    det2.session = _OneBox(416, (10, 5), 16, (64, 32))
+    d2 = det2.detect(img)
+    np.testing.assert_allclose(np.sort(d2.boxes[:, 0]), [136, 136 + 416], atol=1e-3)
+    assert len(det2.session.blobs) == 2
+
+
+def test_yolox_bad_input_size_or_model_file_names_the_key_or_path(tmp_path, monkeypatch):
+    with pytest.raises(params.ParamsError, match="yolox.input_px"):
+        params.validate({"crossing": "t", "detection": {"yolox": {"input_px": 400}}})
+    bad = tmp_path / "yolox_nano_416_coco.onnx"
+    bad.write_bytes(detection.yolox_model_file().read_bytes()[:5000])     # truncated copy
+    monkeypatch.setattr(detection, "yolox_model_file", lambda: bad)
+    with pytest.raises(detection.DetectionError, match=f"{bad}.*cannot be read"):
+        detection.make_detector(P(backend="yolox"))
+    monkeypatch.undo()
+    gone = tmp_path / "lib"
+    monkeypatch.setattr(detection, "__file__", str(gone / "detection.py"))
+    with pytest.raises(detection.DetectionError, match=r"models/yolox-nano.*restore"):
+        detection.yolox_model_file()
+
+
+def test_yolox_onnxruntime_agrees_with_cv2_dnn_on_a_real_frame():
+    """The bundled model through onnxruntime (what the backend runs) against the same file
+    through cv2.dnn (an independent runtime), on a real traffic frame, at the model's own
+    416 px and at 640 px (the graph's dimensions made symbolic in memory)."""
+    import cv2
+
+    p = require_shared("videos", "arterial-dusk-topdown.mp4")
+    frame = next(video.iter_frames(p, start=120, stop=121)).image
+    for S, n in ((416, 3549), (640, 8400)):
+        det = detection.make_detector(P(backend="yolox", yolox={"input_px": S}))
+        blob, r = det._letterbox(frame)
+        got = det.session.run(None, {det.input_name: blob})[0]
+        net = cv2.dnn.readNetFromONNX(str(detection.yolox_model_file()))
+        net.setInput(blob)
+        ref = net.forward()
+        assert got.shape == ref.shape == (1, n, 85)
+        np.testing.assert_allclose(got, ref, atol=2e-3)
+        b1, _, _ = detection.decode_yolox(got, S)
+        b2, _, _ = detection.decode_yolox(ref, S)
+        assert len(b1) == len(b2) >= 3          # several cars on this arterial frame
+        np.testing.assert_allclose(b1 / r, b2 / r, atol=0.05)
+
+
 # ---------------------------------------------------------------- real clips --------------
 
 REAL = ["intel-car-detection", "arterial-dusk-topdown", "residential-street"]
@@ -268,7 +392,7 @@ REAL = ["intel-car-detection", "arterial-dusk-topdown", "residential-street"]
 @pytest.mark.parametrize("name", REAL)
 def test_real_clips_every_backend_runs(name):
     p = require_shared("videos", f"{name}.mp4")
-    for backend, n in (("mog2", 40), ("ssd-mobilenet-coco", 6)):
+    for backend, n in (("mog2", 40), ("yolox", 6), ("ssd-mobilenet-coco", 6)):
         det = detection.detect_video(p, P(backend=backend), max_frames=n)
         assert list(det.columns) == detection.DETECTION_COLUMNS
         assert det.frame.between(0, n - 1).all()
