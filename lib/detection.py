@@ -27,7 +27,8 @@ Backends (``detection.backend`` in params):
 
 Common to every backend (:class:`Detector.detect`): ROI polygons in pixels (a box is kept
 when its reference point -- bottom centre by default -- lies inside any polygon), class filter,
-confidence threshold and non-maximum suppression.
+confidence threshold and non-maximum suppression (IoU, then for the CNNs intersection over the
+smaller box, :func:`nms_inside`).
 
 :func:`detect_video` runs a detector over a clip and returns the detections table
 (``frame, t, x1, y1, x2, y2, score, class``); :func:`write_detections` stores it.
@@ -49,7 +50,7 @@ __all__ = [
     "DetectionError", "Detections", "Detector", "Mog2Detector", "SsdMobilenetDetector",
     "YoloDetector", "YoloxDetector", "BACKENDS", "make_detector", "detect_video", "write_detections",
     "empty_detections", "DETECTION_COLUMNS", "COCO_SSD_NAMES", "COCO80_NAMES",
-    "ssd_model_files", "nms", "yolox_model_file", "decode_yolox", "yolox_grid",
+    "ssd_model_files", "nms", "nms_inside", "yolox_model_file", "decode_yolox", "yolox_grid",
 ]
 
 #: Column order of the detections parquet (contract).
@@ -145,6 +146,28 @@ def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float,
 # interface
 # ---------------------------------------------------------------------------------------------
 
+def nms_inside(boxes: np.ndarray, scores: np.ndarray, threshold: float) -> np.ndarray:
+    """Indices kept by greedy suppression on *intersection over the smaller box* (IoS),
+    sorted by decreasing score: a box is dropped when ``|A n B| / min(|A|, |B|) >= threshold``
+    with a higher-scored kept box ``B``. Where IoU-NMS keeps a part of a vehicle found as a
+    vehicle of its own (a truck's cab inside the truck's box, the rear half of a van, a
+    vehicle cut by a tile side), because a small box inside a large one has a small IoU, this
+    removes it; a lower ``threshold`` also removes vehicles largely hidden behind another."""
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    order = np.argsort(-np.asarray(scores, dtype=np.float64), kind="stable")
+    area = np.maximum((b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]), 1e-9)
+    kept: list[int] = []
+    for i in order:
+        if kept:
+            k = np.asarray(kept)
+            ix = np.clip(np.minimum(b[i, 2], b[k, 2]) - np.maximum(b[i, 0], b[k, 0]), 0, None)
+            iy = np.clip(np.minimum(b[i, 3], b[k, 3]) - np.maximum(b[i, 1], b[k, 1]), 0, None)
+            if (ix * iy / np.minimum(area[i], area[k]) >= threshold).any():
+                continue
+        kept.append(int(i))
+    return np.asarray(kept, dtype=int)
+
+
 class Detector:
     """Base class: backends implement :meth:`_detect_raw`; :meth:`detect` applies the common
     ROI / class / confidence / NMS filtering.
@@ -157,6 +180,8 @@ class Detector:
 
     name = "base"
     default_confidence = 0.0
+    #: ``nms_inside`` when the params leave it null (None = no IoS suppression)
+    default_nms_inside: float | None = None
 
     def __init__(self, params: Mapping[str, Any]):
         from .params import section_params
@@ -165,6 +190,8 @@ class Detector:
         conf = self.params["confidence"]
         self.confidence = float(self.default_confidence if conf is None else conf)
         self.nms_iou = float(self.params["nms_iou"])
+        ins = self.params["nms_inside"]
+        self.nms_inside = self.default_nms_inside if ins is None else float(ins)
         self.classes = set(self.params["classes"])
         self.roi_point = self.params["roi_point"]
         self.rois = [np.asarray(p, dtype=np.float64) for p in self.params["roi"]]
@@ -241,6 +268,8 @@ class Detector:
         if len(d) > 1:
             d = d.take(nms(d.boxes, d.scores, self.nms_iou,
                            None if self.params["nms_class_agnostic"] else d.classes))
+        if len(d) > 1 and self.nms_inside is not None and self.nms_inside < 1:
+            d = d.take(nms_inside(d.boxes, d.scores, self.nms_inside))
         return d
 
 
@@ -615,6 +644,11 @@ def _windowed(det: "Detector", image: np.ndarray, cfg: Mapping[str, Any],
     no single tile holds). A tile is ``1 / (c - (c - 1) overlap)`` of the rectangle's width, so
     a vehicle is seen that many times larger by the network: more tiles find smaller (farther)
     vehicles and cost one network pass each.
+
+    A vehicle cut by a tile side is also found, as a partial box, in that tile; NMS does not
+    remove it (its IoU with the whole box is small). So a box within :data:`TILE_EDGE_PX` of a
+    tile side inside the region is dropped when at least :data:`TILE_CUT_INSIDE` of its area
+    lies inside another box (the vehicle seen whole by a neighbouring tile or the full pass).
     """
     h, w = image.shape[:2]
     x0, y0, x1, y1 = 0, 0, w, h
@@ -631,12 +665,41 @@ def _windowed(det: "Detector", image: np.ndarray, cfg: Mapping[str, Any],
             windows.append((0, 0, rw, rh))
     else:
         windows.append((0, 0, rw, rh))
-    parts = []
+    parts, cut = [], []
     for a, b, c, d in windows:
         found = run(region[b:d, a:c])
+        bx = found.boxes
+        # a box on a side of the window that is not a side of the region: a vehicle cut by
+        # the tile, seen whole (or larger) by a neighbouring tile or the full pass
+        inner = np.array([a > 0, b > 0, c < rw, d < rh])
+        near = np.column_stack([bx[:, 0] <= TILE_EDGE_PX, bx[:, 1] <= TILE_EDGE_PX,
+                                bx[:, 2] >= (c - a) - TILE_EDGE_PX,
+                                bx[:, 3] >= (d - b) - TILE_EDGE_PX])
+        cut.append((near & inner).any(axis=1))
         found.boxes += [a + x0, b + y0, a + x0, b + y0]
         parts.append(found)
-    return Detections.concat(parts)
+    out = Detections.concat(parts)
+    cut = np.concatenate(cut) if cut else np.zeros(0, dtype=bool)
+    if cut.any() and len(out) > 1:
+        # drop a tile-cut box that lies mostly (>= TILE_CUT_INSIDE of its area) inside
+        # another box: the fragment of a vehicle another window saw whole
+        b = out.boxes
+        ix = np.clip(np.minimum(b[:, None, 2], b[None, :, 2])
+                     - np.maximum(b[:, None, 0], b[None, :, 0]), 0, None)
+        iy = np.clip(np.minimum(b[:, None, 3], b[None, :, 3])
+                     - np.maximum(b[:, None, 1], b[None, :, 1]), 0, None)
+        area = np.maximum((b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]), 1e-9)
+        inside = ix * iy / area[:, None]
+        np.fill_diagonal(inside, 0.0)
+        drop = cut & (inside.max(axis=1) >= TILE_CUT_INSIDE)
+        out = out.take(np.flatnonzero(~drop))
+    return out
+
+
+#: Distance (px) from a tile side within which a CNN box counts as cut by the tile.
+TILE_EDGE_PX = 2.0
+#: Share (1) of a tile-cut box's area inside another box above which it is dropped.
+TILE_CUT_INSIDE = 0.6
 
 
 class SsdMobilenetDetector(Detector):
@@ -644,6 +707,7 @@ class SsdMobilenetDetector(Detector):
 
     name = "ssd-mobilenet-coco"
     default_confidence = 0.4
+    default_nms_inside = 0.8
 
     def __init__(self, params):
         import cv2
@@ -756,6 +820,7 @@ class YoloDetector(Detector):
 
     name = "yolo"
     default_confidence = 0.25
+    default_nms_inside = 0.8
 
     def __init__(self, params):
         super().__init__(params)
@@ -888,10 +953,11 @@ class YoloxDetector(Detector):
 
     ``onnxruntime`` is used rather than ``cv2.dnn``: on this model it is about 2.8 x faster on 2
     CPU threads (416 px: 16-27 ms against 46-75 ms per pass, the same outputs to 4e-4;
-    measured in ``benchmarks/real_detection.py``'s timing section)."""
+    ``make bench``)."""
 
     name = "yolox"
     default_confidence = 0.3
+    default_nms_inside = 0.8
 
     def __init__(self, params):
         super().__init__(params)

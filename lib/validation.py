@@ -834,3 +834,72 @@ def stop_summary(matched: pd.DataFrame, min_px: float = 0.0) -> dict:
             "median_dt_onset_s": med("dt_onset_s"), "median_dt_stop_s": med("dt_stop_s"),
             "median_err_v0_ms": med("err_v0_ms"),
             "min_box_h_px": float(obs["box_h_px"].min()) if len(obs) else float("nan")}
+
+
+# ----------------------------------------------------------------------------------------------
+# detection against labelled boxes (real frames)
+# ----------------------------------------------------------------------------------------------
+
+#: Classes a detection or a label must have to count as a vehicle (MOG2 boxes are "vehicle").
+VEHICLE_CLASSES = ("car", "bus", "truck", "motorcycle", "vehicle")
+
+
+def score_detections(labels: pd.DataFrame, detections: pd.DataFrame, iou: float = 0.5,
+                     min_px: float = 20.0, min_width_px: float = 16.0) -> dict:
+    """Precision, recall and F1 of one frame's (or many frames') detections against labelled
+    boxes, at IoU ``iou``.
+
+    Both tables carry ``x1, y1, x2, y2`` (px) and ``class``; rows of several frames are told
+    apart by a ``frame`` column (and ``source``), present in both or in neither. Per frame the
+    vehicle labels and vehicle detections (:data:`VEHICLE_CLASSES`) are matched one to one by
+    maximum total IoU (Hungarian, ``scipy.optimize.linear_sum_assignment``) among pairs with
+    ``IoU >= iou``. A label is *scored* when its box is at least ``min_px`` tall and
+    ``min_width_px`` wide (a far car a few pixels tall, or a sliver cut by the frame edge, is
+    neither a miss nor, when detected, a hit). Then
+
+    * TP = detections matched to a scored label, FN = scored labels left unmatched,
+    * FP = detections at least ``min_px`` tall left unmatched and not overlapping an unscored
+      vehicle label or a non-vehicle label (e.g. a bicycle) with IoU >= ``iou``,
+    * ``precision = TP / (TP + FP)``, ``recall = TP / (TP + FN)``,
+      ``F1 = 2 P R / (P + R)`` (NaN when undefined).
+
+    Returns ``{"tp", "fp", "fn", "precision", "recall", "f1", "labels_scored"}``.
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    from .tracking import box_iou as pairwise_iou
+
+    keys = [k for k in ("source", "frame") if k in labels.columns and k in detections.columns]
+    tp = fp = fn = 0
+    lab_groups = dict(tuple(labels.groupby(keys))) if keys else {(): labels}
+    det_groups = dict(tuple(detections.groupby(keys))) if keys else {(): detections}
+    for k in set(lab_groups) | set(det_groups):
+        lab = lab_groups.get(k, labels.iloc[:0])
+        det = det_groups.get(k, detections.iloc[:0])
+        det = det[det["class"].astype(str).isin(VEHICLE_CLASSES)]
+        veh = lab["class"].astype(str).isin(VEHICLE_CLASSES).to_numpy()
+        lb = lab[["x1", "y1", "x2", "y2"]].to_numpy(float)
+        db = det[["x1", "y1", "x2", "y2"]].to_numpy(float)
+        scored = veh & ((lb[:, 3] - lb[:, 1]) >= min_px) & ((lb[:, 2] - lb[:, 0]) >= min_width_px)
+        m = pairwise_iou(lb[veh], db) if len(db) and veh.any() else \
+            np.zeros((int(veh.sum()), len(db)))
+        matched_det = np.zeros(len(db), dtype=bool)
+        matched_lab = np.zeros(int(veh.sum()), dtype=bool)
+        if m.size:
+            r, c = linear_sum_assignment(-np.where(m >= iou, m, 0.0))
+            ok = m[r, c] >= iou
+            matched_lab[r[ok]] = True
+            matched_det[c[ok]] = True
+            tp += int(scored[veh][r[ok]].sum())
+        fn += int((scored[veh] & ~matched_lab).sum())
+        if len(db):
+            tall = (db[:, 3] - db[:, 1]) >= min_px
+            ignore = ~scored
+            near = (pairwise_iou(db, lb[ignore]).max(axis=1) >= iou) if ignore.any() else \
+                np.zeros(len(db), dtype=bool)
+            fp += int((~matched_det & tall & ~near).sum())
+    p = tp / (tp + fp) if tp + fp else float("nan")
+    r = tp / (tp + fn) if tp + fn else float("nan")
+    f1 = 2 * p * r / (p + r) if (tp + fp) and (tp + fn) and (p + r) > 0 else float("nan")
+    return {"tp": tp, "fp": fp, "fn": fn, "precision": p, "recall": r, "f1": f1,
+            "labels_scored": tp + fn}

@@ -322,7 +322,7 @@ class _OneBox:
 
 
 def test_yolox_letterbox_and_tiles_map_a_box_back_to_frame_pixels():
-    det = detection.make_detector(P(backend="yolox", classes=["car"]))
+    det = detection.make_detector(P(backend="yolox", classes=["car"], yolox={"tiles": [1, 1]}))
     assert det.input_px == 416 and det.confidence == pytest.approx(0.3)
     # a 832 x 416 frame is scaled by 0.5 into the top half of the canvas; a car centred in
     # cell (10, 5) at stride 16 ((10.5, 5.5) * 16 = (168, 88) px) of 64 x 32 px is at
@@ -344,6 +344,55 @@ def test_yolox_letterbox_and_tiles_map_a_box_back_to_frame_pixels():
     d2 = det2.detect(img)
     np.testing.assert_allclose(np.sort(d2.boxes[:, 0]), [136, 136 + 416], atol=1e-3)
     assert len(det2.session.blobs) == 2
+
+
+def test_nms_inside_drops_a_part_found_inside_a_vehicle_and_keeps_neighbours():
+    truck = [100, 100, 300, 180]
+    cab = [230, 105, 298, 178]             # wholly inside the truck's box, IoU 0.31
+    beside = [290, 110, 380, 180]           # overlaps the truck by 10 px only
+    behind = [60, 120, 140, 170]            # half of it inside the truck's box
+    b = np.array([truck, cab, beside, behind], float)
+    s = np.array([0.9, 0.6, 0.8, 0.7])
+    assert box_iou(np.array([cab]), np.array([truck]))[0, 0] < 0.5      # IoU-NMS keeps it
+    keep = detection.nms_inside(b, s, 0.8)
+    np.testing.assert_array_equal(keep, [0, 2, 3])
+    np.testing.assert_array_equal(detection.nms_inside(b, s, 0.4), [0, 2])
+    # the cab scored higher than the truck: the truck (its container) goes instead
+    np.testing.assert_array_equal(detection.nms_inside(b[:2], np.array([0.5, 0.9]), 0.8), [1])
+    # the common filter applies it to the CNNs only (mog2 merges its blobs itself)
+    assert detection.make_detector(P(backend="yolox")).nms_inside == pytest.approx(0.8)
+    assert detection.make_detector(P(backend="mog2")).nms_inside is None
+    assert detection.make_detector(P(backend="yolox", nms_inside=1.0)).nms_inside == 1.0
+
+
+def test_tiled_cnn_drops_a_vehicle_cut_by_a_tile_side_when_another_window_saw_it_whole():
+    """_windowed: a box on an inner tile side lying mostly inside another box is the
+    fragment of a vehicle cut by the tile; the same box on the frame edge is kept."""
+    class Fake:
+        rois = []
+
+        def roi_bbox(self):
+            return None
+
+    cfg = {"crop_to_roi": False, "tiles": [2, 1], "tile_overlap": 0.0, "full_frame_pass": True}
+    calls = []
+
+    def run(crop):
+        h, w = crop.shape[:2]
+        calls.append(w)
+        if w == 200:          # full pass: one car across the tile border at x = 100
+            return detection.Detections(np.array([[80., 40, 130, 70]]), np.array([0.9]),
+                                        np.array(["car"], dtype=object))
+        if len(calls) == 1:   # left tile: the car's left part, cut at the tile side x = 100,
+            # and a car cut by the frame's left edge (kept: that side is the frame's)
+            return detection.Detections(np.array([[80., 40, 100, 70], [0., 10, 30, 30]]),
+                                        np.array([0.8, 0.7]), np.array(["car", "car"], dtype=object))
+        return detection.Detections(np.array([[0., 41, 30, 70]]), np.array([0.85]),
+                                    np.array(["car"], dtype=object))   # right tile: right part
+
+    out = detection._windowed(Fake(), np.zeros((100, 200, 3), np.uint8), cfg, run)
+    assert calls == [100, 100, 200]
+    np.testing.assert_allclose(out.boxes, [[0, 10, 30, 30], [80, 40, 130, 70]])
 
 
 def test_yolox_bad_input_size_or_model_file_names_the_key_or_path(tmp_path, monkeypatch):
@@ -599,3 +648,41 @@ def test_mog2_keeps_a_ragged_blob_between_the_passes():
     boxes, fill = det.boxes_from_mask(m, 1.0)
     assert boxes.shape == (1, 4)
     assert boxes[0, 0] <= 62 and boxes[0, 2] >= 138 and boxes[0, 1] <= 50 and boxes[0, 3] >= 62
+
+
+# ---------------------------------------------------------------- scoring on labelled frames ---
+
+def test_score_detections_counts_hits_misses_and_false_boxes():
+    from lib import validation
+
+    lab = pd.DataFrame({"source": "s", "frame": [0, 0, 0, 0, 1],
+                        "x1": [0, 100, 300, 400, 0], "y1": [0, 0, 0, 0, 0],
+                        "x2": [50, 150, 320, 440, 40], "y2": [40, 40, 10, 40, 30],
+                        "class": ["car", "car", "car", "bicycle", "truck"]})
+    det = pd.DataFrame({"source": "s", "frame": [0, 0, 0, 0, 0, 0, 1],
+                        "x1": [2, 1, 301, 401, 600, 200, 100], "y1": [0, 0, 0, 0, 0, 0, 0],
+                        "x2": [50, 48, 320, 440, 640, 240, 140], "y2": [40, 40, 10, 40, 40, 10, 30],
+                        "class": ["car", "car", "car", "car", "car", "car", "truck"]})
+    s = validation.score_detections(lab, det, iou=0.5, min_px=20)
+    # frame 0: label 0 hit once (its duplicate is a false box), label 1 missed, the 10 px car
+    # label is not scored (its detection ignored), the bicycle's "car" box ignored, a car-sized
+    # box on nothing is false, a 10 px box on nothing is too small to count; frame 1: one miss,
+    # one false box
+    assert (s["tp"], s["fp"], s["fn"]) == (1, 3, 2)
+    assert s["precision"] == pytest.approx(0.25) and s["recall"] == pytest.approx(1 / 3)
+    assert s["labels_scored"] == 3
+    none = validation.score_detections(lab.iloc[:0], det.iloc[:0])
+    assert none["tp"] == none["fp"] == none["fn"] == 0 and np.isnan(none["precision"])
+
+
+def test_committed_real_frame_labels_are_well_formed():
+    sys.path.insert(0, str(paths.ROOT / "benchmarks"))
+    import real_detection
+
+    lab, fr = real_detection.read_labels()
+    assert len(lab) >= 250 and len(fr) >= 40
+    assert set(lab["class"]) <= {"car", "bus", "truck", "motorcycle", "bicycle"}
+    assert set(lab["occluded"]) <= {0, 1}
+    assert (lab.x1 >= 0).all() and (lab.y1 >= 0).all()
+    srcs = {s.split("/")[0] for s in fr.source}
+    assert srcs == {"videos", "otvision-radeberg", "brnocompspeed"}
