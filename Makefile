@@ -22,6 +22,7 @@ test: venv
 	$(PY) -m pytest -q
 
 demo: venv
+	@$(PY) -m lib.crossing check $(CROSSING)
 	$(VENV)/bin/snakemake --cores $(CORES) --config crossings=$(CROSSING)
 	$(PY) -m lib.report_summary $(CROSSING)
 
