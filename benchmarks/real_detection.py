@@ -28,7 +28,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -166,16 +165,7 @@ def main(argv=None) -> int:
         print(f"skipped: {a.data} not present (see shared/data/README.md)")
         return 0
     labels, frames = read_labels()
-    import yaml
-
-    P = {"crossing": "real"}
-    for s in a.sets:
-        key, _, val = s.partition("=")
-        node = P
-        parts = key.split(".")
-        for k in parts[:-1]:
-            node = node.setdefault(k, {})
-        node[parts[-1]] = yaml.safe_load(val)
+    P = params.apply_overrides({"crossing": "real"}, a.sets)
     P = params.validate(P, "--set")
     veh = labels[labels["class"].isin(validation.VEHICLE_CLASSES)]
     print(f"labels: {len(labels)} boxes ({len(veh)} vehicles, "
@@ -213,9 +203,10 @@ def main(argv=None) -> int:
         print(f"\nyolox pooled recall {p['recall']:.3f} (target >= {TARGET['recall']}), precision "
               f"{p['precision']:.3f} (target >= {TARGET['precision']}): {'met' if met else 'NOT met'}")
     if a.json:
+        from lib.provenance import write_json
+
         a.json.parent.mkdir(parents=True, exist_ok=True)
-        a.json.write_text(json.dumps(result, indent=1, default=float))
-        print(f"written {a.json}")
+        print(f"written {write_json(a.json, result)}")
     return 0
 
 

@@ -92,23 +92,6 @@ def occlusion_id_kept(tracks: pd.DataFrame, truth: pd.DataFrame, vehicle: str, i
             "kept": bool(dom_b is not None and dom_b == dom_a)}
 
 
-def apply_overrides(P: dict, sets: list[str]) -> dict:
-    """``section.key.sub=value`` overrides (value parsed as YAML) on a loaded params dict."""
-    import copy
-
-    import yaml
-
-    P = copy.deepcopy(P)
-    for item in sets or []:
-        key, _, val = item.partition("=")
-        *path, last = key.split(".")
-        d = P
-        for k in path:
-            d = d.setdefault(k, {})
-        d[last] = yaml.safe_load(val)
-    return P
-
-
 def detection_recall(det: pd.DataFrame, truth: pd.DataFrame, min_px: float = 30.0,
                      min_visibility: float = 0.5, iou: float = 0.5) -> tuple[int, int]:
     """(found, total) truth boxes at least ``min_px`` tall and ``min_visibility`` visible that
@@ -146,7 +129,7 @@ def evaluate_scene(name: str, data: Path, det_backend: str, tracker: str, jobs_l
     pf = ROOT / "params" / f"{name}.yaml"
     P = params.load(pf)
     if sets:
-        P = params.validate(apply_overrides(P, sets), f"{pf} with --set")
+        P = params.validate(params.apply_overrides(P, sets), f"{pf} with --set")
     if raw is not None and not paths.raw_dir(name).exists():
         paths.raw_dir(name).parent.mkdir(parents=True, exist_ok=True)
         paths.raw_dir(name).symlink_to((raw / name).resolve())

@@ -17,7 +17,7 @@ import json
 import os
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import yaml
 from jsonschema import Draft202012Validator
@@ -226,6 +226,22 @@ def read_yaml(path: str | os.PathLike, error: type[Exception] = ParamsError,
     except yaml.YAMLError as exc:
         raise error(f"{name}: not valid YAML: {exc}") from exc
     return {} if data is None else data
+
+
+def apply_overrides(P: Mapping, sets: Sequence[str] | None) -> dict:
+    """A copy of params ``P`` with ``section.key.sub=value`` overrides (each value parsed as
+    YAML, e.g. ``detection.yolox.tiles=[2,2]``) applied; validate the result afterwards."""
+    out = copy.deepcopy(dict(P))
+    for item in sets or []:
+        key, sep, val = item.partition("=")
+        if not sep or not key:
+            raise ParamsError(f"--set {item!r}: expected SECTION.KEY=VALUE")
+        *path, last = key.split(".")
+        d = out
+        for k in path:
+            d = d.setdefault(k, {})
+        d[last] = yaml.safe_load(val)
+    return out
 
 
 def deep_merge(base: Mapping, override: Mapping) -> dict:

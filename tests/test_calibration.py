@@ -13,6 +13,7 @@ from lib import calibration as C
 from lib import params as P
 from lib import paths
 from lib.geodesy import LocalFrame
+from tests.conftest import require_shared
 
 # the reference study's simulation case
 H_STUDY = np.array([[0.3492052, 1.73713063, -119.63791686],
@@ -504,3 +505,76 @@ def test_stretched_or_upside_down_world_is_not_a_pinhole_camera():
     flipped = C.validate_points(df.assign(u=df["u"].to_numpy()[::-1], v=df["v"].to_numpy()[::-1]), {})
     with pytest.raises(C.CalibrationError):
         C.fit(flipped, FAST)
+
+
+# ---------------------------------------------------------------- vanishing points -----------
+
+def _brno_reference(vp1, vp2, pp, p):
+    """The BrnoCompSpeed evaluation code's road-plane point (computeCameraCalibration and
+    getWorldCoordinagesOnRoadPlane), re-typed: the reference for VanishingPointCalibration."""
+    vp1, vp2, pp, p = (np.r_[np.asarray(x, float)[:2], 1.0] for x in (vp1, vp2, pp, p))
+    focal = np.sqrt(-np.dot(vp1[0:2] - pp[0:2], vp2[0:2] - pp[0:2]))
+    vp1W = np.concatenate((vp1[0:2], [focal]))
+    vp2W = np.concatenate((vp2[0:2], [focal]))
+    ppW = np.concatenate((pp[0:2], [0]))
+    vp3W = np.cross(vp1W - ppW, vp2W - ppW)
+    vp3 = np.concatenate((vp3W[0:2] / vp3W[2] * focal + ppW[0:2], [1]))
+    vp3Direction = np.concatenate((vp3[0:2], [focal])) - ppW
+    roadPlane = np.concatenate((vp3Direction / np.linalg.norm(vp3Direction), [10]))
+    pW = np.concatenate((p[0:2], [focal]))
+    dirVec = pW - ppW
+    t = -np.dot(roadPlane, np.concatenate((ppW, [1]))) / np.dot(roadPlane[0:3], dirVec)
+    return ppW + t * dirVec, focal
+
+
+def test_vanishing_point_calibration_matches_the_data_set_code_and_a_pinhole_camera():
+    from lib.calibration import VanishingPointCalibration
+    from lib.camera import PinholeCamera
+
+    vp1, vp2, pp, scale = [144.737, 34.7794], [12183.58, 615.451], [960.5, 540.5], 0.0182259
+    cal = VanishingPointCalibration(vp1, vp2, pp, scale, (1920, 1080))
+    uv = np.array([[400.0, 700.0], [1500.0, 900.0], [960.0, 1000.0], [100.0, 1070.0]])
+    ref = [_brno_reference(vp1, vp2, pp, p) for p in uv]
+    assert cal.focal_px == pytest.approx(ref[0][1], rel=1e-12)
+    for (X, _), q in zip(ref, cal.plane_points(uv)):
+        np.testing.assert_allclose(q, X, rtol=1e-10)
+    # distances in the plane are scale * 3-D distances (the data set's speed metric)
+    w = cal.image_to_world(uv)
+    for i, j in ((0, 1), (2, 3), (0, 3)):
+        d3 = scale * np.linalg.norm(ref[i][0] - ref[j][0])
+        assert np.hypot(*(w[i] - w[j])) == pytest.approx(d3, rel=1e-9)
+    # the homography reproduces the ray-plane map
+    p = np.column_stack([uv, np.ones(4)]) @ cal.H_image_to_world.T
+    np.testing.assert_allclose(p[:, :2] / p[:, 2:], w, atol=1e-6)
+    # a synthetic pinhole camera: its two vanishing points give back its focal length and the
+    # road plane's metres once one known distance fixes the scale
+    cam = PinholeCamera.from_spec({"height_m": 9.0, "distance_m": 20.0, "yaw_deg": 30.0,
+                                   "focal_px": 1200.0}, (1920, 1080))
+    v1, v2 = (cam.K @ cam.R @ d for d in (np.array([1.0, 0, 0]), np.array([0, 1.0, 0])))
+    c2 = VanishingPointCalibration(v1[:2] / v1[2], v2[:2] / v2[2], [960.0, 540.0], 1.0)
+    assert c2.focal_px == pytest.approx(1200.0, rel=1e-9)
+    X = np.array([[0.0, 0, 0], [10.0, 0, 0], [10.0, 3.5, 0], [-20.0, -2.0, 0]])
+    q = c2.image_to_world(cam.project(X, distort=False))
+    k = 10.0 / np.hypot(*(q[1] - q[0]))
+    for i, j in ((1, 2), (0, 3), (2, 3)):
+        assert k * np.hypot(*(q[i] - q[j])) == pytest.approx(np.hypot(*(X[i] - X[j])[:2]),
+                                                             rel=1e-9)
+    with pytest.raises(C.CalibrationError, match="vanishing points"):
+        VanishingPointCalibration([100, 100], [200, 120], [960, 540], 1.0)
+
+
+def test_vanishing_point_calibration_on_the_tape_measured_brnocompspeed_segments():
+    import json
+    import pickle
+
+    from lib.calibration import VanishingPointCalibration
+
+    d = require_shared("brnocompspeed", "session0_left")
+    with open(d / "gt_data.pkl", "rb") as f:
+        gt = pickle.load(f, encoding="latin1")
+    c = json.loads((d / "system_dubska_optimal_calib.json").read_text())["camera_calibration"]
+    cal = VanishingPointCalibration(c["vp1"], c["vp2"], c["pp"], c["scale"], (1920, 1080))
+    rel = [np.hypot(*(cal.image_to_world(m["p1"][:2]) - cal.image_to_world(m["p2"][:2]))[0])
+           / m["distance"] - 1 for m in gt["distanceMeasurement"]]
+    # the data set's optimal calibration reproduces its tape-measured distances to ~2 %
+    assert len(rel) >= 10 and abs(np.mean(rel)) < 0.01 and np.std(rel) < 0.03

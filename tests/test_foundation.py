@@ -178,3 +178,13 @@ def test_a_copied_params_file_naming_another_crossing_is_an_error(tmp_path):
             load(f)
         msg = str(ei.value)
         assert "B.yaml" in msg and "'A'" in msg and "crossing: B" in msg
+
+
+def test_apply_overrides_parses_yaml_values_and_rejects_a_malformed_item():
+    base = {"crossing": "x", "detection": {"backend": "yolox"}}
+    P = params.apply_overrides(base, ["detection.yolox.tiles=[2,2]", "trajectory.min_track_s=0"])
+    assert P["detection"] == {"backend": "yolox", "yolox": {"tiles": [2, 2]}}
+    assert P["trajectory"]["min_track_s"] == 0 and "trajectory" not in base
+    assert params.validate(P)["detection"]["yolox"]["tiles"] == [2, 2]
+    with pytest.raises(params.ParamsError, match="SECTION.KEY=VALUE"):
+        params.apply_overrides(base, ["detection.backend"])

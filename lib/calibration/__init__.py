@@ -82,6 +82,7 @@ from .picking import (
 from .plausibility import check_pinhole, pinhole_check
 from .points import check_geometry, load_points, read_points_table, validate_points
 from .result import Calibration
+from .vanishing import VanishingPointCalibration
 from .stage import (
     STAGE, calibrate, points_path, preview_video, read_frame, run_stage, video_size)
 from .uncertainty import monte_carlo
