@@ -299,12 +299,17 @@ def main(argv=None) -> int:
                  P["tracking"]),
                 ("mog2+bytetrack", dict(P["detection"], backend="mog2"),
                  dict(P["tracking"], backend="bytetrack"))]
+        blind = set()
         for name, dp, tp in cfgs:
             fps, tracks, parts = run_pipeline(clip, dp, tp)
             results[name] = fps
             part = ", ".join(f"{k} {v:.1f} ms" for k, v in parts.items())
+            n = tracks.track_id.nunique()
+            if n == 0:
+                blind.add(name)     # a CNN sees no vehicle in the box clip: the tracker idles
             print(f"{name:28s}: {fps:7.1f} fps  ratio to decode {fps / dec:5.2f}  "
-                  f"[{part} per frame; {tracks.track_id.nunique()} tracks]")
+                  f"[{part} per frame; {n} tracks"
+                  f"{': nothing detected, not a measure (see the real-clip row)' if n == 0 else ''}]")
         if a.real and Path(a.real).is_file():
             real = scaled_clip(a.real, Path(tmp) / "real.mp4", a.width, a.height, a.duration)
             print(f"\nreal clip {Path(a.real).name} scaled to {a.width}x{a.height}, "
@@ -324,6 +329,7 @@ def main(argv=None) -> int:
               "process's own CPU time, 2 cores = 2000 ms of CPU per wall second)")
         tgt = {"mog2+deepsort": 25.0, "yolox+deepsort": 10.0, "ssd-mobilenet-coco+deepsort": 10.0}
         tgt.update({k + " (real)": tgt[k] for k in list(tgt) if k + " (real)" in results})
+        tgt = {k: v for k, v in tgt.items() if k not in blind}
         print("\ntargets:", ", ".join(f"{k} >= {v:g} fps: {'met' if results[k] >= v else 'NOT met'}"
                                       f" ({results[k]:.1f})" for k, v in tgt.items()))
     return 0
