@@ -111,11 +111,12 @@ def read_points(path: str | os.PathLike) -> tuple[pd.DataFrame, str | None]:
             raise CrossingError(f"{p}: points in several UTM zones {sorted(zones)}")
         (zone, hemi), = zones
         return pd.DataFrame(rows), f"EPSG:{_utm_epsg(zone, hemi)}"
+    from .calibration import CalibrationError, read_points_table
+
     try:
-        df = pd.read_csv(p)
-    except Exception as exc:  # pandas raises several parser errors
-        raise CrossingError(f"{p}: not a readable CSV: {exc}") from exc
-    df.columns = [str(c).strip().lower() for c in df.columns]
+        df = read_points_table(p)
+    except CalibrationError as exc:
+        raise CrossingError(str(exc)) from exc
     df = df.rename(columns={k: v for k, v in _EN_ALIASES.items() if k in df.columns})
     if "point_id" not in df.columns and "id" in df.columns:
         df = df.rename(columns={"id": "point_id"})

@@ -146,6 +146,16 @@ def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float,
 # interface
 # ---------------------------------------------------------------------------------------------
 
+def _intersections(b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pairwise intersection areas ``(N, N)`` of boxes ``b`` (N, 4) ``x1, y1, x2, y2`` (px)
+    and their areas ``(N,)`` (floored at 1e-9 px^2)."""
+    ix = np.clip(np.minimum(b[:, None, 2], b[None, :, 2])
+                 - np.maximum(b[:, None, 0], b[None, :, 0]), 0, None)
+    iy = np.clip(np.minimum(b[:, None, 3], b[None, :, 3])
+                 - np.maximum(b[:, None, 1], b[None, :, 1]), 0, None)
+    return ix * iy, np.maximum((b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]), 1e-9)
+
+
 def nms_inside(boxes: np.ndarray, scores: np.ndarray, threshold: float) -> np.ndarray:
     """Indices kept by greedy suppression on *intersection over the smaller box* (IoS),
     sorted by decreasing score: a box is dropped when ``|A n B| / min(|A|, |B|) >= threshold``
@@ -155,16 +165,12 @@ def nms_inside(boxes: np.ndarray, scores: np.ndarray, threshold: float) -> np.nd
     removes it; a lower ``threshold`` also removes vehicles largely hidden behind another."""
     b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
     order = np.argsort(-np.asarray(scores, dtype=np.float64), kind="stable")
-    area = np.maximum((b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]), 1e-9)
+    inter, area = _intersections(b)
+    ios = inter / np.minimum(area[:, None], area[None, :])
     kept: list[int] = []
     for i in order:
-        if kept:
-            k = np.asarray(kept)
-            ix = np.clip(np.minimum(b[i, 2], b[k, 2]) - np.maximum(b[i, 0], b[k, 0]), 0, None)
-            iy = np.clip(np.minimum(b[i, 3], b[k, 3]) - np.maximum(b[i, 1], b[k, 1]), 0, None)
-            if (ix * iy / np.minimum(area[i], area[k]) >= threshold).any():
-                continue
-        kept.append(int(i))
+        if not kept or not (ios[i, kept] >= threshold).any():
+            kept.append(int(i))
     return np.asarray(kept, dtype=int)
 
 
@@ -632,6 +638,12 @@ def _tiles(w: int, h: int, cols: int, rows: int, overlap: float) -> list[tuple[i
     return out
 
 
+#: Distance (px) from a tile side within which a CNN box counts as cut by the tile.
+TILE_EDGE_PX = 2.0
+#: Share (1) of a tile-cut box's area inside another box above which it is dropped.
+TILE_CUT_INSIDE = 0.6
+
+
 def _windowed(det: "Detector", image: np.ndarray, cfg: Mapping[str, Any],
               run: Callable[[np.ndarray], "Detections"]) -> "Detections":
     """Run a CNN ``run(crop) -> Detections`` (boxes in crop pixels) over the windows that
@@ -683,23 +695,12 @@ def _windowed(det: "Detector", image: np.ndarray, cfg: Mapping[str, Any],
     if cut.any() and len(out) > 1:
         # drop a tile-cut box that lies mostly (>= TILE_CUT_INSIDE of its area) inside
         # another box: the fragment of a vehicle another window saw whole
-        b = out.boxes
-        ix = np.clip(np.minimum(b[:, None, 2], b[None, :, 2])
-                     - np.maximum(b[:, None, 0], b[None, :, 0]), 0, None)
-        iy = np.clip(np.minimum(b[:, None, 3], b[None, :, 3])
-                     - np.maximum(b[:, None, 1], b[None, :, 1]), 0, None)
-        area = np.maximum((b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]), 1e-9)
-        inside = ix * iy / area[:, None]
+        inter, area = _intersections(out.boxes)
+        inside = inter / area[:, None]
         np.fill_diagonal(inside, 0.0)
         drop = cut & (inside.max(axis=1) >= TILE_CUT_INSIDE)
         out = out.take(np.flatnonzero(~drop))
     return out
-
-
-#: Distance (px) from a tile side within which a CNN box counts as cut by the tile.
-TILE_EDGE_PX = 2.0
-#: Share (1) of a tile-cut box's area inside another box above which it is dropped.
-TILE_CUT_INSIDE = 0.6
 
 
 class SsdMobilenetDetector(Detector):
@@ -742,15 +743,24 @@ class SsdMobilenetDetector(Detector):
 # YOLO (user weights)
 # ---------------------------------------------------------------------------------------------
 
-def _letterbox(image: np.ndarray, size: int) -> tuple[np.ndarray, float, float, float]:
+def _letterbox(image: np.ndarray, size: int, top_left: bool = False
+               ) -> tuple[np.ndarray, float, float, float]:
+    """``size x size`` uint8 canvas of grey 114 with the image resized by ``r = min(size / w,
+    size / h)`` on it: centred (YOLOv5 / v8 exports, sides rounded) or, with ``top_left``, at
+    the top left with sides truncated as YOLOX's own preprocessing does. Returns the canvas,
+    ``r`` and the image's left and top offsets (px)."""
     import cv2
 
     h, w = image.shape[:2]
     r = min(size / w, size / h)
-    nw, nh = int(round(w * r)), int(round(h * r))
-    px, py = (size - nw) / 2.0, (size - nh) / 2.0
     out = np.full((size, size, 3), 114, dtype=np.uint8)
-    left, top = int(round(px - 0.1)), int(round(py - 0.1))
+    if top_left:
+        nw, nh = max(1, int(w * r)), max(1, int(h * r))
+        left = top = 0
+    else:
+        nw, nh = int(round(w * r)), int(round(h * r))
+        px, py = (size - nw) / 2.0, (size - nh) / 2.0
+        left, top = int(round(px - 0.1)), int(round(py - 0.1))
     out[top:top + nh, left:left + nw] = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_LINEAR)
     return out, r, float(left), float(top)
 
@@ -1005,16 +1015,9 @@ class YoloxDetector(Detector):
         return sess
 
     def _letterbox(self, crop: np.ndarray) -> tuple[np.ndarray, float]:
-        """YOLOX preprocessing: scale ``r = min(S / h, S / w)``, the resized image at the top
-        left of an ``S x S`` canvas of grey 114, BGR 0..255 float32 NCHW (not normalised)."""
-        import cv2
-
-        h, w = crop.shape[:2]
-        S = self.input_px
-        r = min(S / h, S / w)
-        nw, nh = max(1, int(w * r)), max(1, int(h * r))
-        canvas = np.full((S, S, 3), 114, dtype=np.uint8)
-        canvas[:nh, :nw] = cv2.resize(crop, (nw, nh), interpolation=cv2.INTER_LINEAR)
+        """YOLOX preprocessing (:func:`_letterbox` at the top left) as a BGR 0..255 float32
+        NCHW blob (not normalised), and the scale ``r``."""
+        canvas, r, _, _ = _letterbox(crop, self.input_px, top_left=True)
         return canvas.transpose(2, 0, 1)[None].astype(np.float32), r
 
     def _run(self, crop: np.ndarray) -> Detections:

@@ -28,6 +28,7 @@ from typing import Sequence
 import numpy as np
 
 from .errors import CalibrationError
+from .homography import dlt
 
 __all__ = ["VanishingPointCalibration"]
 
@@ -86,7 +87,7 @@ class VanishingPointCalibration:
         w, h = self.image_size or (2 * self.pp[0], 2 * self.pp[1])
         src = np.array([[0.25 * w, 0.6 * h], [0.75 * w, 0.6 * h], [0.75 * w, 0.95 * h],
                         [0.25 * w, 0.95 * h]])
-        self.H_image_to_world = _homography(src, self._plane(src))
+        self.H_image_to_world = dlt(src, self._plane(src))
 
     def plane_points(self, uv: np.ndarray) -> np.ndarray:
         """Points ``(N, 3)`` (plane units, the data set's frame) where the rays of pixels ``uv``
@@ -108,8 +109,3 @@ class VanishingPointCalibration:
         ``uv`` (N, 2)."""
         return self._plane(uv)
 
-
-def _homography(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    from .homography import dlt
-
-    return dlt(src, dst)
