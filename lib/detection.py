@@ -35,6 +35,7 @@ smaller box, :func:`nms_inside`).
 """
 from __future__ import annotations
 
+import functools
 import importlib.util
 import os
 from dataclasses import dataclass
@@ -910,18 +911,26 @@ def yolox_model_file() -> Path:
     return p
 
 
-def yolox_grid(input_px: int, strides: Iterable[int] = YOLOX_STRIDES
-               ) -> tuple[np.ndarray, np.ndarray]:
-    """Grid cells ``(N, 2)`` (column, row) and strides ``(N, 1)`` (px) of a square YOLOX input,
-    in the order of the head's output rows: for each stride ``s`` the ``(input_px / s)^2``
-    cells row by row (YOLOX ``demo_postprocess``)."""
+@functools.lru_cache(maxsize=8)
+def _grid(input_px: int, strides: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
     cells, st = [], []
     for s in strides:
         n = int(input_px) // int(s)
         rows, cols = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
         cells.append(np.column_stack([cols.ravel(), rows.ravel()]))
         st.append(np.full((n * n, 1), float(s)))
-    return np.vstack(cells).astype(np.float64), np.vstack(st)
+    out = np.vstack(cells).astype(np.float64), np.vstack(st)
+    for a in out:
+        a.flags.writeable = False       # shared by every call (cached)
+    return out
+
+
+def yolox_grid(input_px: int, strides: Iterable[int] = YOLOX_STRIDES
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Grid cells ``(N, 2)`` (column, row) and strides ``(N, 1)`` (px) of a square YOLOX input,
+    in the order of the head's output rows: for each stride ``s`` the ``(input_px / s)^2``
+    cells row by row (YOLOX ``demo_postprocess``). Read-only arrays, computed once per size."""
+    return _grid(int(input_px), tuple(int(s) for s in strides))
 
 
 def decode_yolox(out: np.ndarray, input_px: int, n_classes: int = 80, conf: float = 0.3,
@@ -946,14 +955,18 @@ def decode_yolox(out: np.ndarray, input_px: int, n_classes: int = 80, conf: floa
     input_px : int
         Side of the square network input (px).
     """
-    a = np.asarray(out, dtype=np.float64)
-    a = a.reshape(-1, a.shape[-1]).copy()
+    a32 = np.asarray(out, dtype=np.float32)
+    a32 = a32.reshape(-1, a32.shape[-1])
     cells, st = yolox_grid(input_px, strides)
-    if len(a) != len(cells) or a.shape[1] != 5 + n_classes:
+    if len(a32) != len(cells) or a32.shape[1] != 5 + n_classes:
         raise DetectionError(f"detection.yolox: output shape {np.shape(out)} does not match a "
                              f"{input_px} px input ({len(cells)} cells x {5 + n_classes})")
-    a[:, 0:2] = (a[:, 0:2] + cells) * st
-    a[:, 2:4] = np.exp(a[:, 2:4]) * st
+    # only the rows that pass the score test are decoded (the test of decode_yolo, the same
+    # float32 products, so the result is that of decoding every row)
+    keep = (a32[:, 5:] * a32[:, 4:5]).max(axis=1).astype(np.float64) >= conf
+    a = a32[keep].astype(np.float64)
+    a[:, 0:2] = (a[:, 0:2] + cells[keep]) * st[keep]
+    a[:, 2:4] = np.exp(a[:, 2:4]) * st[keep]
     return decode_yolo(a, n_classes, "v5", conf)
 
 
@@ -995,6 +1008,9 @@ class YoloxDetector(Detector):
         if threads > 0:
             so.intra_op_num_threads = threads
             so.inter_op_num_threads = 1
+        # idle pool threads sleep instead of spinning: the detector's and the embedder's
+        # sessions alternate on the same cores (spinning doubled the time per frame)
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
             sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
             if list(sess.get_inputs()[0].shape[2:]) != [input_px, input_px]:
