@@ -19,6 +19,9 @@ only, read in place, never copied):
    ``zone`` -- only the samples from the last one before the first measurement line to the
    first one after the last line are smoothed; the speed is the time average of the smoothed
    speed ``v`` between the two line crossings (what the LiDAR gates measure);
+   a car the tracker lost inside the zone (a gap before the last line, or its last sample on
+   the image border) is averaged over the part its kinematics cover when that is at least
+   half of the zone (``n_partial_zone`` counts them), else it is dropped with that reason;
    ``track`` -- the whole track is smoothed, then the same time average between the gates;
    ``baseline`` -- the data set's style, on the same samples as the chosen segment: the median
    of road-plane speeds over 5-sample spans, ``|X(i+5) - X(i)| / (t(i+5) - t(i))``.
@@ -29,7 +32,8 @@ kinematics skipped it: too short for ``trajectory.min_track_s``), never silently
 JSON (``--json F``)::
 
     {"segment": "zone", "videos": {NAME: {n_valid, n_matched, n_scored, mean_abs_kmh,
-      median_abs_kmh, p95_abs_kmh, bias_kmh, dropped: {reason: n}, baseline: {...}}},
+      median_abs_kmh, p95_abs_kmh, bias_kmh, n_partial_zone, dropped: {reason: n},
+      baseline: {...}}},
      "pooled": {...}, "baseline": {...}}
 
 Usage::
@@ -55,6 +59,7 @@ import pandas as pd  # noqa: E402
 MAX_MATCH_S = 0.2       # protocol: a system car's first-line crossing within 0.2 s of the truth
 MIN_SAMPLES = 6         # protocol: more than 5 samples
 SPAN = 5                # baseline: speeds over 5-sample spans
+MIN_ZONE_COVER = 0.5    # a car lost inside the zone is scored on the covered part if >= half
 
 
 def read_video(folder: Path) -> tuple[dict, dict]:
@@ -103,18 +108,22 @@ def baseline_speed(t: np.ndarray, xy: np.ndarray) -> float:
     return float(np.median(d / (t[SPAN:] - t[:-SPAN])))
 
 
-def zone_speed(kin: pd.DataFrame, t0: float, t1: float) -> float:
+def zone_speed(kin: pd.DataFrame, t0: float, t1: float, min_cover: float = 1.0) -> float:
     """Time average (m/s) of the smoothed speed ``v`` over ``[t0, t1]`` (the gate crossings;
     ``v`` linear between samples, trapezoid rule on the samples inside plus both ends); NaN
-    when the kinematics do not span the interval. The speed the pipeline reports, averaged as
-    the LiDAR gates average it."""
-    if len(kin) < 2 or t0 < kin.t.iloc[0] - 1e-9 or t1 > kin.t.iloc[-1] + 1e-9:
+    when the kinematics cover less than ``min_cover`` of the interval. With ``min_cover`` < 1
+    the average is over the covered part (a car the tracker lost just before the last gate).
+    The speed the pipeline reports, averaged as the LiDAR gates average it."""
+    if len(kin) < 2:
         return float("nan")
     tk, vk = kin.t.to_numpy(float), kin.v.to_numpy(float)
-    inner = (tk > t0) & (tk < t1)
-    tt = np.r_[t0, tk[inner], t1]
+    a, b = max(t0, tk[0]), min(t1, tk[-1])
+    if b <= a or (b - a) < min_cover * (t1 - t0) - 1e-9:
+        return float("nan")
+    inner = (tk > a) & (tk < b)
+    tt = np.r_[a, tk[inner], b]
     vv = np.interp(tt, tk, vk)
-    return float(np.sum(0.5 * (vv[1:] + vv[:-1]) * np.diff(tt)) / (t1 - t0))
+    return float(np.sum(0.5 * (vv[1:] + vv[:-1]) * np.diff(tt)) / (b - a))
 
 
 def evaluate_video(folder: Path, P: dict, segment: str) -> dict:
@@ -175,20 +184,26 @@ def evaluate_video(folder: Path, P: dict, segment: str) -> dict:
             kin = trajectory.kinematics(pos, P["trajectory"])
         t0, t1 = sorted((s["t_first"], s["t_last"]))
         v = zone_speed(kin, t0, t1) if len(kin) else float("nan")
+        partial = False
+        if not np.isfinite(v) and len(kin) and kin.segment.nunique() == 1:
+            # the tracker lost the car inside the zone (a gap before the last gate, or the
+            # last sample on the image border): its speed over the covered part
+            v = zone_speed(kin, t0, t1, MIN_ZONE_COVER)
+            partial = bool(np.isfinite(v))
         if not len(kin):
             reason = ("shorter than trajectory.min_track_s"
                       if t[-1] - t[0] < P["trajectory"]["min_track_s"] else "no kinematics")
         elif kin.segment.nunique() > 1 and not np.isfinite(v):
             reason = "gap inside the zone"
         elif not np.isfinite(v):
-            reason = "kinematics do not span the zone"
+            reason = f"kinematics cover less than {MIN_ZONE_COVER:g} of the zone"
         else:
             reason = None
         b = (baseline_speed(pos["t"].to_numpy(float), pos[["x_raw", "y_raw"]].to_numpy(float))
              if len(pos) else np.nan)
         rows.append({"gt_speed_kmh": float(g["speed"]), "speed_kmh": 3.6 * v,
                      "baseline_kmh": 3.6 * b, "samples": int(len(t)),
-                     "zone_s": float(t1 - t0), "reason": reason})
+                     "zone_s": float(t1 - t0), "partial": partial, "reason": reason})
         if reason:
             dropped[reason] = dropped.get(reason, 0) + 1
     df = pd.DataFrame(rows)
@@ -234,13 +249,15 @@ def main(argv=None) -> int:
         r = evaluate_video(f, P, a.segment)
         df = r["table"]
         s, b = summary(df, "speed_kmh"), summary(df, "baseline_kmh")
+        n_part = int(df["partial"].sum()) if len(df) else 0
         out["videos"][f.name] = {"n_valid": r["n_valid"], "n_matched": r["n_matched"], **s,
-                                 "dropped": r["dropped"], "baseline": b}
+                                 "n_partial_zone": n_part, "dropped": r["dropped"],
+                                 "baseline": b}
         tables.append(df.assign(video=f.name))
         print(f"{f.name:18s} {r['n_valid']:5d} {r['n_matched']:5d} {s['n_scored']:6d} "
               f"{s['mean_abs_kmh']:6.2f} {s['median_abs_kmh']:6.2f} {s['p95_abs_kmh']:6.2f} "
               f"{s['bias_kmh']:+6.2f} | {b['mean_abs_kmh']:5.2f} / {b['median_abs_kmh']:5.2f}   "
-              f"{r['dropped'] or ''}")
+              f"{r['dropped'] or ''}{f'  ({n_part} on part of the zone)' if n_part else ''}")
     allt = pd.concat(tables, ignore_index=True) if tables else pd.DataFrame()
     if len(allt):
         out["pooled"] = {"n_valid": sum(v["n_valid"] for v in out["videos"].values()),

@@ -849,6 +849,21 @@ def kinematics(positions: pd.DataFrame, params: Mapping | None = None) -> pd.Dat
             pix = px[:, None] * g[["mpp_x", "mpp_y"]].to_numpy(float)
             floor = float(sp["meas_sigma_m"]) if method == "rts" else 0.0   # m; rts only
             sig_xy = np.sqrt(floor ** 2 + pix ** 2)
+        raw = xy
+        jp = P["jumps"]
+        if jp["enabled"]:
+            jumps = position_jumps(t, xy, seg, jp["half_window"], jp["k_sigma"], jp["min_m"],
+                                   jp["max_accel_ms2"], sig_xy)
+            if np.any(jumps):
+                size = np.hypot(*jumps[np.any(jumps != 0, axis=1)].T)
+                warnings.warn(f"track {tid}: {len(size)} position jump(s) of "
+                              f"{', '.join(f'{v:.2g}' for v in size[:5])} m removed before "
+                              "smoothing (the box or reference point jumped on the vehicle; "
+                              "trajectory.jumps)", TrajectoryWarning, stacklevel=2)
+                xy = xy.copy()
+                for sid in np.unique(seg):
+                    idx = np.flatnonzero(seg == sid)
+                    xy[idx] = stitch_jumps(xy[idx], jumps[idx[:-1]])
         if P["bridge_standstill"]["enabled"]:
             bs = P["bridge_standstill"]
             seg = bridge_standstills(xy, seg, sig_xy, bs["n_samples"], bs["k_sigma"],
@@ -882,7 +897,7 @@ def kinematics(positions: pd.DataFrame, params: Mapping | None = None) -> pd.Dat
         if not keep.any():
             continue
         t, xs, vv, aa, seg, g = t[keep], xs[keep], vv[keep], aa[keep], seg[keep], g[keep]
-        xy = xy[keep]
+        xy = raw[keep]
         speed = np.hypot(vv[:, 0], vv[:, 1])
         v = speed.copy()
         a = np.full(len(t), np.nan)
@@ -927,6 +942,137 @@ def kinematics(positions: pd.DataFrame, params: Mapping | None = None) -> pd.Dat
     if not frames:
         return _empty_kinematics()
     return pd.concat(frames, ignore_index=True)[KINEMATICS_COLUMNS]
+
+
+def position_jumps(t: np.ndarray, xy: np.ndarray, seg: np.ndarray | None = None,
+                   half_window: int = 3, k_sigma: float = 8.0, min_m: float = 1.0,
+                   max_accel_ms2: float = 12.0, sigma: np.ndarray | None = None) -> np.ndarray:
+    """Steps of a track where the position jumps further than any vehicle moves.
+
+    A detector's box, or a tracker's reference point, can jump from one part of a vehicle to
+    another (a trailer or a shadow joins the box, the point moves from the bumper to the
+    wheel): the positions after it are offset by metres while the vehicle itself moved on
+    smoothly. Step ``k`` (from sample ``k`` to ``k + 1``, ``dt_k`` s) is compared with the
+    median velocity ``u_k`` of the ``half_window`` steps on either side (not itself; per axis,
+    in the same segment), and its residual
+
+    .. math:: e_k = (x_{k+1} - x_k) - u_k \\, dt_k                          \\qquad (1)
+
+    is a candidate when
+
+    .. math:: |e_k| > \\max\\left(m,\\; c \\, \\hat\\sigma,\\;
+              a_{max} \\, dt_k \\, T_k\\right), \\qquad
+              \\hat\\sigma = \\operatorname{median}_k |e_k| / 1.1774          \\qquad (2)
+
+    with ``m = min_m`` (m); ``c = k_sigma`` times the larger of the track's per-axis residual
+    scale (for Gaussian residuals ``|e|`` is Rayleigh, median ``1.1774 sigma``; the few jumps
+    do not move the median) and, when given, the step's own noise
+    ``sqrt(|sigma_k|^2 + |sigma_{k+1}|^2)`` (far from the camera a pixel of box noise is
+    metres); and the most that motion could change a step against the median of its
+    neighbours (``T_k``: the time between the middles of step ``k`` and of its farthest
+    neighbour; ``a_max = max_accel_ms2``, beyond any braking or accelerating car). A
+    candidate is a jump when the offset stays: the levels of the ``w + 1`` samples after the
+    step and of the ``w + 1`` up to it (``w = half_window``), both on the local motion,
+
+    .. math:: o_k = \\operatorname{median}_{j = k+1}^{k+1+w} \\left(x_j - u_k t_j\\right)
+              - \\operatorname{median}_{j = k-w}^{k} \\left(x_j - u_k t_j\\right),    \\qquad (3)
+
+    differ by more than the threshold of (2); ``o_k`` is the jump removed. A point that jumps
+    away and comes back within those samples (one outlying sample), and candidates closer
+    than ``w + 1`` steps to another (a point flickering between two places), are left to the
+    smoother.
+
+    Parameters
+    ----------
+    t : (N,) array
+        Times (s), increasing.
+    xy : (N, 2) array
+        Road-plane positions (m).
+    seg : (N,) int array, optional
+        Segment labels: steps across a segment boundary are never jumps, and neighbours come
+        from the step's own segment.
+    half_window : int
+        Neighbouring steps on each side for the median velocity. Raising it resists several
+        jumps close together, and lets more real change of speed into (2).
+    k_sigma, min_m, max_accel_ms2 : float
+        Thresholds of (2). Raising any of them flags fewer jumps.
+    sigma : (N, 2) array, optional
+        Per-sample position noise (m, per axis; e.g. box noise through the calibration).
+
+    Returns
+    -------
+    (N - 1, 2) array
+        ``o_k`` of each jump step (m), zero elsewhere: subtracting its cumulative sum from the
+        samples after each step (:func:`stitch_jumps`) removes the jumps.
+    """
+    t = np.asarray(t, float)
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    n = len(t)
+    out = np.zeros((max(n - 1, 0), 2))
+    if n < 4:
+        return out
+    seg = np.zeros(n, dtype=np.int64) if seg is None else np.asarray(seg)
+    dt = np.diff(t)
+    u = np.diff(xy, axis=0) / dt[:, None]
+    same = seg[1:] == seg[:-1]
+    mid = 0.5 * (t[1:] + t[:-1])
+    w = int(half_window)
+    nbs = [np.array([j for j in range(max(0, k - w), min(n - 1, k + w + 1))
+                     if j != k and same[j] and seg[j] == seg[k]], dtype=np.int64)
+           if same[k] else np.zeros(0, np.int64) for k in range(n - 1)]
+
+    def residual(p: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        um = np.median(np.diff(p, axis=0)[nbs[k]] / dt[nbs[k], None], axis=0)
+        return (p[k + 1] - p[k]) - um * dt[k], um                          # eq. 1
+
+    e = np.full((n - 1, 2), np.nan)
+    reach = np.zeros(n - 1)
+    for k in range(n - 1):
+        if len(nbs[k]) >= 2:
+            e[k] = residual(xy, k)[0]
+            reach[k] = float(np.max(np.abs(mid[nbs[k]] - mid[k])))
+    mag = np.hypot(e[:, 0], e[:, 1])
+    ok = np.isfinite(mag)
+    if ok.sum() < 3:
+        return out
+    scale = np.full(n - 1, float(np.median(mag[ok])) / 1.1774)
+    if sigma is not None:
+        sg = np.broadcast_to(np.asarray(sigma, float), (n, 2))
+        scale = np.maximum(scale, np.sqrt((sg[1:] ** 2).sum(1) + (sg[:-1] ** 2).sum(1)))
+    thr = np.maximum(np.maximum(float(min_m), float(k_sigma) * scale),
+                     float(max_accel_ms2) * dt * reach)                    # eq. 2
+    cand = np.flatnonzero(ok & (mag > thr))
+    for k in cand:
+        # only a lone candidate: several within w + 1 steps of each other are a point that
+        # flickers between two places or a track in disorder, left to the smoother. A jump
+        # is an offset that stays (eq. 3): the median level of the half_window + 1 samples
+        # after the step less that of those up to it, both on the local motion; a point that
+        # jumps and comes back within them (one outlying sample) is no jump
+        if np.sum(np.abs(cand - k) <= w + 1) > 1:
+            continue
+        um = residual(xy, k)[1]
+        before = np.arange(max(0, k - w), k + 1)
+        after = np.arange(k + 1, min(n, k + 2 + w))
+        before, after = before[seg[before] == seg[k]], after[seg[after] == seg[k]]
+        level = lambda j: np.median(xy[j] - um * (t[j] - t[k])[:, None], axis=0)  # noqa: E731
+        o = level(after) - level(before)
+        if np.hypot(*o) > thr[k]:
+            out[k] = o
+    return out
+
+
+def stitch_jumps(xy: np.ndarray, jumps: np.ndarray) -> np.ndarray:
+    """Positions with the jumps of :func:`position_jumps` removed: each sample moves by minus
+    the sum of the jumps before it, then all by the offset of the longest run without a jump
+    (that run keeps its measured positions; the others are moved onto it)."""
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    jumps = np.asarray(jumps, float).reshape(-1, 2)
+    if not len(jumps) or not np.any(jumps):
+        return xy.copy()
+    off = np.vstack([np.zeros((1, 2)), np.cumsum(jumps, axis=0)])     # (N, 2)
+    cuts = np.r_[0, np.flatnonzero(np.any(jumps != 0, axis=1)) + 1, len(xy)]
+    r = int(np.argmax(np.diff(cuts)))
+    return xy - off + off[cuts[r]]
 
 
 def bridge_standstills(xy: np.ndarray, seg: np.ndarray, sigma: np.ndarray | None = None,

@@ -27,6 +27,9 @@ def test_gate_crossing_lane_and_speeds():
     kin = pd.DataFrame({"t": [0.0, 0.5, 1.0], "v": [10.0, 15.0, 20.0]})
     assert B.zone_speed(kin, 0.25, 0.75) == pytest.approx(15.0)     # time average of v
     assert np.isnan(B.zone_speed(kin, -0.5, 0.75))                   # outside the kinematics
+    # lost inside the zone: the average over the covered part when it is large enough
+    assert B.zone_speed(kin, 0.25, 1.25, 0.5) == pytest.approx(16.25)   # over [0.25, 1]
+    assert np.isnan(B.zone_speed(kin, 0.25, 1.25, 0.8))
     tt = np.arange(12) * 0.04
     assert B.baseline_speed(tt, np.column_stack([2.0 * tt, 0 * tt])) == pytest.approx(2.0)
     assert np.isnan(B.baseline_speed(tt[:5], np.zeros((5, 2))))

@@ -607,3 +607,84 @@ def test_link_segments_undoes_a_tracker_swap():
     kin2 = pd.concat([kin, _pos(5, t[d], x[d] - 1.0, -1.75).assign(segment=0)],
                      ignore_index=True)
     assert T.link_segments(amb, kin2)[1] == []
+
+
+# ---- position jumps ---------------------------------------------------------------------
+
+def _constant_track(rng, n=60, dt=0.04, v=20.0, noise=0.03):
+    t = np.arange(n) * dt
+    xy = np.column_stack([v * t, np.full(n, 2.0)]) + rng.normal(0, noise, (n, 2))
+    return t, xy
+
+
+def test_position_jump_found_and_stitched(rng):
+    """A persistent 6 m jump at step 30 is found with its size; stitching restores the
+    motion and keeps the longer run (here the samples before it) at its measured place."""
+    t, xy = _constant_track(rng)
+    xy[31:, 0] -= 6.0
+    j = T.position_jumps(t, xy)
+    assert np.flatnonzero(np.any(j != 0, axis=1)).tolist() == [30]
+    np.testing.assert_allclose(j[30], [-6.0, 0.0], atol=0.25)   # noise-limited
+    fixed = T.stitch_jumps(xy, j)
+    np.testing.assert_array_equal(fixed[:31], xy[:31])
+    step = np.diff(fixed[:, 0])
+    assert np.abs(step - 20.0 * 0.04).max() < 0.2
+    # the later run longer: it keeps its place and the first samples move
+    t2, xy2 = _constant_track(rng)
+    xy2[10:, 0] += 5.0
+    f2 = T.stitch_jumps(xy2, T.position_jumps(t2, xy2))
+    np.testing.assert_array_equal(f2[10:], xy2[10:])
+
+
+def test_position_jumps_leave_noise_spikes_braking_and_standstill_alone(rng):
+    t, xy = _constant_track(rng)
+    spike = xy.copy()
+    spike[20, 0] -= 3.0                           # one outlying sample: it jumps and comes back
+    assert not np.any(T.position_jumps(t, spike))
+    # hard braking (9 m/s^2) to a standstill at 5 frames/s, 0.1 m noise
+    tt = np.arange(0, 6, 0.2)
+    s = np.where(tt < 1, 20 * tt, 20 + 20 * np.minimum(tt - 1, 20 / 9) - 4.5 * np.minimum(tt - 1, 20 / 9) ** 2)
+    xb = np.column_stack([s, np.zeros_like(s)]) + rng.normal(0, 0.1, (len(tt), 2))
+    assert not np.any(T.position_jumps(tt, xb))
+    still = rng.normal(0, 0.05, (80, 2))
+    assert not np.any(T.position_jumps(np.arange(80) * 0.04, still))
+
+
+def test_position_jumps_close_together_are_left_to_the_smoother(rng):
+    """Two jumps three steps apart (a point flickering or a track in disorder): neither is
+    removed; the same two jumps 20 steps apart are both removed, each with its own size."""
+    t, xy = _constant_track(rng, n=50)
+    near = xy.copy()
+    near[21:, 0] += 5.0
+    near[24:, 0] += 7.0
+    assert not np.any(T.position_jumps(t, near))
+    far = xy.copy()
+    far[11:, 0] += 5.0
+    far[31:, 0] += 7.0
+    j = T.position_jumps(t, far)
+    assert np.flatnonzero(np.any(j != 0, axis=1)).tolist() == [10, 30]
+    np.testing.assert_allclose(j[[10, 30], 0], [5.0, 7.0], atol=0.25)
+    fixed = T.stitch_jumps(far, j)
+    assert np.abs(np.diff(fixed[:, 0]) - 0.8).max() < 0.2
+    # across a segment boundary nothing is a jump
+    seg = (np.arange(len(t)) >= 11).astype(int)
+    only = T.position_jumps(t, far, seg)
+    assert np.flatnonzero(np.any(only != 0, axis=1)).tolist() == [30]
+    # far from the camera (per-sample noise 1 m) a 5 m step is within the noise
+    assert not np.any(T.position_jumps(t, far, sigma=np.full((len(t), 2), 0.7)))
+
+
+def test_kinematics_removes_a_jump_and_names_the_track(rng):
+    t, xy = _constant_track(rng, n=100, noise=0.02)
+    xy[50:, 0] += 7.0
+    pos = pd.DataFrame({"track_id": 4, "frame": np.arange(len(t)), "t": t, "class": "car",
+                        "matched": True, "x_raw": xy[:, 0], "y_raw": xy[:, 1],
+                        "ref_point": "bottom_center"})
+    with pytest.warns(T.TrajectoryWarning, match="track 4: 1 position jump"):
+        kin = T.kinematics(pos, {})
+    np.testing.assert_array_equal(kin["x_raw"].to_numpy(), xy[:, 0])    # raw stays raw
+    assert np.abs(kin["v"] - 20.0).max() < 0.5 and np.abs(kin["a"]).max() < 1.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        off = T.kinematics(pos, {"jumps": {"enabled": False}})
+    assert np.abs(off["a"]).max() > 5.0           # unremoved, the jump reads as braking
