@@ -270,7 +270,6 @@ def main(argv=None) -> int:
     if a.json:
         from lib.provenance import write_json
 
-        a.json.parent.mkdir(parents=True, exist_ok=True)
         print(f"written {write_json(a.json, out)}")
     return 0
 

@@ -52,6 +52,7 @@ __all__ = [
     "YoloDetector", "YoloxDetector", "BACKENDS", "make_detector", "detect_video", "write_detections",
     "empty_detections", "DETECTION_COLUMNS", "COCO_SSD_NAMES", "COCO80_NAMES",
     "ssd_model_files", "nms", "nms_inside", "yolox_model_file", "decode_yolox", "yolox_grid",
+    "ort_session_options",
 ]
 
 #: Column order of the detections parquet (contract).
@@ -970,6 +971,23 @@ def decode_yolox(out: np.ndarray, input_px: int, n_classes: int = 80, conf: floa
     return decode_yolo(a, n_classes, "v5", conf)
 
 
+def ort_session_options(threads: int):
+    """``onnxruntime.SessionOptions`` of the workbench's CPU sessions (YOLOX, the DeepSORT
+    embedder): ``threads`` intra-op threads (0 = onnxruntime's default), one inter-op thread,
+    warnings only, and idle pool threads that sleep instead of spinning: the detector's and
+    the embedder's sessions alternate on the same cores, and spinning doubled the time per
+    frame."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.log_severity_level = 3
+    if threads > 0:
+        so.intra_op_num_threads = int(threads)
+        so.inter_op_num_threads = 1
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    return so
+
+
 class YoloxDetector(Detector):
     """YOLOX-Nano (COCO-80, bundled) through ``onnxruntime``; letterbox, grid decode, optional
     ROI crop and tiling. The default CNN backend.
@@ -1003,14 +1021,7 @@ class YoloxDetector(Detector):
         except ImportError as exc:    # pragma: no cover - pinned in environment.txt
             raise DetectionError("detection.backend 'yolox' needs the package onnxruntime "
                                  "(environment.txt; make venv)") from exc
-        so = ort.SessionOptions()
-        so.log_severity_level = 3
-        if threads > 0:
-            so.intra_op_num_threads = threads
-            so.inter_op_num_threads = 1
-        # idle pool threads sleep instead of spinning: the detector's and the embedder's
-        # sessions alternate on the same cores (spinning doubled the time per frame)
-        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        so = ort_session_options(threads)
         try:
             sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
             if list(sess.get_inputs()[0].shape[2:]) != [input_px, input_px]:

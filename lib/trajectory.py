@@ -1021,15 +1021,13 @@ def position_jumps(t: np.ndarray, xy: np.ndarray, seg: np.ndarray | None = None,
                      if j != k and same[j] and seg[j] == seg[k]], dtype=np.int64)
            if same[k] else np.zeros(0, np.int64) for k in range(n - 1)]
 
-    def residual(p: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        um = np.median(np.diff(p, axis=0)[nbs[k]] / dt[nbs[k], None], axis=0)
-        return (p[k + 1] - p[k]) - um * dt[k], um                          # eq. 1
-
     e = np.full((n - 1, 2), np.nan)
+    um = np.zeros((n - 1, 2))
     reach = np.zeros(n - 1)
     for k in range(n - 1):
         if len(nbs[k]) >= 2:
-            e[k] = residual(xy, k)[0]
+            um[k] = np.median(u[nbs[k]], axis=0)
+            e[k] = (xy[k + 1] - xy[k]) - um[k] * dt[k]                     # eq. 1
             reach[k] = float(np.max(np.abs(mid[nbs[k]] - mid[k])))
     mag = np.hypot(e[:, 0], e[:, 1])
     ok = np.isfinite(mag)
@@ -1050,12 +1048,11 @@ def position_jumps(t: np.ndarray, xy: np.ndarray, seg: np.ndarray | None = None,
         # jumps and comes back within them (one outlying sample) is no jump
         if np.sum(np.abs(cand - k) <= w + 1) > 1:
             continue
-        um = residual(xy, k)[1]
         before = np.arange(max(0, k - w), k + 1)
         after = np.arange(k + 1, min(n, k + 2 + w))
         before, after = before[seg[before] == seg[k]], after[seg[after] == seg[k]]
-        level = lambda j: np.median(xy[j] - um * (t[j] - t[k])[:, None], axis=0)  # noqa: E731
-        o = level(after) - level(before)
+        level = xy - um[k] * (t - t[k])[:, None]             # positions less the motion
+        o = np.median(level[after], axis=0) - np.median(level[before], axis=0)
         if np.hypot(*o) > thr[k]:
             out[k] = o
     return out
