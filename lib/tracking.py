@@ -222,19 +222,20 @@ class MobileNetV2Embedder:
 
         h, w = image.shape[:2]
         s = self.input_px
-        out = np.empty((len(boxes), s, s, 3), dtype=np.float32)
+        u8 = np.zeros((len(boxes), s, s, 3), dtype=np.uint8)    # an empty box stays black
         for i, (x1, y1, x2, y2) in enumerate(boxes):
             a, b = int(max(0, np.floor(x1))), int(max(0, np.floor(y1)))
             c, d = int(min(w, np.ceil(x2))), int(min(h, np.ceil(y2)))
-            if c <= a or d <= b:
-                out[i] = 0.0
-                continue
-            crop = cv2.resize(image[b:d, a:c], (s, s), interpolation=cv2.INTER_LINEAR)
-            out[i] = crop[..., ::-1]
-        out *= 1.0 / 255.0
-        out -= IMAGENET_MEAN
-        out /= IMAGENET_STD
-        return np.ascontiguousarray(out.transpose(0, 3, 1, 2))
+            if c > a and d > b:
+                cv2.resize(image[b:d, a:c], (s, s), dst=u8[i], interpolation=cv2.INTER_LINEAR)
+        # each RGB plane written straight into the NCHW array (channel c is BGR plane 2 - c)
+        out = np.empty((len(boxes), 3, s, s), dtype=np.float32)
+        for c in range(3):
+            plane = out[:, c]
+            np.multiply(u8[..., 2 - c], np.float32(1.0 / 255.0), out=plane, dtype=np.float32)
+            plane -= IMAGENET_MEAN[c]
+            plane /= IMAGENET_STD[c]
+        return out
 
     def __call__(self, image: np.ndarray, boxes: np.ndarray) -> np.ndarray:
         """Features (N, 1280) float32 of the boxes (x1, y1, x2, y2 px) in a BGR image."""
@@ -633,9 +634,13 @@ def split_merged_boxes(boxes: np.ndarray, predicted: np.ndarray, min_cover: floa
     return np.vstack(out), np.asarray(src, dtype=np.int64)
 
 
+#: box sizes a template search tries, relative to the predicted box (:func:`locate_template`)
+TEMPLATE_SCALES = (0.95, 1.0, 1.05)
+
+
 def locate_template(image: np.ndarray, crop: np.ndarray, predicted: np.ndarray,
-                    search: float = 0.5, scales: Iterable[float] = (0.95, 1.0, 1.05)
-                    ) -> tuple[np.ndarray | None, float]:
+                    search: float = 0.5, scales: Iterable[float] = TEMPLATE_SCALES,
+                    coarse_px: int = 0) -> tuple[np.ndarray | None, float]:
     """Where a vehicle's crop best matches the image near its predicted box.
 
     The crop (the vehicle's last clean detection, ``h_c x w_c`` px) is resized to the
@@ -650,6 +655,14 @@ def locate_template(image: np.ndarray, crop: np.ndarray, predicted: np.ndarray,
     the colour channels): 1 for an exact copy up to brightness and contrast, near 0 for
     unrelated texture.
 
+    A large box is searched coarse to fine (``coarse_px``; the cost of the correlation grows
+    with the box area times the search area, 12 ms for a 290 x 250 px box): when the
+    predicted box's shorter side is at least ``2 coarse_px``, region and crop are first
+    shrunk by the integer factor :math:`f = \\lfloor \\min(w, h) / c \\rfloor` (:math:`c` = ``coarse_px``; area
+    averaging; the crop keeps at least ``coarse_px`` px), the peak is found there, and
+    :math:`r` is then evaluated at full resolution within :math:`\\pm (f + 1)` px of it: the
+    full-resolution peak next to the coarse one, at about :math:`1 / f^4` of the cost.
+
     Parameters
     ----------
     image : (H, W, 3) uint8 array
@@ -663,6 +676,9 @@ def locate_template(image: np.ndarray, crop: np.ndarray, predicted: np.ndarray,
         further from its prediction, with more chance of a look-alike.
     scales : iterable of float
         Sizes tried, relative to the predicted box.
+    coarse_px : int
+        Shorter side (px) a large box is shrunk to for the coarse search; 0 searches every
+        box at full resolution. Raising it searches fewer boxes coarsely, each more finely.
 
     Returns
     -------
@@ -670,31 +686,84 @@ def locate_template(image: np.ndarray, crop: np.ndarray, predicted: np.ndarray,
         Best box ``x1, y1, x2, y2`` (px); None when no window fits in the frame or the crop
         is featureless (grey-level standard deviation below 1).
     score : float
-        Its correlation coefficient (1), ``-inf`` without a box.
+        Its correlation coefficient (1) at full resolution, ``-inf`` without a box.
     """
+    windows = _template_windows(image, crop, predicted, search, scales, coarse_px)
+    return _best_window(windows, map(_match_window, windows))
+
+
+def _template_windows(image: np.ndarray, crop: np.ndarray, predicted: np.ndarray,
+                      search: float, scales: Iterable[float], coarse_px: int = 0
+                      ) -> list[tuple]:
+    """The searches of :func:`locate_template`, one per scale that fits:
+    ``(region, tmpl, x0, y0, coarse)`` with the region's top-left corner ``x0, y0`` (px) and
+    ``coarse`` None or ``(region_f, tmpl_f, f)``, both shrunk by ``f``."""
     import cv2
 
     H, W = image.shape[:2]
     p = np.asarray(predicted, float)
     w, h = p[2] - p[0], p[3] - p[1]
-    best, best_r = None, -np.inf
     if not (w > 1 and h > 1) or crop.size == 0 or float(crop.std()) < 1.0:
-        return best, best_r         # nothing to place (or a featureless crop)
+        return []                   # nothing to place (or a featureless crop)
     rx0 = int(max(np.floor(p[0] - search * w), 0))
     ry0 = int(max(np.floor(p[1] - search * h), 0))
     rx1 = int(min(np.ceil(p[2] + search * w), W))
     ry1 = int(min(np.ceil(p[3] + search * h), H))
     region = image[ry0:ry1, rx0:rx1]
+    f = int(min(w, h) // coarse_px) if coarse_px > 0 and min(w, h) >= 2 * coarse_px else 1
+    region_f = None
+    if f > 1:
+        region_f = cv2.resize(region, (max(1, round(region.shape[1] / f)),
+                                       max(1, round(region.shape[0] / f))),
+                              interpolation=cv2.INTER_AREA)
+    out = []
     for sc in scales:
         tw, th = int(round(w * sc)), int(round(h * sc))
         if tw < 4 or th < 4 or tw > region.shape[1] or th > region.shape[0]:
             continue
         tmpl = cv2.resize(crop, (tw, th), interpolation=cv2.INTER_AREA)
-        r = cv2.matchTemplate(region, tmpl, cv2.TM_CCOEFF_NORMED)
-        _, rmax, _, (u, v) = cv2.minMaxLoc(r)
-        if rmax > best_r:
-            best_r = float(rmax)
-            best = np.array([rx0 + u, ry0 + v, rx0 + u + tw, ry0 + v + th], dtype=float)
+        coarse = None
+        if region_f is not None:
+            twf, thf = max(1, round(tw / f)), max(1, round(th / f))
+            if twf <= region_f.shape[1] and thf <= region_f.shape[0]:
+                coarse = (region_f, cv2.resize(crop, (twf, thf), interpolation=cv2.INTER_AREA),
+                          f)
+        out.append((region, tmpl, rx0, ry0, coarse))
+    return out
+
+
+def _match_window(window: tuple) -> tuple[float, int, int]:
+    """Peak ``(r, u, v)`` of the correlation coefficient of one :func:`_template_windows`
+    search, at full resolution (near the coarse peak when the search is coarse to fine);
+    OpenCV releases the GIL, so searches may run on several threads."""
+    import cv2
+
+    region, tmpl, coarse = window[0], window[1], window[4]
+    u0, v0 = 0, 0
+    if coarse is not None:
+        region_f, tmpl_f, f = coarse
+        _, _, _, (uc, vc) = cv2.minMaxLoc(cv2.matchTemplate(region_f, tmpl_f,
+                                                            cv2.TM_CCOEFF_NORMED))
+        th, tw = tmpl.shape[:2]
+        m = f + 1
+        u = int(round(uc * region.shape[1] / region_f.shape[1]))
+        v = int(round(vc * region.shape[0] / region_f.shape[0]))
+        u0 = min(max(u - m, 0), region.shape[1] - tw)
+        v0 = min(max(v - m, 0), region.shape[0] - th)
+        region = region[v0:min(v + m + th, region.shape[0]), u0:min(u + m + tw, region.shape[1])]
+    _, rmax, _, (du, dv) = cv2.minMaxLoc(cv2.matchTemplate(region, tmpl, cv2.TM_CCOEFF_NORMED))
+    return float(rmax), u0 + int(du), v0 + int(dv)
+
+
+def _best_window(windows: list[tuple], peaks: Iterable[tuple[float, int, int]]
+                 ) -> tuple[np.ndarray | None, float]:
+    """The box of the highest peak over the scales (the first of equal peaks)."""
+    best, best_r = None, -np.inf
+    for (_, tmpl, x0, y0, _), (r, u, v) in zip(windows, peaks):
+        if r > best_r:
+            th, tw = tmpl.shape[:2]
+            best_r = r
+            best = np.array([x0 + u, y0 + v, x0 + u + tw, y0 + v + th], dtype=float)
     return best, best_r
 
 
@@ -830,8 +899,11 @@ class DeepSortTracker(Tracker):
         tp = d["template"]
         self.tmpl_cfg = None if not tp["enabled"] else {
             k: float(tp[k]) for k in ("min_ncc", "max_gap_s", "min_growth", "min_fg", "search",
-                                      "min_px", "max_inside", "min_gain")}
-        self._tmpl: dict[str, tuple[np.ndarray, float]] = {}   # key -> (clean crop, time)
+                                      "min_px", "max_inside", "min_gain", "coarse_px")}
+        # key -> (clean crop, time, its appearance feature)
+        self._tmpl: dict[str, tuple[np.ndarray, float, np.ndarray]] = {}
+        self.threads = max(1, int(self.params["threads"]))
+        self._pool = None                   # worker threads of the template searches
         # per deep-sort track id: buffered rows (tentative phase, or Kalman-only gap)
         self._pending: dict[str, list[tuple]] = {}
         self._ids: dict[str, int] = {}
@@ -911,7 +983,7 @@ class DeepSortTracker(Tracker):
                 tr.last_box, tr.last_t = boxes[i].copy(), float(t)
                 tr.last_vel = tr.mean[4:6].copy()
         if self.tmpl_cfg is not None:
-            self._keep_crops(image, float(t), boxes, split, edges, prior)
+            self._keep_crops(image, float(t), boxes, split, edges, prior, feats)
         for tr in self.ds.tracks:
             key = str(tr.track_id)
             buf = self._pending.setdefault(key, [])
@@ -962,8 +1034,10 @@ class DeepSortTracker(Tracker):
         lies at least ``max_inside`` inside another track's lone detection is dropped: that is
         the other vehicle, in front of this one. Each found box is appended to the frame's boxes as a split
         row (all edges measured) and the track's Kalman state is updated with it from its
-        prediction (``prior``: states before this frame's update). Returns the extended
-        ``boxes, scores, classes, split, edges``."""
+        prediction (``prior``: states before this frame's update), with the crop's own
+        appearance feature (the box was placed by matching that crop, so no second embedding
+        pass: the gallery keeps the vehicle seen alone rather than the blob it hides in).
+        Returns the extended ``boxes, scores, classes, split, edges``."""
         cfg = self.tmpl_cfg
         H, W = image.shape[:2]
         area = lambda b: max((b[2] - b[0]) * (b[3] - b[1]), 1e-9)  # noqa: E731
@@ -974,12 +1048,12 @@ class DeepSortTracker(Tracker):
                  and id(tr) in prior
                  and self._clean(boxes[int(tr.others)], self._predicted_ltrb(prior[id(tr)][0]),
                                  split[int(tr.others)], edges[int(tr.others)], W, H)}
-        found = []
+        todo = []
         for tr in self.ds.tracks:
             key = str(tr.track_id)
             if not tr.is_confirmed() or key not in self._tmpl or id(tr) not in prior:
                 continue
-            crop, t_crop = self._tmpl[key]
+            crop, t_crop, feat = self._tmpl[key]
             if t - t_crop > cfg["max_gap_s"]:
                 continue
             pb = self._predicted_ltrb(prior[id(tr)][0])
@@ -996,7 +1070,17 @@ class DeepSortTracker(Tracker):
                     # a whole box of the vehicle alone that is smaller than predicted (the
                     # prediction's size ran ahead), or grown alone (coming out of hiding)
                     continue
-            box, r = locate_template(image, crop, pb, cfg["search"])
+            todo.append((tr, crop, feat, pb))
+        # the searches (every track, every scale) are independent and OpenCV's matchTemplate
+        # runs on one thread: spread them over the tracker's threads; the best scale of each
+        # track and the tests below then follow in track order (the result of
+        # locate_template track by track)
+        windows = [_template_windows(image, c[1], c[3], cfg["search"], TEMPLATE_SCALES,
+                                     int(cfg["coarse_px"])) for c in todo]
+        peaks = iter(self._map(_match_window, [w for ws in windows for w in ws]))
+        searched = [_best_window(ws, [next(peaks) for _ in ws]) for ws in windows]
+        found = []
+        for (tr, crop, feat, pb), (box, r) in zip(todo, searched):
             if box is None or r < cfg["min_ncc"]:
                 continue
             if tr.time_since_update == 0 and tr.others is not None and split[int(tr.others)]:
@@ -1022,24 +1106,34 @@ class DeepSortTracker(Tracker):
                              0, None)
                 if float((ix * iy).max()) / area(box) >= cfg["max_inside"]:
                     continue
-            found.append((tr, box, r))
+            found.append((tr, box, r, feat))
         if not found:
             return boxes, scores, classes, split, edges
-        new = np.array([b for _, b, _ in found])
-        feats = self.embedder(image, new)
+        new = np.array([b for _, b, _, _ in found])
         n0 = len(boxes)
-        for j, ((tr, b, r), f) in enumerate(zip(found, feats)):
+        for j, (tr, b, r, f) in enumerate(found):
             tr.mean, tr.covariance = prior[id(tr)]
             tr.update(self.ds.kf, self._Detection([b[0], b[1], b[2] - b[0], b[3] - b[1]],
                                                   float(r), f,
                                                   class_name=str(tr.det_class or "vehicle"),
                                                   others=n0 + j))
         return (np.vstack([boxes, new]) if n0 else new,
-                np.concatenate([scores, [r for _, _, r in found]]),
+                np.concatenate([scores, [r for _, _, r, _ in found]]),
                 np.concatenate([classes, np.array([str(tr.det_class or "vehicle")
-                                                   for tr, _, _ in found], dtype=object)]),
+                                                   for tr, _, _, _ in found], dtype=object)]),
                 np.concatenate([split, np.ones(len(found), dtype=bool)]),
                 np.concatenate([edges, np.full(len(found), ALL_EDGES, dtype=np.int64)]))
+
+    def _map(self, fn, items: list) -> list:
+        """``[fn(x) for x in items]``, on ``tracking.threads`` worker threads when there is
+        more than one item (for calls that release the GIL, such as OpenCV's)."""
+        if self.threads <= 1 or len(items) <= 1:
+            return [fn(x) for x in items]
+        if self._pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="template")
+        return list(self._pool.map(fn, items))
 
     def _holds_another(self, tr, b, prior) -> bool:
         """Box ``b`` covers at least half of another confirmed track's predicted box."""
@@ -1063,9 +1157,10 @@ class DeepSortTracker(Tracker):
         ratio = ((b[2] - b[0]) * (b[3] - b[1])) / max((pb[2] - pb[0]) * (pb[3] - pb[1]), 1e-9)
         return 1 / g < ratio < g
 
-    def _keep_crops(self, image, t, boxes, split, edges, prior):
-        """Store each matched confirmed track's crop when its detection is the vehicle alone
-        (:meth:`_clean`) and at least ``min_px`` on each side."""
+    def _keep_crops(self, image, t, boxes, split, edges, prior, feats):
+        """Store each matched confirmed track's crop and appearance feature (``feats``: those
+        of the frame's detections) when its detection is the vehicle alone (:meth:`_clean`)
+        and at least ``min_px`` on each side."""
         cfg = self.tmpl_cfg
         H, W = image.shape[:2]
         for tr in self.ds.tracks:
@@ -1082,10 +1177,13 @@ class DeepSortTracker(Tracker):
             x1, y1 = int(round(max(b[0], 0))), int(round(max(b[1], 0)))
             x2, y2 = int(round(min(b[2], W))), int(round(min(b[3], H)))
             if x2 - x1 >= cfg["min_px"] and y2 - y1 >= cfg["min_px"]:
-                self._tmpl[str(tr.track_id)] = (image[y1:y2, x1:x2].copy(), t)
+                self._tmpl[str(tr.track_id)] = (image[y1:y2, x1:x2].copy(), t, feats[i])
 
     def finish(self):
         self._pending.clear()
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
 
 
 class ByteTrackTracker(Tracker):

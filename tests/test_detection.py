@@ -317,8 +317,9 @@ class _OneBox:
         self.blobs = []
 
     def run(self, _names, feed):
-        self.blobs.append(next(iter(feed.values())))
-        return [self.out]
+        batch = next(iter(feed.values()))
+        self.blobs.extend(batch[i:i + 1] for i in range(len(batch)))
+        return [np.repeat(self.out, len(batch), axis=0)]
 
 
 def test_yolox_letterbox_and_tiles_map_a_box_back_to_frame_pixels():
@@ -344,6 +345,23 @@ def test_yolox_letterbox_and_tiles_map_a_box_back_to_frame_pixels():
     d2 = det2.detect(img)
     np.testing.assert_allclose(np.sort(d2.boxes[:, 0]), [136, 136 + 416], atol=1e-3)
     assert len(det2.session.blobs) == 2
+
+
+def test_yolox_runs_the_windows_as_one_batch_with_the_outputs_of_single_passes():
+    """The session's batch dimension and head reshapes are symbolic (_session): the three
+    windows of a tiled frame go through one call and give the boxes of three single passes."""
+    p = require_shared("videos", "arterial-dusk-topdown.mp4")
+    frame = next(video.iter_frames(p, start=120, stop=121)).image
+    det = detection.make_detector(P(backend="yolox"))
+    assert det.session.get_inputs()[0].shape[0] == "batch"
+    crops = [frame[:, : frame.shape[1] // 2], frame[:, frame.shape[1] // 3:], frame]
+    many = det._run_many(crops)
+    assert len(many) == 3 and sum(len(d) for d in many) >= 3
+    for d, c in zip(many, crops):
+        one = det._run(c)
+        np.testing.assert_allclose(d.boxes, one.boxes, atol=1e-3)
+        np.testing.assert_allclose(d.scores, one.scores, atol=1e-5)
+        np.testing.assert_array_equal(d.classes, one.classes)
 
 
 def test_nms_inside_drops_a_part_found_inside_a_vehicle_and_keeps_neighbours():

@@ -447,6 +447,29 @@ def test_locate_template_finds_the_crop_near_its_prediction():
     assert tracking.locate_template(img, crop, np.array([0, 0, 1, 1.]))[0] is None
 
 
+def test_locate_template_coarse_to_fine_finds_the_full_resolution_peak():
+    """A box with a side of at least 2 coarse_px is searched shrunk first, then refined at
+    full resolution: the same box and score as the full search (a smooth texture, as a
+    vehicle's, where the coarse peak lies next to the fine one)."""
+    import cv2
+
+    rng = np.random.default_rng(4)
+    img = cv2.GaussianBlur(rng.integers(0, 255, (400, 600, 3), dtype=np.uint8), (7, 7), 2)
+    for x, y, w, h in ((150, 120, 160, 130), (300, 200, 90, 70), (40, 30, 50, 40)):
+        crop = img[y:y + h, x:x + w].copy()
+        pred = np.array([x + 13, y - 9, x + 13 + w, y - 9 + h], float)
+        full, r_full = tracking.locate_template(img, crop, pred)
+        coarse, r_coarse = tracking.locate_template(img, crop, pred, coarse_px=32)
+        np.testing.assert_array_equal(full, [x, y, x + w, y + h])
+        np.testing.assert_array_equal(coarse, full)
+        assert r_coarse == pytest.approx(r_full, abs=1e-5)
+        windows = tracking._template_windows(img, crop, pred, 0.5, (1.0,), 32)
+        # the two large boxes took the coarse path (factor 4 and 2), the small one did not
+        assert (windows[0][4] is None) == (min(w, h) < 64)
+        if windows[0][4] is not None:
+            assert windows[0][4][2] == min(w, h) // 32
+
+
 def cv2_resize(a, f):
     import cv2
 
@@ -502,3 +525,31 @@ def test_template_keeps_a_car_that_stops_inside_a_merged_blob(embedder, template
         assert m["num_switches"] == 0 and m["mota"] > 0.95
     else:
         assert m["mota"] < 0.8          # one box for two cars over the merged frames
+
+
+def test_template_found_box_takes_its_crops_feature_without_a_second_embedding(embedder):
+    """A box placed by template matching carries the appearance feature of the crop it was
+    matched with: the embedder runs once per frame, on the frame's detections only."""
+    imgs, dets, _ = _car_stops_beside_a_standing_car()
+    calls = []
+
+    def counting(image, boxes):
+        calls.append(len(boxes))
+        return embedder(image, boxes)
+
+    prm = params.deep_merge(TRK, {"deepsort": {"split_merged": {"enabled": False},
+                                               "template": {"enabled": True}}})
+    tr = tracking.DeepSortTracker(prm, 0.04, counting)
+    n_found = 0
+    for k, (img, d) in enumerate(zip(imgs, dets)):
+        d = np.asarray(d, float)
+        n_before = len(calls)
+        tr.update(k, k * 0.04, d, np.ones(len(d)), np.array(["vehicle"] * len(d), object), img)
+        assert len(calls) - n_before <= 1 and (not calls or calls[-1] == len(d))
+        if k > 5 and len(d) == 1:
+            found = [t for t in tr.ds.tracks if t.is_confirmed() and t.time_since_update == 0
+                     and t.others is not None and int(t.others) >= len(d)]
+            for t in found:    # the feature queued for the gallery is the stored crop's
+                np.testing.assert_array_equal(t.features[-1], tr._tmpl[str(t.track_id)][2])
+                n_found += 1
+    assert n_found > 20           # the template placed a car in most merged frames
