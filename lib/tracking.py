@@ -660,7 +660,7 @@ def locate_template(image: np.ndarray, crop: np.ndarray, predicted: np.ndarray,
     predicted box's shorter side is at least ``2 coarse_px``, region and crop are first
     shrunk by the integer factor :math:`f = \\lfloor \\min(w, h) / c \\rfloor` (:math:`c` = ``coarse_px``; area
     averaging; the crop keeps at least ``coarse_px`` px), the peak is found there, and
-    :math:`r` is then evaluated at full resolution within :math:`\\pm (f + 1)` px of it: the
+    :math:`r` is then evaluated at full resolution within :math:`\\pm (2 f + 1)` px of it: the
     full-resolution peak next to the coarse one, at about :math:`1 / f^4` of the cost.
 
     Parameters
@@ -745,7 +745,7 @@ def _match_window(window: tuple) -> tuple[float, int, int]:
         _, _, _, (uc, vc) = cv2.minMaxLoc(cv2.matchTemplate(region_f, tmpl_f,
                                                             cv2.TM_CCOEFF_NORMED))
         th, tw = tmpl.shape[:2]
-        m = f + 1
+        m = 2 * f + 1
         u = int(round(uc * region.shape[1] / region_f.shape[1]))
         v = int(round(vc * region.shape[0] / region_f.shape[0]))
         u0 = min(max(u - m, 0), region.shape[1] - tw)
