@@ -849,21 +849,32 @@ def kinematics(positions: pd.DataFrame, params: Mapping | None = None) -> pd.Dat
             pix = px[:, None] * g[["mpp_x", "mpp_y"]].to_numpy(float)
             floor = float(sp["meas_sigma_m"]) if method == "rts" else 0.0   # m; rts only
             sig_xy = np.sqrt(floor ** 2 + pix ** 2)
-        raw = xy
         jp = P["jumps"]
+        raw = xy
         if jp["enabled"]:
-            jumps = position_jumps(t, xy, seg, jp["half_window"], jp["k_sigma"], jp["min_m"],
-                                   jp["max_accel_ms2"], sig_xy)
-            if np.any(jumps):
-                size = np.hypot(*jumps[np.any(jumps != 0, axis=1)].T)
-                warnings.warn(f"track {tid}: {len(size)} position jump(s) of "
-                              f"{', '.join(f'{v:.2g}' for v in size[:5])} m removed before "
+            # lone jumps first (a clean step would otherwise make the samples on either side
+            # of it look off a line through both levels), then samples off the local motion
+            # (a point flickering between two places), then the jumps those leave alone
+            xy, sizes = _remove_jumps(t, xy, seg, jp, sig_xy)
+            if jp["outlier_half_window"] > 0:
+                bad = position_outliers(t, xy, seg, jp["outlier_half_window"], jp["k_sigma"],
+                                        jp["min_m"], jp["max_accel_ms2"], sig_xy)
+                if bad.any():
+                    warnings.warn(f"track {tid}: {int(bad.sum())} outlying position(s) "
+                                  "dropped before smoothing (the reference point left the "
+                                  "vehicle's path for a few frames; trajectory.jumps)",
+                                  TrajectoryWarning, stacklevel=2)
+                    keep = ~bad
+                    g, t, xy, seg, raw = g[keep], t[keep], xy[keep], seg[keep], raw[keep]
+                    if sig_xy is not None:
+                        sig_xy = sig_xy[keep]
+                    xy, more = _remove_jumps(t, xy, seg, jp, sig_xy)
+                    sizes = np.r_[sizes, more]
+            if len(sizes):
+                warnings.warn(f"track {tid}: {len(sizes)} position jump(s) of "
+                              f"{', '.join(f'{v:.2g}' for v in sizes[:5])} m removed before "
                               "smoothing (the box or reference point jumped on the vehicle; "
                               "trajectory.jumps)", TrajectoryWarning, stacklevel=2)
-                xy = xy.copy()
-                for sid in np.unique(seg):
-                    idx = np.flatnonzero(seg == sid)
-                    xy[idx] = stitch_jumps(xy[idx], jumps[idx[:-1]])
         if P["bridge_standstill"]["enabled"]:
             bs = P["bridge_standstill"]
             seg = bridge_standstills(xy, seg, sig_xy, bs["n_samples"], bs["k_sigma"],
@@ -944,6 +955,21 @@ def kinematics(positions: pd.DataFrame, params: Mapping | None = None) -> pd.Dat
     return pd.concat(frames, ignore_index=True)[KINEMATICS_COLUMNS]
 
 
+def _remove_jumps(t: np.ndarray, xy: np.ndarray, seg: np.ndarray, jp: Mapping,
+                  sigma: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """Positions with the jumps of :func:`position_jumps` (``trajectory.jumps`` params)
+    stitched per segment, and the sizes (m) of the jumps removed."""
+    jumps = position_jumps(t, xy, seg, jp["half_window"], jp["k_sigma"], jp["min_m"],
+                           jp["max_accel_ms2"], sigma)
+    if not np.any(jumps):
+        return xy, np.zeros(0)
+    out = xy.copy()
+    for sid in np.unique(seg):
+        idx = np.flatnonzero(seg == sid)
+        out[idx] = stitch_jumps(xy[idx], jumps[idx[:-1]])
+    return out, np.hypot(*jumps[np.any(jumps != 0, axis=1)].T)
+
+
 def position_jumps(t: np.ndarray, xy: np.ndarray, seg: np.ndarray | None = None,
                    half_window: int = 3, k_sigma: float = 8.0, min_m: float = 1.0,
                    max_accel_ms2: float = 12.0, sigma: np.ndarray | None = None) -> np.ndarray:
@@ -979,8 +1005,9 @@ def position_jumps(t: np.ndarray, xy: np.ndarray, seg: np.ndarray | None = None,
 
     differ by more than the threshold of (2); ``o_k`` is the jump removed. A point that jumps
     away and comes back within those samples (one outlying sample), and candidates closer
-    than ``w + 1`` steps to another (a point flickering between two places), are left to the
-    smoother.
+    than ``w + 1`` steps to another (a point flickering between two places), are no jumps:
+    :func:`kinematics` drops such samples with :func:`position_outliers` and then looks for
+    the jumps that remain.
 
     Parameters
     ----------
@@ -1055,6 +1082,102 @@ def position_jumps(t: np.ndarray, xy: np.ndarray, seg: np.ndarray | None = None,
         o = np.median(level[after], axis=0) - np.median(level[before], axis=0)
         if np.hypot(*o) > thr[k]:
             out[k] = o
+    return out
+
+
+def position_outliers(t: np.ndarray, xy: np.ndarray, seg: np.ndarray | None = None,
+                      half_window: int = 6, k_sigma: float = 8.0, min_m: float = 1.0,
+                      max_accel_ms2: float = 12.0, sigma: np.ndarray | None = None
+                      ) -> np.ndarray:
+    """Samples that lie off the local motion by more than any vehicle moves.
+
+    A tracker's reference point can flicker between two places on a vehicle (the bumper and
+    the wheel, the box with and without a trailer) for a few frames, or leave it for one:
+    such samples are metres off where the vehicle is, and a few of them together (a point
+    that flickers before it settles on its new place) are neither a lone jump
+    (:func:`position_jumps`) nor noise a smoother can absorb. Sample ``i`` is compared with
+    a straight line through its neighbours ``J_i`` (the ``half_window`` samples on either
+    side in the same segment, not itself), fitted per axis by Siegel's repeated median
+    (robust to just under half of them being outliers themselves),
+
+    .. math:: \\beta_i = \\operatorname{med}_{j \\in J_i} \\operatorname{med}_{k \\in J_i,
+              k \\ne j} \\frac{x_k - x_j}{t_k - t_j}, \\qquad
+              \\alpha_i = \\operatorname{med}_{j \\in J_i} (x_j - \\beta_i t_j),
+              \\qquad r_i = x_i - (\\alpha_i + \\beta_i t_i),                    \\qquad (1)
+
+    and is an outlier when
+
+    .. math:: |r_i| > \\max\\left(m,\\; c \\, \\hat\\sigma,\\;
+              a_{max} T_i^2 / 8\\right), \\qquad
+              \\hat\\sigma = \\operatorname{med}_i |r_i| / 1.1774,                \\qquad (2)
+
+    the thresholds of :func:`position_jumps` eq. 2: ``m = min_m`` (m); ``c = k_sigma``
+    times the larger of the track's residual scale (Rayleigh median) and, when given, the
+    sample's own noise ``|sigma_i|``; and the largest departure of a path accelerating at
+    ``a_max = max_accel_ms2`` from a straight line over the window's span ``T_i`` (s).
+
+    Parameters
+    ----------
+    t : (N,) array
+        Times (s), increasing.
+    xy : (N, 2) array
+        Road-plane positions (m).
+    seg : (N,) int array, optional
+        Segment labels: neighbours come from the sample's own segment.
+    half_window : int
+        Neighbours on each side. Raising it resists longer flickers (up to about
+        ``half_window`` outlying samples in a row) and lets more curvature of the path into
+        the residual.
+    k_sigma, min_m, max_accel_ms2 : float
+        Thresholds of (2). Raising any of them flags fewer samples.
+    sigma : (N, 2) array, optional
+        Per-sample position noise (m, per axis).
+
+    Returns
+    -------
+    (N,) bool array
+        True for an outlying sample (at least 4 neighbours are needed to judge one).
+    """
+    t = np.asarray(t, float)
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    n = len(t)
+    out = np.zeros(n, dtype=bool)
+    h = int(half_window)
+    if n < 5:
+        return out
+    seg = np.zeros(n, dtype=np.int64) if seg is None else np.asarray(seg)
+    # neighbour indices (n, 2h): the h samples before and after each one, masked outside the
+    # track and the sample's segment
+    k = np.r_[np.arange(-h, 0), np.arange(1, h + 1)]
+    J = np.arange(n)[:, None] + k[None, :]
+    valid = (J >= 0) & (J < n)
+    J = np.clip(J, 0, n - 1)
+    valid &= seg[J] == seg[:, None]
+    m = valid.sum(axis=1)
+    tj = np.where(valid, t[J], np.nan)
+    pair = valid[:, :, None] & valid[:, None, :] & ~np.eye(len(k), dtype=bool)[None]
+    dtj = tj[:, None, :] - tj[:, :, None]                            # (n, 2h, 2h)
+    res = np.full((n, 2), np.nan)
+    with np.errstate(invalid="ignore", divide="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)              # all-NaN rows: m < 4
+        for ax in range(2):
+            xj = np.where(valid, xy[J, ax], np.nan)
+            sl = np.where(pair, (xj[:, None, :] - xj[:, :, None]) / dtj, np.nan)
+            beta = np.nanmedian(np.nanmedian(sl, axis=2), axis=1)
+            alpha = np.nanmedian(xj - beta[:, None] * tj, axis=1)    # eq. 1
+            res[:, ax] = xy[:, ax] - (alpha + beta * t)
+        span = np.nanmax(tj, axis=1) - np.nanmin(tj, axis=1)
+    r = np.where(m >= 4, np.hypot(res[:, 0], res[:, 1]), np.nan)
+    ok = np.isfinite(r)
+    if ok.sum() < 3:
+        return out
+    scale = np.full(n, float(np.median(r[ok])) / 1.1774)
+    if sigma is not None:
+        sg = np.broadcast_to(np.asarray(sigma, float), (n, 2))
+        scale = np.maximum(scale, np.hypot(sg[:, 0], sg[:, 1]))
+    thr = np.maximum(np.maximum(float(min_m), float(k_sigma) * scale),
+                     float(max_accel_ms2) * span ** 2 / 8.0)            # eq. 2
+    out[ok] = r[ok] > thr[ok]
     return out
 
 

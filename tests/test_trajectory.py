@@ -688,3 +688,48 @@ def test_kinematics_removes_a_jump_and_names_the_track(rng):
         warnings.simplefilter("ignore")
         off = T.kinematics(pos, {"jumps": {"enabled": False}})
     assert np.abs(off["a"]).max() > 5.0           # unremoved, the jump reads as braking
+
+
+def test_position_outliers_flag_an_excursion_not_noise_braking_or_standstill(rng):
+    """Three samples 3 m off the path that come back (a reference point that left the
+    vehicle) are flagged, and only they; noise, hard braking at 5 frames/s and a standstill
+    flag nothing."""
+    t, xy = _constant_track(rng)
+    assert not T.position_outliers(t, xy).any()
+    off = xy.copy()
+    off[20:23, 0] += 3.0
+    assert np.flatnonzero(T.position_outliers(t, off)).tolist() == [20, 21, 22]
+    tt = np.arange(0, 6, 0.2)
+    s = np.where(tt < 1, 20 * tt, 20 + 20 * np.minimum(tt - 1, 20 / 9) - 4.5 * np.minimum(tt - 1, 20 / 9) ** 2)
+    xb = np.column_stack([s, np.zeros_like(s)]) + rng.normal(0, 0.1, (len(tt), 2))
+    assert not T.position_outliers(tt, xb).any()
+    still = rng.normal(0, 0.05, (80, 2))
+    assert not T.position_outliers(np.arange(80) * 0.04, still).any()
+    # per-sample noise: far from the camera metres of box noise are no outliers
+    assert not T.position_outliers(t, off, sigma=np.full((len(t), 2), 1.0)).any()
+    # neighbours come from the sample's own segment only: a segment that starts 3 m away
+    # (the vehicle seen again after a gap) is no outlier
+    later = xy.copy()
+    later[20:, 0] += 3.0
+    assert not T.position_outliers(t, later, (np.arange(len(t)) >= 20).astype(int)).any()
+
+
+def test_kinematics_drops_a_flickering_point_before_smoothing(rng):
+    """A point that flickers between two places 2.5 m apart (as BrnoCompSpeed's tracked
+    points do) before it settles on the second: the flicker is dropped and the settled jump
+    stitched, so the speed stays that of the car; left in, the flicker reads as a speed
+    spike."""
+    t, xy = _constant_track(rng, n=100, noise=0.02)
+    f = xy.copy()
+    f[[40, 42, 44], 0] += 2.5                   # B, A, B, A, B, then B for good
+    f[46:, 0] += 2.5
+    pos = pd.DataFrame({"track_id": 7, "frame": np.arange(len(t)), "t": t, "class": "car",
+                        "matched": True, "x_raw": f[:, 0], "y_raw": f[:, 1],
+                        "ref_point": "bottom_center"})
+    with pytest.warns(T.TrajectoryWarning, match="track 7: .* outlying position"):
+        kin = T.kinematics(pos, {})
+    assert len(kin) < len(t) and np.abs(kin["v"] - 20.0).max() < 0.5
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        left = T.kinematics(pos, {"jumps": {"outlier_half_window": 0}})
+    assert np.abs(left["v"] - 20.0).max() > 2.0
