@@ -726,8 +726,11 @@ def test_kinematics_drops_a_flickering_point_before_smoothing(rng):
     pos = pd.DataFrame({"track_id": 7, "frame": np.arange(len(t)), "t": t, "class": "car",
                         "matched": True, "x_raw": f[:, 0], "y_raw": f[:, 1],
                         "ref_point": "bottom_center"})
-    with pytest.warns(T.TrajectoryWarning, match="track 7: .* outlying position"):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", T.TrajectoryWarning)
         kin = T.kinematics(pos, {})
+    said = " | ".join(str(w.message) for w in caught)
+    assert "track 7:" in said and "outlying position" in said and "position jump" in said
     assert len(kin) < len(t) and np.abs(kin["v"] - 20.0).max() < 0.5
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
