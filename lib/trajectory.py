@@ -970,6 +970,18 @@ def _remove_jumps(t: np.ndarray, xy: np.ndarray, seg: np.ndarray, jp: Mapping,
     return out, np.hypot(*jumps[np.any(jumps != 0, axis=1)].T)
 
 
+def _departure_threshold(mag: np.ndarray, ok: np.ndarray, noise: np.ndarray | None,
+                         min_m: float, k_sigma: float, motion: np.ndarray) -> np.ndarray:
+    """Eq. 2 of :func:`position_jumps` and :func:`position_outliers`: per residual, the
+    largest of ``min_m``, ``k_sigma`` times the noise (the track's residual scale
+    ``median |r| / 1.1774`` over the finite residuals ``ok``, or the residual's own ``noise``
+    when larger) and ``motion`` (m, what real acceleration could account for)."""
+    scale = np.full(len(mag), float(np.median(mag[ok])) / 1.1774)
+    if noise is not None:
+        scale = np.maximum(scale, noise)
+    return np.maximum(np.maximum(float(min_m), float(k_sigma) * scale), motion)
+
+
 def position_jumps(t: np.ndarray, xy: np.ndarray, seg: np.ndarray | None = None,
                    half_window: int = 3, k_sigma: float = 8.0, min_m: float = 1.0,
                    max_accel_ms2: float = 12.0, sigma: np.ndarray | None = None) -> np.ndarray:
@@ -1060,12 +1072,12 @@ def position_jumps(t: np.ndarray, xy: np.ndarray, seg: np.ndarray | None = None,
     ok = np.isfinite(mag)
     if ok.sum() < 3:
         return out
-    scale = np.full(n - 1, float(np.median(mag[ok])) / 1.1774)
+    noise = None
     if sigma is not None:
         sg = np.broadcast_to(np.asarray(sigma, float), (n, 2))
-        scale = np.maximum(scale, np.sqrt((sg[1:] ** 2).sum(1) + (sg[:-1] ** 2).sum(1)))
-    thr = np.maximum(np.maximum(float(min_m), float(k_sigma) * scale),
-                     float(max_accel_ms2) * dt * reach)                    # eq. 2
+        noise = np.sqrt((sg[1:] ** 2).sum(1) + (sg[:-1] ** 2).sum(1))
+    thr = _departure_threshold(mag, ok, noise, min_m, k_sigma,
+                               float(max_accel_ms2) * dt * reach)          # eq. 2
     cand = np.flatnonzero(ok & (mag > thr))
     for k in cand:
         # only a lone candidate: several within w + 1 steps of each other are a point that
@@ -1171,12 +1183,12 @@ def position_outliers(t: np.ndarray, xy: np.ndarray, seg: np.ndarray | None = No
     ok = np.isfinite(r)
     if ok.sum() < 3:
         return out
-    scale = np.full(n, float(np.median(r[ok])) / 1.1774)
+    noise = None
     if sigma is not None:
         sg = np.broadcast_to(np.asarray(sigma, float), (n, 2))
-        scale = np.maximum(scale, np.hypot(sg[:, 0], sg[:, 1]))
-    thr = np.maximum(np.maximum(float(min_m), float(k_sigma) * scale),
-                     float(max_accel_ms2) * span ** 2 / 8.0)            # eq. 2
+        noise = np.hypot(sg[:, 0], sg[:, 1])
+    thr = _departure_threshold(r, ok, noise, min_m, k_sigma,
+                               float(max_accel_ms2) * span ** 2 / 8.0)    # eq. 2
     out[ok] = r[ok] > thr[ok]
     return out
 
