@@ -306,8 +306,10 @@ def test_gnss_round_trip_without_noise(tmp_path):
 
 # -- boxes vs a MOG2 foreground mask ------------------------------------------------------
 
-def test_truth_box_matches_mog2_foreground():
+@pytest.mark.parametrize("model", ["blocks", "detailed"])
+def test_truth_box_matches_mog2_foreground(model):
     spec = {"name": "t-mog2", "seed": 2, "duration_s": 4.0, "fps": 25, "resolution": [320, 180],
+            "vehicle_model": model,
             "camera": {"height_m": 15, "distance_m": 25, "yaw_deg": 70, "focal_px": 260},
             "noise": {"sensor_sigma": 1.0},
             "vehicles": [{"lane": 0, "enter_s": 0.0, "s0_m": 60.0, "v0_kmh": 40,
@@ -340,6 +342,38 @@ def test_truth_box_matches_mog2_foreground():
         ious.append(inter / union)
     assert len(ious) > 30
     assert np.median(ious) > 0.8 and np.mean(np.array(ious) > 0.8) > 0.9
+
+
+@pytest.mark.parametrize("cls", ["car", "van", "bus"])
+def test_detailed_vehicle_is_drawn_inside_its_truth_box_with_its_parts(cls):
+    """``vehicle_model: detailed``: every pixel the vehicle paints (id buffer) lies in its truth
+    box, and the parts (body shades, glass, tyres, rims, lamps, plates) give it many more
+    colours than the two boxes of ``blocks``."""
+    def colours_and_box(model):
+        spec = {"name": "t-det", "seed": 4, "duration_s": 1.0, "fps": 25,
+                "resolution": [640, 360], "vehicle_model": model,
+                "camera": {"height_m": 8, "distance_m": 14, "yaw_deg": 50, "focal_px": 420},
+                "noise": {"sensor_sigma": 0.0},
+                "vehicles": [{"lane": 0, "enter_s": 0.0, "s0_m": 97.0, "v0_kmh": 20,
+                              "cls": cls, "color": [30, 60, 170]}]}
+        sc = build_scene(spec)
+        R = sc.renderer
+        st = sc.states(np.array([0.5]))
+        v = sc.vehicles[0]
+        states = [(v, st[v.vid]["x"][0], st[v.vid]["y"][0], st[v.vid]["heading"][0])]
+        frame = R.bg.copy()
+        geo = R._draw_shadows(frame, states)
+        R._paint(frame, R._depth_order(states), geo)
+        ys, xs = np.nonzero(R.idbuf == 1)
+        R.idbuf[:] = 0
+        (_, _, _, rows), = sc.frames(np.array([0.5]))
+        box = rows[0]
+        assert len(xs) > 500
+        assert xs.min() >= box["x1"] - 1.5 and xs.max() + 1 <= box["x2"] + 1.5  # rasterised
+        assert ys.min() >= box["y1"] - 1.5 and ys.max() + 1 <= box["y2"] + 1.5
+        return len(np.unique(frame[ys, xs], axis=0))
+
+    assert colours_and_box("detailed") >= colours_and_box("blocks") + 4
 
 
 def test_visibility_drops_behind_a_tree():

@@ -82,6 +82,12 @@ def rect(x0, x1, y0, y1, z=0.0) -> np.ndarray:
 _FACES = [(4, 5, 6, 7), (1, 2, 6, 5), (0, 3, 7, 4), (0, 1, 5, 4), (3, 2, 6, 7)]
 _FACE_NAMES = ["top", "front", "back", "right", "left"]
 
+#: Colours (BGR) of the vehicle parts that do not take the body colour.
+MATERIALS = {"glass": GLASS, "trim": (34, 34, 36), "tyre": TYRE, "rim": (150, 150, 155),
+             "plate": (225, 228, 230), "lamp_front": (215, 235, 245), "lamp_rear": (30, 30, 190)}
+#: Sky colour mixed into glass facing up (reflection), BGR.
+SKY_REFLECTION = (235, 215, 185)
+
 
 def _solid(xb, yb, z0, xt, yt, z1):
     (x0, x1), (x2, x3) = xb, xt
@@ -89,9 +95,174 @@ def _solid(xb, yb, z0, xt, yt, z1):
                      [x2, -yt, z1], [x3, -yt, z1], [x3, yt, z1], [x2, yt, z1]], float)
 
 
-def vehicle_model(cls: str, dims) -> dict:
-    """Local-frame model (x forward, y left, z up) of a vehicle: solids with face kinds,
-    wheel polygons, and all vertices."""
+def _bilinear(Q: np.ndarray, s: float, t: float) -> np.ndarray:
+    """Point ``(s, t)`` in [0, 1]^2 of the quadrilateral ``Q = (P00, P10, P11, P01)``."""
+    return (1 - t) * ((1 - s) * Q[0] + s * Q[1]) + t * ((1 - s) * Q[3] + s * Q[2])
+
+
+def _quad_decal(Q, n, s0, s1, t0, t1, kind, off=0.012):
+    """Sub-rectangle ``[s0, s1] x [t0, t1]`` of the face quad ``Q``, lifted ``off`` m along
+    its normal ``n``: a window, lamp or plate painted on the face."""
+    P = np.array([_bilinear(Q, s, t) for s, t in ((s0, t0), (s1, t0), (s1, t1), (s0, t1))])
+    return P + off * n, kind
+
+
+def _disc(cx, y, cz, r, n=12):
+    """Disc of radius ``r`` m in the vertical plane ``y`` centred at ``(cx, cz)``."""
+    a = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    return np.column_stack([cx + r * np.cos(a), np.full(n, y), cz + r * np.sin(a)])
+
+
+def _outward(P, centre):
+    nrm = np.cross(P[1] - P[0], P[2] - P[0])
+    if np.linalg.norm(nrm) < 1e-12:
+        nrm = np.cross(P[2] - P[0], P[3] - P[0])
+    nrm = nrm / np.linalg.norm(nrm)
+    return -nrm if np.dot(nrm, P.mean(0) - centre) < 0 else nrm
+
+
+def _prism(profile, w):
+    """Faces of the side profile ``profile`` (K, 2) (x, z; convex, counter-clockwise seen
+    from +y) extruded between ``y = -w`` and ``y = w``: the two sides, then one quad per
+    profile edge ``i -> i+1``, as ``(name, P (N, 3), quad (4, 3) or None)``."""
+    pr = np.asarray(profile, float)
+    k = len(pr)
+    left = np.column_stack([pr[:, 0], np.full(k, w), pr[:, 1]])
+    right = np.column_stack([pr[:, 0], np.full(k, -w), pr[:, 1]])
+    out = [("right", right, None), ("left", left, None)]
+    for i in range(k):
+        j = (i + 1) % k
+        # quad (s across from right to left, t along the edge from i to j)
+        Q = np.array([right[i], left[i], left[j], right[j]])
+        out.append((i, Q, Q))
+    return out
+
+
+def _car_like(L, W, H, zf, front_top, belt, hood_x, trunk_x, gh_bottom, gh_top, gh_w,
+              windows, wheel_x, r, rear_windows=None):
+    """Solids of a car or van: a lower body extruded from its side profile (front face, hood,
+    belt, trunk, rear face) and a glasshouse frustum on the belt."""
+    h2, w2 = L / 2, W / 2
+    # lower body profile, counter-clockwise seen from +y (x forward, z up)
+    prof = [(h2, zf), (h2 - 0.02 * L, front_top), (hood_x, belt), (trunk_x, belt),
+            (-h2 + 0.01 * L, max(front_top, belt - 0.05 * H)), (-h2, zf)]
+    # drop repeated points (a van's belt runs to its rear)
+    prof = [p for i, p in enumerate(prof) if i == 0 or np.hypot(p[0] - prof[i - 1][0],
+                                                                  p[1] - prof[i - 1][1]) > 1e-6]
+    low_c = np.array([0.0, 0.0, (zf + belt) / 2])
+    faces = []
+    edge_names = {0: "front"}
+    edge_names[len(prof) - 2] = "back"
+    for name, P, Q in _prism(prof, w2):
+        n = _outward(P, low_c)
+        decals = []
+        if name in ("right", "left"):
+            ys = w2 + 0.012 if name == "left" else -w2 - 0.012
+            decals.append((np.array([[-h2 + 0.15, ys, zf], [h2 - 0.15, ys, zf],
+                                     [h2 - 0.15, ys, zf + 0.09], [-h2 + 0.15, ys, zf + 0.09]]),
+                           "trim"))
+            for cx in wheel_x:
+                decals.append((_disc(cx, ys, r + 0.04, r + 0.04), "trim"))
+                decals.append((_disc(cx, ys * 1.002, r, r), "tyre"))
+                decals.append((_disc(cx, ys * 1.004, r, 0.58 * r), "rim"))
+            kind = "body"
+        elif edge_names.get(name) == "front":
+            decals += [_quad_decal(Q, n, 0.0, 1.0, 0.0, 0.2, "trim"),
+                       _quad_decal(Q, n, 0.04, 0.25, 0.6, 0.9, "lamp_front"),
+                       _quad_decal(Q, n, 0.75, 0.96, 0.6, 0.9, "lamp_front"),
+                       _quad_decal(Q, n, 0.31, 0.69, 0.5, 0.88, "trim"),
+                       _quad_decal(Q, n, 0.39, 0.61, 0.24, 0.42, "plate")]
+            kind = "body"
+        elif edge_names.get(name) == "back":
+            # edge from the rear top to the rear bottom: t runs downwards
+            decals += [_quad_decal(Q, n, 0.0, 1.0, 0.8, 1.0, "trim"),
+                       _quad_decal(Q, n, 0.03, 0.25, 0.1, 0.4, "lamp_rear"),
+                       _quad_decal(Q, n, 0.75, 0.97, 0.1, 0.4, "lamp_rear"),
+                       _quad_decal(Q, n, 0.39, 0.61, 0.42, 0.66, "plate")]
+            kind = "body"
+        elif name == len(prof) - 1:
+            kind = "under"
+        else:
+            kind = "body"
+        faces.append({"P": P, "n": n, "c": P.mean(0), "kind": kind, "decals": decals})
+    n_low = len(faces)
+    # glasshouse: a frustum on the belt
+    gh = _solid(gh_bottom, gh_w[0], belt, gh_top, gh_w[1], H)
+    gc = gh.mean(0)
+    for fi, name in zip(_FACES, _FACE_NAMES):
+        P = gh[list(fi)]
+        n = _outward(P, gc)
+        decals = []
+        if name == "front":        # P = (1, 2, 6, 5): bottom right, bottom left, top left, top right
+            Q = np.array([P[0], P[1], P[2], P[3]])
+            decals.append(_quad_decal(Q, n, 0.05, 0.95, 0.06, 0.92, "glass"))
+        elif name == "back" and rear_windows:       # P = (0, 3, 7, 4)
+            Q = np.array([P[0], P[1], P[2], P[3]])
+            for s0, s1, t0, t1 in rear_windows:
+                decals.append(_quad_decal(Q, n, s0, s1, t0, t1, "glass"))
+        elif name in ("right", "left"):
+            # right (0, 1, 5, 4) and left (3, 2, 6, 7): bottom back, bottom front, top front,
+            # top back -> s from the back to the front, t up
+            Q = np.array([P[0], P[1], P[2], P[3]])
+            for s0, s1 in windows:
+                decals.append(_quad_decal(Q, n, s0, s1, 0.08, 0.9, "glass"))
+        faces.append({"P": P, "n": n, "c": P.mean(0), "kind": "roof" if name == "top" else
+                      "body", "decals": decals})
+    verts = [f["P"] for f in faces] + [d[0] for f in faces for d in f["decals"]]
+    return faces, n_low, np.vstack(verts), np.vstack([f["P"] for f in faces])
+
+
+def detailed_model(cls: str, dims) -> dict:
+    """Local-frame model (x forward, y left, z up, m) of a vehicle (``scene``
+    ``vehicle_model: detailed``).
+
+    A lower body extruded from a side profile (front face with lamps, grille and plate; hood;
+    belt; trunk; rear face with lamps and plate; sides with wheel arches, tyres, rims and a
+    dark sill) under a glasshouse frustum (windscreen, side windows between pillars, rear
+    window, roof): the parts a detector trained on photographs keys on. Faces are convex
+    polygons with an outward normal and a material ``kind``; ``decals`` are polygons painted
+    on a face, 12 mm proud of it, drawn right after it.
+
+    Returns
+    -------
+    dict
+        ``faces`` (list of ``{P (N, 3), n, c, kind, decals: [(P, kind)]}``; the first
+        ``n_low`` are the lower body), ``verts`` (every vertex, for the truth box),
+        ``hull_pts`` (the solids' vertices, for the cast shadow), ``dims``.
+    """
+    L, W, H = dims
+    h2 = L / 2
+    if cls == "car":
+        faces, n_low, verts, hull = _car_like(
+            L, W, H, zf=0.30, front_top=0.50 * H, belt=0.65 * H, hood_x=0.22 * L,
+            trunk_x=-0.35 * L, gh_bottom=(-0.34 * L, 0.21 * L), gh_top=(-0.24 * L, 0.0),
+            gh_w=(0.46 * W, 0.38 * W), windows=[(0.06, 0.47), (0.52, 0.93)],
+            wheel_x=(-0.31 * L, 0.31 * L), r=0.32,
+            rear_windows=[(0.05, 0.95, 0.08, 0.92)])
+    elif cls == "van":
+        faces, n_low, verts, hull = _car_like(
+            L, W, H, zf=0.32, front_top=0.42 * H, belt=0.50 * H, hood_x=h2 - 0.14 * L,
+            trunk_x=-h2, gh_bottom=(-h2, h2 - 0.15 * L), gh_top=(-h2, h2 - 0.30 * L),
+            gh_w=(0.49 * W, 0.47 * W), windows=[(0.80, 0.97)],
+            wheel_x=(-0.31 * L, 0.33 * L), r=0.34,
+            rear_windows=[(0.07, 0.47, 0.35, 0.85), (0.53, 0.93, 0.35, 0.85)])
+    else:
+        n_win = max(2, int(round(L / 1.3)))
+        edges = np.linspace(0.02, 0.86, n_win + 1)
+        wins = [(a + 0.006, b - 0.006) for a, b in zip(edges[:-1], edges[1:])] + [(0.90, 0.985)]
+        faces, n_low, verts, hull = _car_like(
+            L, W, H, zf=0.35, front_top=0.40 * H, belt=0.40 * H, hood_x=h2 - 0.01 * L,
+            trunk_x=-h2 + 0.01 * L, gh_bottom=(-h2, h2), gh_top=(-h2 + 0.02, h2 - 0.04),
+            gh_w=(0.5 * W, 0.49 * W), windows=wins,
+            wheel_x=(-h2 + 3.0, h2 - 2.6), r=0.5,
+            rear_windows=[(0.1, 0.9, 0.45, 0.9)])
+    return {"faces": faces, "n_low": n_low, "verts": verts, "dims": dims, "hull_pts": hull}
+
+
+def block_model(cls: str, dims) -> dict:
+    """Local-frame model (x forward, y left, z up, m) of a vehicle as two boxes (``scene``
+    ``vehicle_model: blocks``): solids with face kinds, wheel and lamp polygons, and all
+    vertices."""
     L, W, H = dims
     h2, w2 = L / 2, W / 2
     if cls == "car":
@@ -152,7 +323,13 @@ def vehicle_model(cls: str, dims) -> dict:
             "hull_pts": np.vstack([s[0] for s in solids])}
 
 
-def _shade(color, n_world, kind) -> tuple:
+def vehicle_model(cls: str, dims, style: str) -> dict:
+    """Local-frame model of a vehicle in the scene's ``vehicle_model`` style: ``blocks``
+    (:func:`block_model`) or ``detailed`` (:func:`detailed_model`)."""
+    return detailed_model(cls, dims) if style == "detailed" else block_model(cls, dims)
+
+
+def _shade_block(color, n_world, kind) -> tuple:
     lam = max(0.0, float(np.dot(n_world, SUN)))
     if kind == "glass":
         base = np.array(GLASS, float)
@@ -163,6 +340,27 @@ def _shade(color, n_world, kind) -> tuple:
     else:
         base = np.array(color, float)
         k = 0.38 + 0.62 * lam
+    return tuple(int(c) for c in np.clip(base * k, 0, 255))
+
+
+def _shade(color, n_world, kind) -> tuple:
+    """Colour (BGR) of a face of material ``kind`` with world normal ``n_world``: Lambert
+    under the sun plus sky light on faces turned up; glass mirrors the sky."""
+    lam = max(0.0, float(np.dot(n_world, SUN)))
+    sky = max(0.0, float(n_world[2]))
+    if kind == "glass":
+        m = 0.45 * sky
+        base = (1 - m) * np.array(GLASS, float) + m * np.array(SKY_REFLECTION, float)
+        k = 0.7 + 0.3 * lam
+    elif kind in ("body", "roof"):
+        base = np.array(color, float)
+        k = 0.34 + 0.2 * sky + 0.5 * lam
+    elif kind.startswith("lamp"):
+        base = np.array(MATERIALS[kind], float)
+        k = 0.85 + 0.15 * lam
+    else:
+        base = np.array(MATERIALS.get(kind, MATERIALS["trim"]), float)
+        k = 0.45 + 0.55 * lam
     return tuple(int(c) for c in np.clip(base * k, 0, 255))
 
 
@@ -187,6 +385,7 @@ class Renderer:
         self.w, self.h = camera.image_size
         self.C = camera.center
         self._models: dict = {}
+        self.style = spec["vehicle_model"]
         seed = spec["seed"]
         self.trees = self._tree_geometry(spec["occluders"])
         self.bg = self._background(np.random.default_rng([seed, 3]))
@@ -380,7 +579,7 @@ class Renderer:
     def model(self, veh: Vehicle) -> dict:
         key = (veh.cls, veh.dims)
         if key not in self._models:
-            self._models[key] = vehicle_model(veh.cls, veh.dims)
+            self._models[key] = vehicle_model(veh.cls, veh.dims, self.style)
         return self._models[key]
 
     def _vehicle_geometry(self, veh: Vehicle, x, y, hd):
@@ -409,25 +608,42 @@ class Renderer:
                     return None
             return cam.camera_to_pixels(Xc)
 
-        faces = mdl["faces"]
-        n_body = 5
-        for k, f in enumerate(faces):
-            if k == n_body:  # wheels and lamps after the lower body, before the cabin
-                for side, Pw in mdl["wheels"]:
-                    if side * Cl[1] > veh.dims[1] / 2:
-                        uv = to_img(Pw)
-                        if uv is not None:
-                            polys.append((uv, TYRE))
-                for sx, col, Pl in mdl["lamps"]:
-                    if sx * Cl[0] > veh.dims[0] / 2:
-                        uv = to_img(Pl)
-                        if uv is not None:
-                            polys.append((uv, col))
-            if np.dot(f["n"], Cl - f["c"]) <= 0:
-                continue
-            uv = to_img(f["P"])
-            if uv is not None:
-                polys.append((uv, _shade(veh.color, Rz @ f["n"], f["kind"])))
+        if "decals" not in mdl["faces"][0]:
+            faces = mdl["faces"]
+            n_body = 5
+            for k, f in enumerate(faces):
+                if k == n_body:  # wheels and lamps after the lower body, before the cabin
+                    for side, Pw in mdl["wheels"]:
+                        if side * Cl[1] > veh.dims[1] / 2:
+                            uv = to_img(Pw)
+                            if uv is not None:
+                                polys.append((uv, TYRE))
+                    for sx, col, Pl in mdl["lamps"]:
+                        if sx * Cl[0] > veh.dims[0] / 2:
+                            uv = to_img(Pl)
+                            if uv is not None:
+                                polys.append((uv, col))
+                if np.dot(f["n"], Cl - f["c"]) <= 0:
+                    continue
+                uv = to_img(f["P"])
+                if uv is not None:
+                    polys.append((uv, _shade_block(veh.color, Rz @ f["n"], f["kind"])))
+        else:
+            # lower body, then glasshouse (two convex solids, the second on top of the first, so
+            # back-face culling and this order paint a view from above correctly); each visible
+            # face is followed by its decals
+            for f in mdl["faces"]:
+                if np.dot(f["n"], Cl - f["c"]) <= 0:
+                    continue
+                uv = to_img(f["P"])
+                if uv is None:
+                    continue
+                nw = Rz @ f["n"]
+                polys.append((uv, _shade(veh.color, nw, f["kind"])))
+                for P, kind in f["decals"]:
+                    uv = to_img(P)
+                    if uv is not None:
+                        polys.append((uv, _shade(veh.color, nw, kind)))
         Xc = mdl["verts"] @ Rc.T + tc
         ok = Xc[:, 2] >= NEAR
         # shadow: hull vertices projected along the sun onto the ground

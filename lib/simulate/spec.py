@@ -128,6 +128,17 @@ SCENE_SCHEMA: dict = {
                                 "normalised coordinates)", minimum=-1, maximum=1),
             },
         },
+        "vehicle_model": {
+            "enum": ["blocks", "detailed"], "default": "blocks",
+            "description": "how vehicles are drawn: blocks = two shaded boxes with wheels and "
+                           "lamps (what MOG2 sees is the silhouette; every validated figure so "
+                           "far); detailed = a side-profile body with hood and trunk, a "
+                           "glasshouse with windscreen, side windows between pillars and rear "
+                           "window, lamps, grille, plates, wheel arches, tyres and rims. A "
+                           "COCO CNN finds detailed vehicles far more often in a real scene "
+                           "(YOLOX-Nano recall 0.38 -> 0.63 composited on a real frame), but "
+                           "on the rendered background neither is found: a plain background "
+                           "suppresses it"},
         "noise": {
             "type": "object", "additionalProperties": False, "default": {},
             "description": "noise of the rendered image, clicks and GNSS",
