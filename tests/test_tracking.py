@@ -553,3 +553,52 @@ def test_template_found_box_takes_its_crops_feature_without_a_second_embedding(e
                 np.testing.assert_array_equal(t.features[-1], tr._tmpl[str(t.track_id)][2])
                 n_found += 1
     assert n_found > 20           # the template placed a car in most merged frames
+
+
+def _two_passing_cars(n=50, w=640, h=360):
+    """Frames and boxes (px, 25 fps) of two cars driving towards each other on neighbouring
+    lanes of a grey road: far apart, then their boxes overlap as they pass, then apart."""
+    rng = np.random.default_rng(5)
+    imgs, dets = [], []
+    for k in range(n):
+        img = np.full((h, w, 3), 110, np.uint8)
+        img += rng.integers(0, 6, img.shape, dtype=np.uint8)
+        a = [20 + 10 * k, 80, 100 + 10 * k, 130]
+        b = [540 - 10 * k, 95, 620 - 10 * k, 145]
+        for (x1, y1, x2, y2), col in ((a, (30, 30, 200)), (b, (200, 120, 30))):
+            x1, x2 = max(x1, 0), min(x2, w)
+            img[y1:y2, x1:x2] = col
+            img[y1 + 8:y1 + 20, x1 + 10:max(x2 - 10, x1 + 10)] = 40       # a window
+        imgs.append(img)
+        dets.append(np.array([a, b], float))
+    return imgs, dets
+
+
+def test_appearance_reuse_keeps_the_tracks_and_embeds_far_fewer_crops(embedder):
+    """``appearance_refresh_s``: a detection that is the only candidate of the only track near
+    it takes that track's last feature. The tracks are those of embedding every detection,
+    every track's gallery takes a fresh sample at least every ``appearance_refresh_s``, and
+    while the two cars overlap (IoU above the IoU stage's 0.3) both are embedded."""
+    imgs, dets = _two_passing_cars()
+    out, calls = {}, {}
+    for refresh in (0.0, 0.2):
+        n = []
+
+        def counting(image, boxes, n=n):
+            n.append(len(boxes))
+            return embedder(image, boxes)
+
+        prm = params.deep_merge(TRK, {"deepsort": {"appearance_refresh_s": refresh}})
+        tr = tracking.DeepSortTracker(prm, 0.04, counting)
+        for k, (img, d) in enumerate(zip(imgs, dets)):
+            tr.update(k, k * 0.04, d, np.ones(len(d)), np.array(["vehicle"] * 2, object), img)
+            if refresh and tracking.box_iou(d[:1], d[1:])[0, 0] > 0.35:   # rivals at 0.3
+                assert not tr._borrowed.any()
+            for key, (t_emb, _) in tr._feat.items():
+                assert k * 0.04 - t_emb < max(refresh, 0.04) + 1e-9
+        out[refresh], calls[refresh] = tr.result(), sum(n)
+    cols = ["frame", "track_id", "x1", "y1", "x2", "y2", "matched"]
+    pd.testing.assert_frame_equal(out[0.0][cols].reset_index(drop=True),
+                                  out[0.2][cols].reset_index(drop=True))
+    assert out[0.2].track_id.nunique() == 2
+    assert calls[0.0] == 100 and calls[0.2] < 0.5 * calls[0.0]
