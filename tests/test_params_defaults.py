@@ -24,7 +24,7 @@ from jsonschema import Draft202012Validator
 
 import lib
 from lib import calibration, detection, events, gnss, params, paths, smoothing, stats, tracking
-from lib import trajectory, validation
+from lib import timing, trajectory, validation
 
 LIB = Path(lib.__file__).resolve().parent
 SECTIONS = params.available_sections()
@@ -40,6 +40,7 @@ LOADERS = {
     "report": lambda sec: params.validate({"crossing": "x", "report": sec})["report"],
     "stats": lambda sec: params.section_params("stats", sec),
     "sweep": lambda sec: validation.section(sec, "sweep"),
+    "timing": timing.section,
     "tracking": lambda sec: tracking.Tracker(sec, 0.04).params,
     "trajectory": trajectory.section,
     "validation": validation.section,

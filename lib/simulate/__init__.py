@@ -13,6 +13,8 @@ folder beside it, then renamed; an existing folder is refused unless ``--force``
     videos/cam1.timestamps.csv    frame,t  (frame = index of the decoded frame in the file)
     truth/cam1.csv                frame,t,vehicle_id,cls,x,y,antenna_x,antenna_y,heading,s,v,a,
                                   x1,y1,x2,y2,visibility,phase
+    truth/cam1.timing.csv         frame,slot,t_slot,t_capture,t_written,jitter_s,missing_before,
+                                  duplicate  (frame-timing truth, :func:`timing_truth`)
     calibration/points.csv        point_id,u,v,x,y,lat,lon,h  (u,v with click noise)
     gnss/<vehicle_id>.nmea        20 Hz GGA + RMC of the roof antenna (vehicles with gnss: true)
     scene.yaml                    filled spec + true camera {K, R, t, dist, image_size} + markers
@@ -57,7 +59,8 @@ from .spec import SCENE_SCHEMA, SpecError, load_spec, validate_spec
 
 __all__ = ["SpecError", "SCENE_SCHEMA", "Scene", "build_scene", "load_spec", "validate_spec",
            "simulate", "frame_times", "PinholeCamera", "kinematics", "TRUTH_COLUMNS", "CLIP",
-           "VideoWriter", "params_for", "gnss_section"]
+           "VideoWriter", "params_for", "gnss_section", "timing_truth",
+           "TIMING_TRUTH_COLUMNS"]
 
 CLIP = "cam1"
 TRUTH_COLUMNS = ["frame", "t", "vehicle_id", "cls", "x", "y", "antenna_x", "antenna_y",
@@ -85,6 +88,61 @@ def frame_times(spec: dict) -> tuple[np.ndarray, np.ndarray]:
         keep = np.random.default_rng([spec["seed"], 2]).random(n) >= p
         keep[0] = True
     return t, keep
+
+
+TIMING_TRUTH_COLUMNS = ["frame", "slot", "t_slot", "t_capture", "t_written", "jitter_s",
+                        "missing_before", "duplicate"]
+
+
+def timing_truth(spec: dict) -> pd.DataFrame:
+    """Frame-timing truth of the clip (``truth/<clip>.timing.csv``), one row per frame in the
+    file.
+
+    Columns: ``frame`` (index in the file), ``slot`` (index k of the nominal frame slot,
+    ``t_slot = k / fps``, s), ``t_capture`` (true capture time of the image the frame shows, s:
+    ``t_slot``, or for a repeated frame the capture time of the image it repeats),
+    ``t_written`` (time written to the PTS and ``videos/<clip>.timestamps.csv``, s:
+    ``t_slot`` + jitter, rounded to the 1/90000 s time base when jittered), ``jitter_s``
+    (``t_written - t_slot``), ``missing_before`` (slots dropped between the previous frame
+    and this one, ``scene.frame_drop_prob``), ``duplicate`` (the image repeats the previous
+    frame's, ``scene.frame_dup_prob``: the capture stalled while the clock ran on).
+
+    Dropped slots come from :func:`frame_times`; repeats from ``default_rng([seed, 10])``,
+    jitter from ``default_rng([seed, 11])`` (frame 0 neither repeats nor is jittered, so t is
+    measured from it). With both options 0 the written times are the slot times exactly.
+
+    Raises
+    ------
+    SpecError
+        The jitter makes the written times non-increasing (``timestamp_jitter_s`` too large for
+        the frame interval).
+    """
+    t_all, keep = frame_times(spec)
+    slot = np.flatnonzero(keep)
+    t = t_all[keep]
+    n = len(t)
+    dup = np.zeros(n, bool)
+    p = spec["frame_dup_prob"]
+    if p > 0:
+        dup = np.random.default_rng([spec["seed"], 10]).random(n) < p
+        dup[0] = False
+    src = np.where(dup, 0, np.arange(n))
+    src = np.maximum.accumulate(src)             # index of the frame whose image is shown
+    written = t.copy()
+    sig = spec["timestamp_jitter_s"]
+    if sig > 0:
+        jit = np.random.default_rng([spec["seed"], 11]).normal(0.0, sig, n)
+        jit[0] = 0.0
+        written = np.round((t + jit) * 90000) / 90000
+        if np.any(np.diff(written) <= 0):
+            raise SpecError(f"scene.timestamp_jitter_s: {sig} s makes the written frame times "
+                            f"non-increasing (frame interval {1 / spec['fps']:.4g} s); use a "
+                            "smaller jitter")
+    missing = np.diff(slot, prepend=slot[0] - 1) - 1
+    return pd.DataFrame({"frame": np.arange(n), "slot": slot, "t_slot": t,
+                         "t_capture": t[src], "t_written": written,
+                         "jitter_s": written - t, "missing_before": missing,
+                         "duplicate": dup})
 
 
 class Scene:
@@ -418,14 +476,20 @@ def _write_raw(sc: Scene, d: Path, verbose: bool = False) -> None:
     for sub in ("videos", "truth", "calibration", "gnss"):
         (d / sub).mkdir(parents=True, exist_ok=True)
     t_all, keep = frame_times(spec)
-    t = t_all[keep]
+    timing = timing_truth(spec)
+    t = timing["t_written"].to_numpy()
+    dup = timing["duplicate"].to_numpy()
     vw = VideoWriter(d / "videos" / f"{CLIP}.mp4", spec["resolution"], spec["fps"],
                      spec["noise"]["crf"])
     rows: list[dict] = []
     t0 = time.perf_counter()
+    prev = None
     try:
-        for k, tk, img, fr in sc.frames(t):
-            vw.write(img, tk)
+        for k, tk, img, fr in sc.frames(timing["t_capture"].to_numpy()):
+            if dup[k]:
+                img = prev                       # the capture stalled: the same image again
+            prev = img
+            vw.write(img, t[k])
             for r in fr:
                 r["frame"] = k
             rows.extend(fr)
@@ -438,6 +502,7 @@ def _write_raw(sc: Scene, d: Path, verbose: bool = False) -> None:
     truth = pd.DataFrame(rows, columns=TRUTH_COLUMNS)
     truth = truth.astype({"frame": "int64"})
     truth.to_csv(d / "truth" / f"{CLIP}.csv", index=False)
+    timing.to_csv(d / "truth" / f"{CLIP}.timing.csv", index=False)
     sc.points_table().to_csv(d / "calibration" / "points.csv", index=False)
     grng = np.random.default_rng([spec["seed"], 7])
     for v in sc.vehicles:

@@ -102,6 +102,14 @@ SCENE_SCHEMA: dict = {
                     exclusiveMinimum=0, maximum=240),
         "frame_drop_prob": _num(0.0, "probability that a frame is missing from the file "
                                      "(timestamps keep the true times)", minimum=0, maximum=0.9),
+        "frame_dup_prob": _num(0.0, "probability that a frame repeats the previous frame's "
+                                    "image (the capture stalled) while its timestamp still "
+                                    "advances; frame 0 never repeats; truth/<clip>.timing.csv "
+                                    "lists them", minimum=0, maximum=0.9),
+        "timestamp_jitter_s": _num(0.0, "sd of Gaussian jitter added to the written frame times "
+                                        "(PTS and videos/<clip>.timestamps.csv; frame 0 keeps "
+                                        "t = 0), s; truth keeps the true capture times",
+                                   minimum=0, maximum=0.1),
         "resolution": {"type": "array", "items": {"type": "integer", "minimum": 16,
                                                   "maximum": 8192},
                        "minItems": 2, "maxItems": 2, "default": [1920, 1080],

@@ -1,0 +1,401 @@
+"""Frame-timing evidence of one clip: what the container declares, what the timestamps
+measure, which frames are missing or repeated, and how uncertain each frame's time is.
+
+Frame timing is the largest error source of a speed measured from video: a dropped frame
+doubles one interval, a repeated (stalled) image shows the past at a later timestamp, a
+variable frame rate or a jittery encoder clock puts every frame off its grid. The workbench
+takes each frame's time from its true presentation timestamp (:mod:`lib.video`); this module
+reports how trustworthy those times are.
+
+:func:`analyse` returns a :class:`TimingSummary` and a per-frame DataFrame
+(:data:`FRAME_COLUMNS`). The equations (times ``t_k`` of decoded frames ``k = 0 .. N-1`` in
+seconds, ``tb`` the stream time base in seconds):
+
+(1) interval                ``dt_k = t_k - t_(k-1)``
+(2) nominal interval        ``T0 = median(dt_k > 0)``; ``n_k = round(dt_k / T0)``; over the
+                            inliers ``|dt_k - n_k T0| <= inlier_ratio T0, n_k >= 1``:
+                            ``T = sum(dt_k) / sum(n_k)`` (the mean interval per frame slot,
+                            unbiased by drops); measured rate ``1 / T``
+(3) dropped frames          ``dt_k >= drop_ratio T``: ``m_k = max(round(dt_k / T) - 1, 1)``
+                            frames are missing before frame ``k``
+(4) PTS duplicate           ``dt_k < pts_duplicate_ratio T`` (a repeated or near-repeated
+                            timestamp)
+(5) interval residual       ``r_k = dt_k - n_k T``, ``n_k = max(round(dt_k / T), 1)``;
+                            spread ``s_r = sd(r_k)`` over the inliers
+(6) timestamp resolution    ``q = g tb`` with ``g = gcd(pts_k - pts_0)`` (in ticks) when
+                            ``g tb < T / 2`` (e.g. millisecond-rounded times remuxed into a
+                            1/90000 time base: ``q = 1 ms``), else ``q = tb``
+(7) jitter and VFR          per-timestamp jitter ``sigma_j = s_r / sqrt(2)`` (an interval is
+                            the difference of two independently jittered times); the rate is
+                            variable when ``s_r > vfr_factor q / sqrt(6)`` (the spread that
+                            rounding to ``q`` alone gives, two uniform errors of sd
+                            ``q / sqrt(12)``)
+(8) timestamp sigma         ``sigma_t = max(sigma_j, q / sqrt(12))`` for every frame; a
+                            repeated image (or PTS duplicate) ``m`` frames into a run of
+                            repeats shows a capture ``m`` intervals older than its time:
+                            ``sigma_t,k = sqrt(sigma_t^2 + (m T)^2)``
+(9) image difference        ``d_k = mean |G_k - G_(k-1)|`` of the grey frames downscaled to
+                            ``duplicates.width_px`` (grey levels); local level
+                            ``D_k = min(median(d_(k-W) .. d_(k-1)), median(d_(k+1) .. d_(k+W)))``
+                            (``W = half_window``; the smaller side, so that a frame just
+                            before motion starts or after it ends is compared with the
+                            quiet side); clip level
+                            ``D = median(d_k)``
+(10) repeated image         ``static_k: D_k < ratio D`` (nothing changes around frame ``k``:
+                            a repeat cannot be told from a still scene); duplicate
+                            ``d_k < ratio D_k`` and not ``static_k``
+
+Every threshold is a key of the ``timing`` params section (``lib/schemas/timing.json``, its
+defaults are the only ones). The thresholds of the image test are relative to the clip's own
+frame-difference level (its noise and motion), not constants of one file.
+
+Bad input raises :class:`lib.video.VideoError` naming the file.
+"""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import asdict, dataclass
+from fractions import Fraction
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import pandas as pd
+
+from . import params as _params
+from . import video
+from .video import VideoError
+
+__all__ = ["TimingSummary", "FRAME_COLUMNS", "section", "analyse", "container_facts",
+           "interval_analysis", "image_differences", "duplicate_flags", "timestamp_sigma"]
+
+#: Columns of the per-frame findings of :func:`analyse`.
+FRAME_COLUMNS = ["frame", "t", "dt_s", "slots", "residual_s", "missing_before",
+                 "pts_duplicate", "diff", "diff_ref", "static", "image_duplicate", "repeat_run",
+                 "sigma_t_s"]
+
+
+def section(sec: Mapping[str, Any] | None) -> dict:
+    """The ``timing`` params section with the schema defaults filled in."""
+    return _params.section_params("timing", sec)
+
+
+@dataclass(frozen=True)
+class TimingSummary:
+    """Timing facts and findings of one clip (times in s, rates in frames/s).
+
+    ``declared_*`` come from the container header (PyAV ``stream.average_rate``,
+    ``guessed_rate``, ``base_rate``; ``None`` where absent), ``measured_fps`` from the
+    timestamps (eq. 2). ``sigma_t_s`` is the timestamp uncertainty of an ordinary frame
+    (eq. 8), ``sigma_t_max_s`` the largest of any frame.
+    """
+
+    path: str
+    time_source: str                 #: "timestamps.csv" or "pts"
+    container_format: str
+    codec: str
+    width: int                       #: px
+    height: int                      #: px
+    container_duration_s: float | None
+    stream_duration_s: float | None
+    time_base: str                   #: e.g. "1/90000"
+    time_base_s: float
+    declared_average_fps: float | None
+    declared_guessed_fps: float | None
+    declared_base_fps: float | None
+    declared_frames: int | None      #: frame count in the header (None when not stored)
+    n_frames: int                    #: frames with a timestamp
+    span_s: float                    #: last minus first frame time
+    nominal_interval_s: float        #: T (eq. 2)
+    measured_fps: float              #: 1 / T
+    mean_fps: float                  #: (n_frames - 1) / span_s (drops lower it)
+    rate_mismatch: float | None      #: declared_average_fps * T - 1
+    n_drop_gaps: int                 #: intervals with dropped frames (eq. 3)
+    n_missing: int                   #: frames missing in them
+    n_pts_duplicates: int            #: eq. 4
+    n_image_duplicates: int          #: eq. 10
+    n_static: int                    #: frames in still stretches (not tested for repeats)
+    timestamp_resolution_s: float    #: q (eq. 6)
+    interval_sd_s: float             #: s_r (eq. 5)
+    quantisation_interval_sd_s: float  #: q / sqrt(6)
+    jitter_sd_s: float               #: sigma_j (eq. 7)
+    vfr: bool                        #: eq. 7
+    sigma_t_s: float                 #: eq. 8, ordinary frame
+    sigma_t_max_s: float             #: eq. 8, largest
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _rate(x) -> float | None:
+    try:
+        return float(x) if x else None
+    except (TypeError, ZeroDivisionError):
+        return None
+
+
+def container_facts(path: str | os.PathLike) -> dict:
+    """Header facts of a clip's first video stream (no decoding).
+
+    Returns
+    -------
+    dict
+        ``container_format, codec, width, height, container_duration_s, stream_duration_s,
+        time_base, time_base_s, declared_average_fps, declared_guessed_fps,
+        declared_base_fps, declared_frames`` (rates in frames/s, durations in s; ``None``
+        where the header has none).
+    """
+    path = Path(path)
+    c = video._open(path)
+    try:
+        s = c.streams.video[0]
+        tb = s.time_base or Fraction(0)
+        dur = c.duration
+        sdur = s.duration
+        return {
+            "container_format": str(c.format.name), "codec": str(s.codec_context.name),
+            "width": int(s.codec_context.width), "height": int(s.codec_context.height),
+            "container_duration_s": float(dur) / 1e6 if dur else None,   # AV_TIME_BASE = 1 us
+            "stream_duration_s": float(sdur * tb) if sdur and tb else None,
+            "time_base": f"{tb.numerator}/{tb.denominator}" if tb else "0/1",
+            "time_base_s": float(tb),
+            "declared_average_fps": _rate(s.average_rate),
+            "declared_guessed_fps": _rate(getattr(s, "guessed_rate", None)),
+            "declared_base_fps": _rate(getattr(s, "base_rate", None)),
+            "declared_frames": int(s.frames) if s.frames else None,
+        }
+    finally:
+        c.close()
+
+
+def _resolution(ticks: np.ndarray, tb: float, T: float) -> float:
+    """Timestamp resolution q (eq. 6) from integer ticks of time base ``tb`` (s)."""
+    rel = np.abs(ticks - ticks[0])
+    g = int(np.gcd.reduce(rel[1:])) if len(rel) > 1 else 0
+    if g > 0 and g * tb < T / 2:
+        return g * tb
+    return tb
+
+
+def interval_analysis(t: np.ndarray, resolution_s: float, P: Mapping[str, Any] | None = None
+                      ) -> dict:
+    """Intervals, drops, PTS duplicates, jitter and VFR of frame times (eq. 1-7).
+
+    Parameters
+    ----------
+    t : ndarray, shape (N,)
+        Frame times, s, non-decreasing (N >= 3).
+    resolution_s : float
+        Timestamp resolution q, s (eq. 6).
+    P : mapping, optional
+        The ``timing`` params section (defaults filled here).
+
+    Returns
+    -------
+    dict
+        ``dt`` (N, NaN for frame 0), ``slots`` (n_k, 0 for frame 0 and PTS duplicates),
+        ``residual`` (r_k, NaN outside the inliers), ``missing`` (m_k), ``pts_dup`` (bool),
+        ``T``, ``interval_sd`` (s_r), ``jitter_sd`` (sigma_j), ``vfr`` (bool),
+        ``quant_interval_sd`` (q / sqrt 6).
+    """
+    P = section(P)
+    t = np.asarray(t, dtype=float)
+    if len(t) < 3:
+        raise ValueError(f"need at least 3 frames to analyse frame timing, got {len(t)}")
+    d = np.diff(t)
+    if np.any(d < 0):
+        raise ValueError("frame times must be non-decreasing")
+    pos = d[d > 0]
+    if len(pos) == 0:
+        raise ValueError("all frame times are equal: no frame interval")
+    T0 = float(np.median(pos))
+    rho = P["inlier_ratio"]
+    n0 = np.rint(d / T0)
+    inl = (n0 >= 1) & (np.abs(d - n0 * T0) <= rho * T0)
+    T = float(d[inl].sum() / n0[inl].sum()) if inl.any() else T0            # eq. 2
+    pts_dup = d < P["pts_duplicate_ratio"] * T                                # eq. 4
+    n = np.maximum(np.rint(d / T), 1.0)
+    gap = d >= P["drop_ratio"] * T
+    missing = np.where(gap, np.maximum(n - 1, 1), 0).astype(np.int64)         # eq. 3
+    r = d - n * T                                                             # eq. 5
+    inl = ~pts_dup & (np.abs(r) <= rho * T)
+    s_r = float(np.std(r[inl], ddof=1)) if inl.sum() >= 2 else 0.0
+    q_sd = resolution_s / math.sqrt(6.0)
+    vfr = bool(s_r > P["vfr_factor"] * q_sd)                                  # eq. 7
+    pad = lambda a, v: np.concatenate([[v], a])                              # noqa: E731
+    return {"dt": pad(d, np.nan), "slots": pad(np.where(pts_dup, 0, n), 0).astype(np.int64),
+            "residual": pad(np.where(inl, r, np.nan), np.nan), "missing": pad(missing, 0),
+            "pts_dup": pad(pts_dup, False), "T": T, "interval_sd": s_r,
+            "jitter_sd": s_r / math.sqrt(2.0), "vfr": vfr, "quant_interval_sd": q_sd}
+
+
+def image_differences(path: str | os.PathLike, width_px: int,
+                      timestamps: bool | str | os.PathLike = True) -> np.ndarray:
+    """Mean absolute grey-level difference of each frame and its predecessor (eq. 9).
+
+    Frames are decoded as grey and downscaled by the decoder to ``width_px`` (aspect kept).
+
+    Returns
+    -------
+    ndarray, shape (N,), float64
+        ``d_k`` in 8-bit grey levels; ``d_0 = NaN``.
+    """
+    out = [np.nan]
+    prev = None
+    for fr in video.iter_frames(path, timestamps, width=width_px, fmt="gray"):
+        g = fr.image.astype(np.int16)
+        if prev is not None:
+            out.append(float(np.mean(np.abs(g - prev))))
+        prev = g
+    return np.asarray(out, dtype=float)
+
+
+def duplicate_flags(d: np.ndarray, ratio: float, half_window: int
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Repeated images from frame differences (eq. 9, 10).
+
+    Parameters
+    ----------
+    d : ndarray, shape (N,)
+        ``d_k`` (grey levels; ``d_0`` NaN).
+    ratio : float
+        ``duplicates.ratio``.
+    half_window : int
+        ``duplicates.half_window``, frames.
+
+    Returns
+    -------
+    dup, static : ndarray of bool, shape (N,)
+        Repeated image; still stretch (not tested).
+    ref : ndarray, shape (N,)
+        Local level ``D_k`` (grey levels; NaN for frame 0).
+    """
+    d = np.asarray(d, dtype=float)
+    N = len(d)
+    ref = np.full(N, np.nan)
+    for k in range(1, N):
+        past = d[max(1, k - half_window):k]
+        future = d[k + 1:k + half_window + 1]
+        sides = [np.median(w) for w in (past, future) if len(w)]
+        if sides:
+            ref[k] = min(sides)
+    valid = np.isfinite(d)
+    D = float(np.median(d[valid])) if valid.any() else 0.0
+    with np.errstate(invalid="ignore"):
+        static = valid & (ref < ratio * D) | (valid & (D <= 0))
+        dup = valid & ~static & (d < ratio * ref)
+    return dup, static, ref
+
+
+def timestamp_sigma(repeat: np.ndarray, T: float, jitter_sd: float, resolution_s: float
+                    ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Per-frame timestamp uncertainty (eq. 8).
+
+    Parameters
+    ----------
+    repeat : ndarray of bool, shape (N,)
+        Frames whose time does not date their image (repeated image or PTS duplicate).
+    T, jitter_sd, resolution_s : float
+        Nominal interval, jitter sd and timestamp resolution, s.
+
+    Returns
+    -------
+    sigma : ndarray, shape (N,)
+        ``sigma_t,k``, s.
+    run : ndarray of int, shape (N,)
+        ``m``: position of the frame in its run of repeats (0 = not a repeat).
+    base : float
+        ``sigma_t`` of an ordinary frame, s.
+    """
+    repeat = np.asarray(repeat, bool)
+    run = np.zeros(len(repeat), np.int64)
+    for k in range(len(repeat)):
+        if repeat[k]:
+            run[k] = (run[k - 1] if k else 0) + 1
+    base = max(jitter_sd, resolution_s / math.sqrt(12.0))
+    return np.sqrt(base ** 2 + (run * T) ** 2), run, base
+
+
+def analyse(path: str | os.PathLike, P: Mapping[str, Any] | None = None,
+            timestamps: bool | str | os.PathLike = True, images: bool = True
+            ) -> tuple[TimingSummary, pd.DataFrame]:
+    """Frame-timing analysis of one clip (eq. 1-10).
+
+    Parameters
+    ----------
+    path : path
+        Video file.
+    P : mapping, optional
+        The ``timing`` params section (schema defaults fill missing keys).
+    timestamps : bool or path
+        As in :func:`lib.video.frame_times`: ``True`` analyses the times the pipeline uses
+        (``<clip>.timestamps.csv`` when present, else the PTS), ``False`` the container PTS.
+    images : bool
+        Decode the frames for the repeated-image test (eq. 9, 10); ``False``: timestamps only
+        (no decoding; image columns NaN / False).
+
+    Returns
+    -------
+    summary : TimingSummary
+    frames : DataFrame
+        :data:`FRAME_COLUMNS`, one row per frame: ``t`` and ``dt_s`` (s), ``slots``
+        (``n_k``), ``residual_s`` (``r_k``, s), ``missing_before`` (``m_k``),
+        ``pts_duplicate``, ``diff`` / ``diff_ref`` (``d_k`` / ``D_k``, grey levels),
+        ``static``, ``image_duplicate``, ``repeat_run`` (``m``), ``sigma_t_s`` (s).
+
+    Raises
+    ------
+    VideoError
+        Missing, empty, unreadable or corrupt file (the message names it), fewer than 3
+        frames, or a decoded frame count that differs from the timestamps.
+    """
+    P = section(P)
+    path = Path(path)
+    facts = container_facts(path)
+    t = video.frame_times(path, timestamps)
+    source = "timestamps.csv" if video._ts_file(path, timestamps) is not None else "pts"
+    if len(t) < 3:
+        raise VideoError(f"{path}: {len(t)} frame(s): need at least 3 to analyse frame timing")
+    tb = facts["time_base_s"]
+    if source == "pts":
+        pts, _ = video._packet_pts(path)
+        ticks = pts - pts[0]
+    else:
+        ticks = np.rint(t / tb).astype(np.int64) if tb > 0 else np.zeros(len(t), np.int64)
+    T0 = float(np.median(np.diff(t)[np.diff(t) > 0])) if np.any(np.diff(t) > 0) else 0.0
+    q = _resolution(ticks, tb, T0) if tb > 0 else 0.0
+    try:
+        ia = interval_analysis(t, q, P)
+    except ValueError as exc:
+        raise VideoError(f"{path}: {exc}") from exc
+    T = ia["T"]
+    N = len(t)
+    if images:
+        dP = P["duplicates"]
+        d = image_differences(path, dP["width_px"], timestamps)
+        if len(d) != N:
+            raise VideoError(f"{path}: decoded {len(d)} frames but has {N} timestamps")
+        dup, static, ref = duplicate_flags(d, dP["ratio"], dP["half_window"])
+    else:
+        d = ref = np.full(N, np.nan)
+        dup = static = np.zeros(N, bool)
+    sig, run, base = timestamp_sigma(dup | ia["pts_dup"], T, ia["jitter_sd"], q)
+    frames = pd.DataFrame({
+        "frame": np.arange(N, dtype=np.int64), "t": t, "dt_s": ia["dt"],
+        "slots": ia["slots"], "residual_s": ia["residual"], "missing_before": ia["missing"],
+        "pts_duplicate": ia["pts_dup"], "diff": d, "diff_ref": ref, "static": static,
+        "image_duplicate": dup, "repeat_run": run, "sigma_t_s": sig}, columns=FRAME_COLUMNS)
+    span = float(t[-1] - t[0])
+    avg = facts["declared_average_fps"]
+    summary = TimingSummary(
+        path=str(path), time_source=source, **facts, n_frames=N, span_s=span,
+        nominal_interval_s=T, measured_fps=1.0 / T, mean_fps=(N - 1) / span,
+        rate_mismatch=(avg * T - 1.0) if avg else None,
+        n_drop_gaps=int((ia["missing"] > 0).sum()), n_missing=int(ia["missing"].sum()),
+        n_pts_duplicates=int(ia["pts_dup"].sum()), n_image_duplicates=int(dup.sum()),
+        n_static=int(static.sum()), timestamp_resolution_s=q,
+        interval_sd_s=ia["interval_sd"], quantisation_interval_sd_s=ia["quant_interval_sd"],
+        jitter_sd_s=ia["jitter_sd"], vfr=ia["vfr"], sigma_t_s=base,
+        sigma_t_max_s=float(sig.max()))
+    return summary, frames
