@@ -1,7 +1,8 @@
 """Frame-timing evidence (lib.timing) against simulator truth, and on the real clips.
 
-(a) Simulated clips (320x180, 25 fps, a few seconds, continuous traffic, several seeds;
-``scene.frame_dup_prob`` and ``frame_drop_prob`` 0.05, ``timestamp_jitter_s`` 0 and 2 ms):
+(a) Simulated clips (320x180, a few seconds, continuous traffic, several seeds,
+``timestamp_jitter_s`` 0 and 2 ms; variant ``base``: 25 fps, CRF 20, ``scene.frame_dup_prob``
+and ``frame_drop_prob`` 0.05; ``hard``: 29.97 fps, CRF 28, 0.10 each):
 precision and recall of the repeated-image detector and of the dropped-frame detector against
 ``truth/cam1.timing.csv`` (a drop is a frame with ``missing_before > 0``; its count must match
 too), the jitter sd recovered against the sd drawn, and the calibration of the per-frame
@@ -38,7 +39,17 @@ BASE = {
 }
 
 
-def scene(seed: int, duration: float, dup: float, drop: float, jitter: float) -> dict:
+#: The clips the detectors are scored on: ``base`` as the brief asks (25 fps, x264 CRF 20,
+#: 5 % repeats and drops), ``hard`` at a fractional rate, heavier compression (CRF 28: more
+#: of the noise coded away, so repeats and still frames look alike) and 10 % of each.
+VARIANTS = {
+    "base": {"fps": 25, "crf": 20, "dup": 0.05, "drop": 0.05},
+    "hard": {"fps": 29.97, "crf": 28, "dup": 0.10, "drop": 0.10},
+}
+
+
+def scene(seed: int, duration: float, dup: float, drop: float, jitter: float,
+          fps: float = 25, crf: int = 20) -> dict:
     rng = np.random.default_rng([seed, 99])
     vehicles = []
     for i in range(int(np.ceil(duration)) + 3):
@@ -50,8 +61,13 @@ def scene(seed: int, duration: float, dup: float, drop: float, jitter: float) ->
                          "v0_kmh": v, "cls": "car" if rng.random() < 0.8 else "van"})
     spec = copy.deepcopy(BASE)
     spec.update(name=f"timing-{seed}", seed=seed, duration_s=duration, frame_dup_prob=dup,
-                frame_drop_prob=drop, timestamp_jitter_s=jitter, vehicles=vehicles)
+                frame_drop_prob=drop, timestamp_jitter_s=jitter, vehicles=vehicles, fps=fps)
+    spec["noise"] = dict(spec["noise"], crf=crf)
     return spec
+
+
+def _ext(f, x) -> float:
+    return float(f(x)) if len(x) else float("nan")
 
 
 def _pr(tp: int, fp: int, fn: int) -> dict:
@@ -60,15 +76,19 @@ def _pr(tp: int, fp: int, fn: int) -> dict:
             "recall": tp / (tp + fn) if tp + fn else 1.0}
 
 
-def simulated(seeds: int, duration: float, jitters=(0.0, 0.002), dup=0.05, drop=0.05) -> dict:
+def simulated(seeds: int, duration: float, jitters=(0.0, 0.002), variant: str = "base") -> dict:
     from lib import simulate, timing
 
+    P = timing.section(None)
+    var = VARIANTS[variant]
+    dup, drop = var["dup"], var["drop"]
     rows, z_all = [], []
     with tempfile.TemporaryDirectory(prefix="frame-timing-") as tmp:
         for jit in jitters:
             for seed in range(1, seeds + 1):
-                spec = scene(seed, duration, dup, drop, jit)
-                out = simulate.simulate(spec, Path(tmp) / f"s{seed}-{jit}", write_params=False)
+                spec = scene(seed, duration, dup, drop, jit, var["fps"], var["crf"])
+                out = simulate.simulate(spec, Path(tmp) / f"{variant}-{seed}-{jit}",
+                                        write_params=False)
                 truth = pd.read_csv(out / "truth" / "cam1.timing.csv")
                 t0 = time.perf_counter()
                 summ, fr = timing.analyse(out / "videos" / "cam1.mp4")
@@ -78,7 +98,11 @@ def simulated(seeds: int, duration: float, jitters=(0.0, 0.002), dup=0.05, drop=
                 err = truth["t_written"].to_numpy() - truth["t_capture"].to_numpy()
                 z = err / fr["sigma_t_s"].to_numpy()
                 z_all.append(z[1:])
-                ratio = (fr["diff"] / fr["diff_ref"]).to_numpy()
+                # eq. 10 as one number: the larger of the two ratios (a repeat needs both
+                # below duplicates.ratio)
+                b = fr["block_diff"].to_numpy()
+                ratio = np.fmax((fr["diff"] / fr["diff_ref"]).to_numpy(),
+                                b / timing._local_level(b, P["duplicates"]["half_window"]))
                 tested = ~fr["static"].to_numpy()
                 tested[0] = False
                 rows.append({
@@ -97,15 +121,16 @@ def simulated(seeds: int, duration: float, jitters=(0.0, 0.002), dup=0.05, drop=
                     "measured_fps": summ.measured_fps, "z_sd": float(np.std(z[1:])),
                     # margins of eq. 10: d_k / D_k of the true repeats (below ratio) and of the
                     # other tested frames (above it)
-                    "dup_ratio_max": float(np.max(ratio[td & tested], initial=np.nan)),
-                    "other_ratio_min": float(np.min(ratio[~td & tested], initial=np.nan)),
+                    "dup_ratio_max": _ext(np.max, ratio[td & tested]),
+                    "other_ratio_min": _ext(np.min, ratio[~td & tested]),
                 })
-                print({k: (round(v, 5) if isinstance(v, float) else v) for k, v in rows[-1].items()},
-                      flush=True)
+                print(variant, {k: (round(v, 5) if isinstance(v, float) else v)
+                                for k, v in rows[-1].items()}, flush=True)
     df = pd.DataFrame(rows)
-    res = {"settings": {"seeds": seeds, "duration_s": duration, "fps": BASE["fps"],
-                        "resolution": BASE["resolution"], "frame_dup_prob": dup,
-                        "frame_drop_prob": drop, "timestamp_jitter_s": list(jitters)},
+    res = {"settings": {"seeds": seeds, "duration_s": duration, "fps": var["fps"],
+                        "crf": var["crf"], "resolution": BASE["resolution"],
+                        "frame_dup_prob": dup, "frame_drop_prob": drop,
+                        "timestamp_jitter_s": list(jitters)},
            "per_clip": rows}
     for jit, g in df.groupby("jitter_s"):
         z = np.concatenate([zz for zz, j in zip(z_all, df["jitter_s"]) if j == jit])
@@ -123,6 +148,7 @@ def simulated(seeds: int, duration: float, jitters=(0.0, 0.002), dup=0.05, drop=
             "vfr_flagged": int(g.vfr.sum()), "clips": len(g),
             "dup_ratio_max": float(g.dup_ratio_max.max()),
             "other_ratio_min": float(g.other_ratio_min.min()),
+            "ratio_threshold": P["duplicates"]["ratio"],
             "z_sd": float(np.std(z)), "z_within_2": float(np.mean(np.abs(z) <= 2)),
         }
     return res
@@ -158,13 +184,15 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, default=8)
     ap.add_argument("--duration", type=float, default=4.0, help="simulated clip length, s")
+    ap.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=list(VARIANTS))
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
     a = ap.parse_args(argv)
     t0 = time.perf_counter()
-    res = {"simulated": simulated(a.seeds, a.duration)}
-    for k, v in res["simulated"].items():
-        if k.startswith("jitter_"):
-            print(k, json.dumps(v))
+    res = {"simulated": {v: simulated(a.seeds, a.duration, variant=v) for v in a.variants}}
+    for var, r in res["simulated"].items():
+        for k, v in r.items():
+            if k.startswith("jitter_"):
+                print(var, k, json.dumps(v))
     res["real"] = real_clips()
     res["runtime_s"] = time.perf_counter() - t0
     if a.json:

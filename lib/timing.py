@@ -35,15 +35,17 @@ seconds, ``tb`` the stream time base in seconds):
                             repeats shows a capture ``m`` intervals older than its time:
                             ``sigma_t,k = sqrt(sigma_t^2 + (m T)^2)``
 (9) image difference        ``d_k = mean |G_k - G_(k-1)|`` of the grey frames downscaled to
-                            ``duplicates.width_px`` (grey levels); local level
+                            ``duplicates.width_px`` (grey levels), and ``b_k`` the largest
+                            mean of ``|G_k - G_(k-1)|`` over a ``block_px`` square block (a
+                            small mover changes few pixels a lot); local level
                             ``D_k = min(median(d_(k-W) .. d_(k-1)), median(d_(k+1) .. d_(k+W)))``
                             (``W = half_window``; the smaller side, so that a frame just
                             before motion starts or after it ends is compared with the
-                            quiet side); clip level
+                            quiet side), ``B_k`` likewise of ``b``; clip level
                             ``D = median(d_k)``
-(10) repeated image         ``static_k: D_k < ratio D`` (nothing changes around frame ``k``:
-                            a repeat cannot be told from a still scene); duplicate
-                            ``d_k < ratio D_k`` and not ``static_k``
+(10) repeated image         ``static_k: D_k < static_ratio D`` (nothing changes around frame ``k``:
+                            a repeat cannot be told from a still scene); repeat
+                            ``d_k < ratio D_k`` and ``b_k < ratio B_k`` and not ``static_k``
 
 Every threshold is a key of the ``timing`` params section (``lib/schemas/timing.json``, its
 defaults are the only ones). The thresholds of the image test are relative to the clip's own
@@ -72,8 +74,8 @@ __all__ = ["TimingSummary", "FRAME_COLUMNS", "section", "analyse", "container_fa
 
 #: Columns of the per-frame findings of :func:`analyse`.
 FRAME_COLUMNS = ["frame", "t", "dt_s", "slots", "residual_s", "missing_before",
-                 "pts_duplicate", "diff", "diff_ref", "static", "image_duplicate", "repeat_run",
-                 "sigma_t_s"]
+                 "pts_duplicate", "diff", "diff_ref", "block_diff", "static", "image_duplicate",
+                 "repeat_run", "sigma_t_s"]
 
 
 def section(sec: Mapping[str, Any] | None) -> dict:
@@ -230,28 +232,49 @@ def interval_analysis(t: np.ndarray, resolution_s: float, P: Mapping[str, Any] |
             "jitter_sd": s_r / math.sqrt(2.0), "vfr": vfr, "quant_interval_sd": q_sd}
 
 
-def image_differences(path: str | os.PathLike, width_px: int,
-                      timestamps: bool | str | os.PathLike = True) -> np.ndarray:
-    """Mean absolute grey-level difference of each frame and its predecessor (eq. 9).
+def image_differences(path: str | os.PathLike, width_px: int, block_px: int,
+                      timestamps: bool | str | os.PathLike = True
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Grey-level differences of each frame and its predecessor (eq. 9).
 
     Frames are decoded as grey and downscaled by the decoder to ``width_px`` (aspect kept).
 
     Returns
     -------
-    ndarray, shape (N,), float64
-        ``d_k`` in 8-bit grey levels; ``d_0 = NaN``.
+    d : ndarray, shape (N,), float64
+        ``d_k``: mean absolute difference over the frame, 8-bit grey levels; ``d_0 = NaN``.
+    b : ndarray, shape (N,), float64
+        ``b_k``: largest mean absolute difference of a ``block_px`` x ``block_px`` block
+        (a small mover changes a few blocks a lot), grey levels; ``b_0 = NaN``.
     """
-    out = [np.nan]
+    d, b = [np.nan], [np.nan]
     prev = None
     for fr in video.iter_frames(path, timestamps, width=width_px, fmt="gray"):
         g = fr.image.astype(np.int16)
         if prev is not None:
-            out.append(float(np.mean(np.abs(g - prev))))
+            a = np.abs(g - prev)
+            d.append(float(np.mean(a)))
+            h, w = (a.shape[0] // block_px) * block_px, (a.shape[1] // block_px) * block_px
+            blocks = a[:h, :w].reshape(h // block_px, block_px, w // block_px, block_px)
+            b.append(float(blocks.mean(axis=(1, 3)).max()) if h and w else d[-1])
         prev = g
-    return np.asarray(out, dtype=float)
+    return np.asarray(d, dtype=float), np.asarray(b, dtype=float)
 
 
-def duplicate_flags(d: np.ndarray, ratio: float, half_window: int
+def _local_level(x: np.ndarray, half_window: int) -> np.ndarray:
+    """``min(median of the W values before, median of the W values after)`` (eq. 9)."""
+    N = len(x)
+    ref = np.full(N, np.nan)
+    for k in range(1, N):
+        sides = [np.median(w) for w in (x[max(1, k - half_window):k], x[k + 1:k + half_window + 1])
+                 if len(w)]
+        if sides:
+            ref[k] = min(sides)
+    return ref
+
+
+def duplicate_flags(d: np.ndarray, ratio: float, static_ratio: float, half_window: int,
+                    b: np.ndarray | None = None
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Repeated images from frame differences (eq. 9, 10).
 
@@ -259,10 +282,13 @@ def duplicate_flags(d: np.ndarray, ratio: float, half_window: int
     ----------
     d : ndarray, shape (N,)
         ``d_k`` (grey levels; ``d_0`` NaN).
-    ratio : float
-        ``duplicates.ratio``.
+    ratio, static_ratio : float
+        ``duplicates.ratio``, ``duplicates.static_ratio``.
     half_window : int
         ``duplicates.half_window``, frames.
+    b : ndarray, shape (N,), optional
+        ``b_k`` (largest block difference); when given, a repeat must also have
+        ``b_k < ratio B_k`` (no block changed much either).
 
     Returns
     -------
@@ -272,19 +298,15 @@ def duplicate_flags(d: np.ndarray, ratio: float, half_window: int
         Local level ``D_k`` (grey levels; NaN for frame 0).
     """
     d = np.asarray(d, dtype=float)
-    N = len(d)
-    ref = np.full(N, np.nan)
-    for k in range(1, N):
-        past = d[max(1, k - half_window):k]
-        future = d[k + 1:k + half_window + 1]
-        sides = [np.median(w) for w in (past, future) if len(w)]
-        if sides:
-            ref[k] = min(sides)
+    ref = _local_level(d, half_window)
     valid = np.isfinite(d)
     D = float(np.median(d[valid])) if valid.any() else 0.0
     with np.errstate(invalid="ignore"):
-        static = valid & (ref < ratio * D) | (valid & (D <= 0))
+        static = valid & ((ref < static_ratio * D) | (D <= 0))
         dup = valid & ~static & (d < ratio * ref)
+        if b is not None:
+            b = np.asarray(b, dtype=float)
+            dup &= b < ratio * _local_level(b, half_window)
     return dup, static, ref
 
 
@@ -341,7 +363,8 @@ def analyse(path: str | os.PathLike, P: Mapping[str, Any] | None = None,
     frames : DataFrame
         :data:`FRAME_COLUMNS`, one row per frame: ``t`` and ``dt_s`` (s), ``slots``
         (``n_k``), ``residual_s`` (``r_k``, s), ``missing_before`` (``m_k``),
-        ``pts_duplicate``, ``diff`` / ``diff_ref`` (``d_k`` / ``D_k``, grey levels),
+        ``pts_duplicate``, ``diff`` / ``diff_ref`` / ``block_diff`` (``d_k`` / ``D_k`` /
+        ``b_k``, grey levels),
         ``static``, ``image_duplicate``, ``repeat_run`` (``m``), ``sigma_t_s`` (s).
 
     Raises
@@ -373,18 +396,20 @@ def analyse(path: str | os.PathLike, P: Mapping[str, Any] | None = None,
     N = len(t)
     if images:
         dP = P["duplicates"]
-        d = image_differences(path, dP["width_px"], timestamps)
+        d, b = image_differences(path, dP["width_px"], dP["block_px"], timestamps)
         if len(d) != N:
             raise VideoError(f"{path}: decoded {len(d)} frames but has {N} timestamps")
-        dup, static, ref = duplicate_flags(d, dP["ratio"], dP["half_window"])
+        dup, static, ref = duplicate_flags(d, dP["ratio"], dP["static_ratio"],
+                                           dP["half_window"], b)
     else:
-        d = ref = np.full(N, np.nan)
+        d = b = ref = np.full(N, np.nan)
         dup = static = np.zeros(N, bool)
     sig, run, base = timestamp_sigma(dup | ia["pts_dup"], T, ia["jitter_sd"], q)
     frames = pd.DataFrame({
         "frame": np.arange(N, dtype=np.int64), "t": t, "dt_s": ia["dt"],
         "slots": ia["slots"], "residual_s": ia["residual"], "missing_before": ia["missing"],
-        "pts_duplicate": ia["pts_dup"], "diff": d, "diff_ref": ref, "static": static,
+        "pts_duplicate": ia["pts_dup"], "diff": d, "diff_ref": ref, "block_diff": b,
+        "static": static,
         "image_duplicate": dup, "repeat_run": run, "sigma_t_s": sig}, columns=FRAME_COLUMNS)
     span = float(t[-1] - t[0])
     avg = facts["declared_average_fps"]

@@ -121,7 +121,7 @@ def test_duplicate_flags_skip_still_stretches():
     d = np.r_[np.nan, rng.uniform(0.8, 1.2, 30), rng.uniform(0.0, 0.02, 30),
               rng.uniform(0.8, 1.2, 30)]
     d[10] = 0.01                                    # one repeat while things move
-    dup, static, _ = timing.duplicate_flags(d, 0.2, 12)
+    dup, static, _ = timing.duplicate_flags(d, 0.35, 0.1, 12)
     assert np.flatnonzero(dup).tolist() == [10]
     assert static[36:55].all() and not static[:25].any()
 
