@@ -51,7 +51,8 @@ Every threshold is a key of the ``timing`` params section (``lib/schemas/timing.
 defaults are the only ones). The thresholds of the image test are relative to the clip's own
 frame-difference level (its noise and motion), not constants of one file.
 
-Bad input raises :class:`lib.video.VideoError` naming the file.
+Bad input raises :class:`lib.video.VideoError` naming the file. Command line:
+``python -m lib.timing VIDEO ... [--pts] [--no-images] [--json F] [--frames-dir D]``.
 """
 from __future__ import annotations
 
@@ -70,7 +71,8 @@ from . import video
 from .video import VideoError
 
 __all__ = ["TimingSummary", "FRAME_COLUMNS", "section", "analyse", "container_facts",
-           "interval_analysis", "image_differences", "duplicate_flags", "timestamp_sigma"]
+           "interval_analysis", "image_differences", "duplicate_flags", "timestamp_sigma",
+           "main"]
 
 #: Columns of the per-frame findings of :func:`analyse`.
 FRAME_COLUMNS = ["frame", "t", "dt_s", "slots", "residual_s", "missing_before",
@@ -424,3 +426,52 @@ def analyse(path: str | os.PathLike, P: Mapping[str, Any] | None = None,
         jitter_sd_s=ia["jitter_sd"], vfr=ia["vfr"], sigma_t_s=base,
         sigma_t_max_s=float(sig.max()))
     return summary, frames
+
+
+def main(argv=None) -> int:
+    """``python -m lib.timing VIDEO [VIDEO ...] [--pts] [--no-images] [--json F]
+    [--frames-dir D]``: print each clip's timing summary; ``--json`` writes the summaries,
+    ``--frames-dir`` each clip's per-frame findings as ``<clip>.timing.csv``."""
+    import argparse
+    import json
+    import sys
+
+    ap = argparse.ArgumentParser(prog="python -m lib.timing",
+                                 description="frame-timing evidence of video clips")
+    ap.add_argument("videos", nargs="+", type=Path)
+    ap.add_argument("--pts", action="store_true",
+                    help="analyse the container PTS even when <clip>.timestamps.csv exists")
+    ap.add_argument("--no-images", action="store_true",
+                    help="timestamps only: do not decode frames (no repeated-image test)")
+    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--frames-dir", type=Path, default=None)
+    a = ap.parse_args(argv)
+    out = {}
+    for v in a.videos:
+        try:
+            s, fr = analyse(v, None, timestamps=not a.pts, images=not a.no_images)
+        except VideoError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        out[str(v)] = s.to_dict()
+        declared = f"{s.declared_average_fps:.4f}" if s.declared_average_fps else "no"
+        print(f"{v.name}: {s.n_frames} frames, declared {declared} fps, measured "
+              f"{s.measured_fps:.4f} fps, {s.n_missing} missing in {s.n_drop_gaps} gaps, "
+              f"{s.n_image_duplicates} repeated images, {s.n_pts_duplicates} PTS duplicates, "
+              f"VFR {s.vfr}, jitter {1000 * s.jitter_sd_s:.3f} ms, resolution "
+              f"{1000 * s.timestamp_resolution_s:.4f} ms, sigma_t {1000 * s.sigma_t_s:.3f} ms "
+              f"(max {1000 * s.sigma_t_max_s:.3f} ms)")
+        if a.frames_dir is not None:
+            from .provenance import write_csv
+
+            a.frames_dir.mkdir(parents=True, exist_ok=True)
+            write_csv(a.frames_dir / f"{v.stem}.timing.csv", fr)
+    if a.json is not None:
+        from .provenance import write_text
+
+        write_text(a.json, json.dumps(out, indent=1, default=str) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -140,6 +140,21 @@ def test_bad_input_names_the_file(tmp_path):
         timing.analyse(short)
 
 
+def test_command_line(constructed, tmp_path, capsys):
+    import json
+
+    path, _ = constructed
+    assert timing.main([str(path), "--json", str(tmp_path / "t.json"),
+                        "--frames-dir", str(tmp_path / "fr")]) == 0
+    assert "3 missing in 2 gaps, 4 repeated images" in capsys.readouterr().out
+    got = json.loads((tmp_path / "t.json").read_text())[str(path)]
+    assert got["n_missing"] == 3 and got["n_image_duplicates"] == 4
+    fr = pd.read_csv(tmp_path / "fr" / "clip.timing.csv")
+    assert list(fr.columns) == timing.FRAME_COLUMNS
+    assert timing.main([str(tmp_path / "nope.mp4")]) == 2
+    assert "nope.mp4: video file not found" in capsys.readouterr().err
+
+
 def test_params_section_is_the_schema():
     P = timing.section({"duplicates": {"ratio": 0.1}})
     assert P["duplicates"] == {**params.defaults("timing", "duplicates"), "ratio": 0.1}
@@ -178,9 +193,8 @@ def test_simulator_timing_truth_contract(sim):
     assert np.allclose(tt.t_slot, tt.slot / 25, atol=1e-12)
     assert np.allclose(tt.jitter_s, tt.t_written - tt.t_slot, atol=1e-12)
     assert tt.jitter_s[0] == 0 and 0.001 < tt.jitter_s[1:].std() < 0.003
-    n_nominal = int(2.0 * 25)
-    assert tt.slot.iloc[-1] + 1 + 0 <= n_nominal
-    assert (tt.missing_before.sum() + len(tt)) == tt.slot.iloc[-1] + 1
+    assert tt.slot.iloc[-1] < 2.0 * 25 and tt.slot.is_monotonic_increasing
+    assert tt.missing_before.sum() + len(tt) == tt.slot.iloc[-1] + 1
     assert tt.missing_before.sum() > 0 and tt.duplicate.sum() > 0 and not tt.duplicate[0]
     # a repeat shows the previous frame's capture: its truth rows and image are that frame's
     dup = np.flatnonzero(tt.duplicate)
