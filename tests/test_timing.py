@@ -100,6 +100,13 @@ def test_jitter_on_a_clip(tmp_path):
     assert s.sigma_t_s == s.jitter_sd_s and s.n_missing == s.n_image_duplicates == 0
 
 
+def test_rate_change_is_vfr_not_drops():
+    t = np.r_[np.arange(60) * T, 59 * T + np.arange(1, 61) / 30]    # 25 fps, then 30 fps
+    ia = timing.interval_analysis(np.round(t * 90000) / 90000, 1 / 90000)
+    assert ia["vfr"] and ia["missing"].sum() == 0 and not ia["pts_dup"].any()
+    assert ia["interval_sd"] > 0.003
+
+
 def test_pts_duplicates_and_coarse_timestamps():
     # a repeated timestamp is a PTS duplicate; it does not count as an interval
     t = np.r_[np.arange(10) * T, 9 * T, np.arange(10, 20) * T]
