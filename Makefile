@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 CROSSING ?= demo
 CORES  ?= 2
 
-.PHONY: venv test demo bench clean-demo lab
+.PHONY: venv test demo verify bench clean-demo lab
 
 $(VENV)/.installed: environment.txt environment-nodeps.txt pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -25,6 +25,9 @@ demo: venv
 	@$(PY) -m lib.crossing check $(CROSSING)
 	$(VENV)/bin/snakemake --cores $(CORES) --config crossings=$(CROSSING)
 	$(PY) -m lib.report_summary $(CROSSING)
+
+verify: venv
+	$(PY) -m lib.evidence verify $(CROSSING)
 
 bench: venv
 	$(PY) -m lib.bench

@@ -19,7 +19,7 @@ from pathlib import Path
 from snakemake.utils import validate
 
 from lib import params as P
-from lib import paths, stages
+from lib import evidence, paths, stages
 
 validate(config, "workflow/config.schema.json")
 _cr = config.get("crossings", ["demo"])
@@ -102,6 +102,7 @@ def final_targets(c):
 rule all:
     input:
         lambda w: [f for c in CROSSINGS for f in final_targets(c)],
+        [rel(evidence.register_file(c)) for c in CROSSINGS],
 
 
 # ---- 05 simulate: only for synthetic crossings whose raw folder does not exist yet -------
@@ -290,3 +291,15 @@ rule report:
         io=io_json,
     shell:
         stage_cmd("90-report", extra="--no-input --html {output.report:q}")
+
+
+# ---- evidence register: every raw input and output by SHA-256 (make verify checks it) ------
+rule evidence:
+    input:
+        lambda w: final_targets(w.c),
+    output:
+        rel(evidence.register_file(C)),
+    log:
+        rel(paths.log_file(C, "99-evidence")),
+    shell:
+        (f"{PY} -m lib.evidence build {{wildcards.c:q}} > {{log:q}} 2>&1" + ON_FAILURE)
