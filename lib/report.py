@@ -34,17 +34,54 @@ def plain(text: Any) -> str:
 
 
 def header_markdown(title: str, description: str, author: str, clips: Sequence[str],
-                    commit: str) -> str:
-    """Markdown of the report's heading: title, description, analyst, clips and git commit.
+                    commit: str, synthetic: bool = False, date: str | None = None) -> str:
+    """Markdown of the report's heading: a banner when the crossing is synthetic, title,
+    description, analyst, clips, the date (``date``, e.g. the UTC day the report was made)
+    and git commit.
 
     Every text from params goes through :func:`plain`.
     """
-    out = f"## {plain(title)}\n\n"
+    out = ""
+    if synthetic:
+        out += ("> **Synthetic crossing.** Every video and vehicle here was rendered by the "
+                "simulator (`lib.simulate`) with exact truth: the figures test the method, "
+                "they are not a measurement of real drivers.\n\n")
+    out += f"## {plain(title)}\n\n"
     if description:
         out += f"{plain(description)}\n\n"
     if author:
         out += f"Analyst: {plain(author)}\n\n"
-    return out + f"Clips: {plain(', '.join(clips))}. Git commit: `{commit}`."
+    when = f"Report of {plain(date)}. " if date else ""
+    return out + f"{when}Clips: {plain(', '.join(clips))}. Git commit: `{commit}`."
+
+
+def readable(df: pd.DataFrame, digits: int = 3) -> pd.DataFrame:
+    """``df`` with every number as text a reader takes in: a column whose name contains
+    ``p`` as a word (``... p``, ``p (...)``, ``p_value``) as a p value (``< 0.001`` below
+    0.001, else 3 decimals), other floats with ``digits`` decimals (integers unchanged), and
+    missing values (None, NaN) as an en dash."""
+    def is_p(col) -> bool:
+        words = str(col).replace("_", " ").replace("(", " ").split()
+        return "p" in words or "p-value" in words
+
+    def fmt(v, p):
+        if v is None or (isinstance(v, float) and not np.isfinite(v)):
+            return "–"
+        if isinstance(v, (bool, np.bool_)):
+            return str(bool(v))
+        if isinstance(v, (int, np.integer)):
+            return str(int(v))
+        if isinstance(v, (float, np.floating)):
+            if p:
+                return "< 0.001" if v < 0.001 else f"{v:.3f}"
+            return f"{v:.{digits}f}"
+        return str(v)
+
+    out = df.copy()
+    for col in out.columns:
+        p = is_p(col)
+        out[col] = [fmt(v, p) for v in out[col].tolist()]
+    return out
 
 
 def load_json(path: str | Path) -> dict | None:
@@ -170,14 +207,28 @@ def tracking_summary(A: Mapping[str, Path], clips: Sequence[str]) -> pd.DataFram
     return pd.DataFrame(rows) if rows else None
 
 
-def mot_metrics_files(crossing: str, clips: Sequence[str]) -> list[Path]:
-    """MOT-metrics files written by the tracking stage, if any (``*mot*.json|csv`` in the
-    crossing's interim/processed folders)."""
-    out: list[Path] = []
-    for d in (paths.processed_dir(crossing), paths.interim_dir(crossing)):
-        if d.is_dir():
-            out += sorted(p for p in d.glob("*mot*") if p.suffix in (".json", ".csv"))
-    return out
+def mot_table(A: Mapping[str, Path], clips: Sequence[str], mot: Mapping[str, Any]
+              ) -> pd.DataFrame | None:
+    """MOT metrics of each clip whose tracks and truth boxes both exist (synthetic crossings):
+    :func:`lib.tracking.mot_metrics` with ``tracking.mot`` (``iou``, ``min_visibility``), as
+    the tracking notebook shows them. One row per clip: MOTA, IDF1, precision, recall (1),
+    identity switches, misses, false positives, truth boxes; None when no clip has both."""
+    from . import tracking
+
+    rows = []
+    for clip in clips:
+        tp, gp = A.get(f"tracks:{clip}"), A.get(f"truth:{clip}")
+        if tp is None or gp is None or not Path(tp).is_file() or not Path(gp).is_file():
+            continue
+        m = tracking.mot_metrics(pd.read_parquet(tp), pd.read_csv(gp), iou=float(mot["iou"]),
+                                 min_visibility=float(mot["min_visibility"]))
+        rows.append({"clip": clip, "MOTA": m["mota"], "IDF1": m["idf1"],
+                     "precision": m["precision"], "recall": m["recall"],
+                     "identity switches": int(m["num_switches"]),
+                     "misses": int(m["num_misses"]),
+                     "false positives": int(m["num_false_positives"]),
+                     "truth boxes": int(m["num_objects"])})
+    return pd.DataFrame(rows).set_index("clip") if rows else None
 
 
 def table_from_file(path: Path) -> list[tuple[str, pd.DataFrame]]:

@@ -157,6 +157,7 @@ def _report_inputs(c: str, clip: str | None, P: Mapping) -> Files:
     if synthetic(P):
         out["simulate"] = paths.stage_notebook(c, "05-simulate-scene")
     if has_truth(c, P):
+        out["truth"] = _per_clip("truth", c, P)
         out["validation"] = paths.processed_file(c, "validation.json")
         out["recommended"] = paths.processed_file(c, "smoothing.recommended.yaml")
     if has_gnss(c, P):

@@ -20,7 +20,7 @@ def test_missing_artefacts_give_none_not_errors(data_root):
     A = _artefacts("nowhere")
     assert R.calibration_summary(A["calibration"]) is None
     assert R.tracking_summary(A, ["cam1"]) is None
-    assert R.mot_metrics_files("nowhere", ["cam1"]) == []
+    assert R.mot_table(A, ["cam1"], {"iou": 0.5, "min_visibility": 0.0}) is None
     inv = R.inventory(A)
     assert not inv["present"].any() and "events" in set(inv["artefact"])
     assert {"tracks:cam1", "summary", "recommended", "alignment", "points"} <= set(inv["artefact"])
@@ -70,3 +70,36 @@ def test_params_text_is_escaped_in_the_report_heading():
     assert "<em>" not in rendered and "<strong>" not in rendered
     # the reader sees the literal text
     assert "&lt;script&gt;" in rendered and "*bold*" in rendered and "Analyst:" in rendered
+
+
+def test_mot_table_from_tracks_and_truth(data_root):
+    """The report computes the MOT metrics itself where a clip has truth boxes: a track that
+    follows one of two truth vehicles exactly is half the truth (MOTA 0.5, precision 1)."""
+    f = np.arange(20)
+    box = {"x1": 10.0 + f, "y1": 20.0, "x2": 50.0 + f, "y2": 60.0}
+    tr = pd.DataFrame({"frame": f, "t": f * 0.04, "track_id": 1, "class": "car", "score": 1.0,
+                       **box, "matched": True})
+    provenance.write_parquet(paths.tracks_file("x", "cam1"), tr, {"stage": "30-track-vehicles"})
+    truth = pd.concat([pd.DataFrame({"frame": f, "vehicle_id": "v01", **box, "visibility": 1.0}),
+                       pd.DataFrame({"frame": f, "vehicle_id": "v02", "x1": 300.0, "y1": 20.0,
+                                     "x2": 340.0, "y2": 60.0, "visibility": 1.0})])
+    A = {**_artefacts("x"), "truth:cam1": paths.truth_file("x", "cam1")}
+    A["truth:cam1"].parent.mkdir(parents=True, exist_ok=True)
+    truth.to_csv(A["truth:cam1"], index=False)
+    mt = R.mot_table(A, ["cam1"], {"iou": 0.5, "min_visibility": 0.0})
+    assert list(mt.index) == ["cam1"]
+    assert mt.loc["cam1", "MOTA"] == 0.5 and mt.loc["cam1", "precision"] == 1.0
+    assert mt.loc["cam1", "truth boxes"] == 40 and mt.loc["cam1", "misses"] == 20
+
+
+def test_heading_banner_date_and_readable_numbers():
+    md = R.header_markdown("T", "", "", ["cam1"], "abc", synthetic=True, date="2026-12-24")
+    assert md.startswith("> **Synthetic crossing.**") and "Report of 2026-12-24." in md
+    assert "Synthetic" not in R.header_markdown("T", "", "", ["cam1"], "abc")
+    df = pd.DataFrame({"threshold": ["a", "b"], "share above [%]": [12.3456, None],
+                       "t test p (mean = thr)": [1.458648e-23, 0.0412],
+                       "Wilcoxon p": [np.nan, 0.5], "n": [3, 4]})
+    out = R.readable(df, 1)
+    assert out["share above [%]"].tolist() == ["12.3", "–"]
+    assert out["t test p (mean = thr)"].tolist() == ["< 0.001", "0.041"]
+    assert out["Wilcoxon p"].tolist() == ["–", "0.500"] and out["n"].tolist() == ["3", "4"]
