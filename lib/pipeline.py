@@ -68,13 +68,19 @@ def injected_parameters(stage: str, crossing: str, clip: str | None = None,
     return out
 
 
+#: nbconvert template folder (``collapsed``: JupyterLab's HTML with each code cell folded)
+TEMPLATES = Path(__file__).resolve().parent / "templates"
+
+
 def render_html(ipynb: Path, html: Path, no_input: bool = False) -> Path:
-    """Render an executed notebook to standalone HTML (atomic write)."""
+    """Render an executed notebook to standalone HTML (atomic write): code cells folded under
+    a "code" line that opens them with a click (``lib/templates/collapsed``; a reader sees
+    the text, tables and figures first), or left out (``no_input``: the report)."""
     import nbformat
     from nbconvert import HTMLExporter
 
     nb = nbformat.read(ipynb, as_version=4)
-    exporter = HTMLExporter()
+    exporter = HTMLExporter(template_name="collapsed", extra_template_basedirs=[str(TEMPLATES)])
     if no_input:
         exporter.exclude_input = True
         exporter.exclude_input_prompt = True

@@ -199,3 +199,21 @@ def test_stage_files_live_under_the_data_folders(tmp_path, monkeypatch):
         for f in [*ins.values(), *outs.values()]:
             for p in (f if isinstance(f, list) else [f]):
                 assert str(p).startswith(str(tmp_path)), (name, p)
+
+
+def test_stage_html_folds_code_and_the_report_leaves_it_out(tmp_path):
+    """Stage notebooks render with each code cell folded under "code" (one click opens it);
+    the report's HTML (no_input) has no code at all."""
+    import nbformat
+
+    from lib.pipeline import render_html
+
+    nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_markdown_cell("# Title\n\nText."),
+                                         nbformat.v4.new_code_cell("secret_name = 41 + 1")])
+    src = tmp_path / "n.ipynb"
+    nbformat.write(nb, src)
+    folded = render_html(src, tmp_path / "n.html").read_text()
+    assert folded.count('<details class="wb-code">') == 1 and "secret_name" in folded
+    assert "Title" in folded
+    bare = render_html(src, tmp_path / "r.html", no_input=True).read_text()
+    assert "wb-code" not in bare.split("</style>")[-1] and "secret_name" not in bare
