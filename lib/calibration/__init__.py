@@ -56,6 +56,10 @@ Modules
 ``plausibility``  whether a homography can come from a pinhole camera above the road
 ``lens``          raw <-> undistorted pixels
 ``uncertainty``   Monte-Carlo homography samples, covariance of projected positions
+``lines``         calibration without a survey: a pinhole camera (focal length, tilt, roll,
+                  pan, height) fitted to line segments along / across the road and known
+                  lengths (:func:`fit_lines`, ``segments.csv`` via :func:`read_segments`);
+                  not yet wired into the stage
 ``result``        the fitted :class:`Calibration` (projection, hull, covariance, JSON IO)
 ``fitting``       residuals, leave-one-out, method selection, :func:`fit`
 ``stage``         the stage entry :func:`calibrate` (``points.csv`` -> ``calibration.json``)
@@ -75,6 +79,7 @@ from .homography import (
     apply_h, dlt, fit_homography, hartley, jacobian, normalised_residuals, orient, refine,
     refine_ml)
 from .lens import distort_px, undistort_px
+from .lines import LineCalibration, fit_lines, read_segments, validate_segments
 from .params import METHODS, SELECT_BY, section
 from .picking import (
     POINT_COLUMNS, PointPicker, export_pick_sheet, picked_points_path, points_frame, save_points,
@@ -88,7 +93,8 @@ from .stage import (
 from .uncertainty import monte_carlo
 
 __all__ = ["METHODS", "POINT_COLUMNS", "SELECT_BY", "STAGE", "TIE_REL", "WORLD_GROUPS",
-           "Calibration", "CalibrationError", "PointPicker", "CalibrationWarning", "apply_h", "birdseye",
+           "Calibration", "CalibrationError", "LineCalibration", "fit_lines", "read_segments",
+           "validate_segments", "PointPicker", "CalibrationWarning", "apply_h", "birdseye",
            "calibrate", "check_geometry", "check_pinhole", "distort_px", "dlt",
            "export_pick_sheet", "fit", "fit_homography", "hartley", "jacobian", "load_points",
            "monte_carlo", "normalised_residuals", "orient", "picked_points_path", "pinhole_check",

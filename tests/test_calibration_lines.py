@@ -1,0 +1,316 @@
+"""lib.calibration.lines (a pinhole camera fitted to lines and lengths, no survey) and the
+scoring of benchmarks/brnocompspeed_calibration.py."""
+from __future__ import annotations
+
+import sys
+import warnings
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from lib import paths
+from lib.calibration import CalibrationError, CalibrationWarning
+from lib.calibration.lines import fit_lines, read_segments, validate_segments
+from lib.camera import PinholeCamera
+from tests.conftest import require_shared
+
+sys.path.insert(0, str(paths.ROOT / "benchmarks"))
+import brnocompspeed_calibration as B  # noqa: E402
+
+SIZE = (1920, 1080)
+CAM = {"height_m": 8.0, "distance_m": 30.0, "yaw_deg": 20.0, "roll_deg": 1.5, "focal_px": 1600.0}
+LANES = (-3.5, 0.0, 3.5, 7.0)         # lane lines y (m)
+
+
+def camera(**kw) -> PinholeCamera:
+    return PinholeCamera.from_spec({**CAM, **kw}, SIZE)
+
+
+def scene(cam: PinholeCamera, rng=None, noise_px: float = 0.0, lengths: str = "both",
+          across_lines: bool = False, sigma_m: float = 0.01, lanes=LANES, xs=(0.0, 50.0),
+          dash_x=(2.0, 16.0, 32.0), width_x=(4.0, 30.0)) -> list[dict]:
+    """Segments of a road seen by ``cam``: lane lines (along), 6 m dashes on two lane lines
+    (lengths along), two road widths (lengths across), optional across lines (stop lines);
+    endpoints perturbed by ``noise_px`` (px)."""
+    rows = []
+
+    def add(rid, kind, A, Bp, **extra):
+        uv = cam.project(np.array([A, Bp], float))
+        if rng is not None and noise_px:
+            uv = uv + rng.normal(0, noise_px, uv.shape)
+        rows.append({"id": rid, "kind": kind, "u1": uv[0, 0], "v1": uv[0, 1], "u2": uv[1, 0],
+                     "v2": uv[1, 1], "sigma_px": max(noise_px, 0.05), **extra})
+
+    for i, y in enumerate(lanes):
+        add(f"lane{i}", "along", (xs[0], y), (xs[1], y))
+    if lengths in ("both", "along", "undirected"):
+        d = "none" if lengths == "undirected" else "along"
+        for j, x in enumerate(dash_x):
+            for y in (lanes[1], lanes[2]):
+                add(f"dash{j}_{y:g}", "length", (x, y), (x + 6, y), length_m=6.0,
+                    sigma_m=sigma_m, direction=d)
+    if lengths == "both":
+        w = lanes[-1] - lanes[0]
+        for j, x in enumerate(width_x):
+            add(f"width{j}", "length", (x, lanes[0]), (x, lanes[-1]), length_m=w,
+                sigma_m=sigma_m, direction="across")
+    if across_lines:
+        for j, x in enumerate((10.0, 40.0)):
+            add(f"stop{j}", "across", (x, lanes[0]), (x, lanes[-1]))
+    return rows
+
+
+def road_error(cal, cam, pts) -> float:
+    """Largest error (m) of the calibration's road positions relative to the first point
+    (the world origins differ: the fit puts it under the camera)."""
+    uv = cam.project(pts)
+    w = cal.image_to_world(uv)
+    return float(np.max(np.linalg.norm((w - w[0]) - (pts - pts[0]), axis=1)))
+
+
+GRID = np.array([[x, y] for x in (0.0, 15.0, 30.0, 45.0) for y in (-3.5, 0.0, 7.0)])
+
+
+def test_exact_data_recover_the_camera():
+    cam = camera()
+    cal = fit_lines(scene(cam), SIZE)
+    p = cal.params
+    C = cam.center
+    assert p["focal_px"] == pytest.approx(1600.0, rel=1e-6)
+    assert p["height_m"] == pytest.approx(8.0, rel=1e-6)
+    assert p["roll_deg"] == pytest.approx(1.5, abs=1e-5)
+    assert p["tilt_deg"] == pytest.approx(np.degrees(np.arctan2(8.0, 30.0)), abs=1e-5)
+    assert p["pan_deg"] == pytest.approx(20.0, abs=1e-5)
+    assert road_error(cal, cam, GRID) < 1e-5
+    assert cal.chi2 < 1e-8
+    # the fitted camera is a PinholeCamera one can use; its foot is the world origin
+    assert np.allclose(cal.camera().center, [0, 0, C[2]], atol=1e-6)
+    w = cal.image_to_world(cam.project(GRID))
+    assert np.allclose(cal.world_to_image(w), cam.project(GRID), atol=1e-6)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_noisy_clicks_recover_camera_and_road_positions(seed):
+    """0.5 px click noise: f within 3 %, height 2 %, angles 0.3 deg, road positions within 2 %
+    of the 45 m extent (the distance sigma there is about 0.35 m: far points), and every
+    distance from the first grid point within 4 of its reported sigmas."""
+    rng = np.random.default_rng(seed)
+    cam = camera()
+    cal = fit_lines(scene(cam, rng, noise_px=0.5, sigma_m=0.02, across_lines=True), SIZE)
+    p = cal.params
+    assert p["focal_px"] == pytest.approx(1600.0, rel=0.03)
+    assert p["height_m"] == pytest.approx(8.0, rel=0.02)
+    assert p["roll_deg"] == pytest.approx(1.5, abs=0.3)
+    assert p["tilt_deg"] == pytest.approx(np.degrees(np.arctan2(8.0, 30.0)), abs=0.3)
+    assert p["pan_deg"] == pytest.approx(20.0, abs=0.3)
+    assert road_error(cal, cam, GRID) < 0.02 * 45.0
+    uv = cam.project(GRID)
+    d, s = cal.distance(np.repeat(uv[:1], len(uv) - 1, 0), uv[1:])
+    assert np.all(np.abs(d - np.linalg.norm(GRID[1:] - GRID[0], axis=1)) < 4 * s)
+    sig = cal.to_dict()["param_sigma"]
+    assert abs(p["focal_px"] - 1600.0) < 4 * sig["focal_px"]
+    assert abs(p["height_m"] - 8.0) < 4 * sig["height_m"]
+    assert 0.2 < cal.variance_factor < 3.0
+    assert set(cal.residuals.id) >= {"lane0", "dash0_0", "width1", "stop0"}
+
+
+def test_without_across_lines_focal_guess_start():
+    """Only along lines and lengths (no across lines): the roll-0 focal-guess starts."""
+    cam = camera(roll_deg=0.0)
+    rows = scene(cam)
+    cal = fit_lines([r for r in rows if not r["id"].startswith("width")] +
+                    [r for r in rows if r["id"] == "width0"], SIZE)
+    assert cal.params["focal_px"] == pytest.approx(1600.0, rel=1e-5)
+    assert road_error(cal, cam, GRID) < 1e-4
+
+
+def test_points_of_known_position_fix_the_origin():
+    cam = camera()
+    rows = scene(cam)
+    for j, P in enumerate(([5.0, 0.0], [40.0, 3.5])):
+        u, v = cam.project(np.array([P]))[0]
+        rows.append({"id": f"pt{j}", "kind": "point", "u1": u, "v1": v, "x_m": P[0],
+                     "y_m": P[1], "sigma_m": 0.01})
+    cal = fit_lines(rows, SIZE)
+    w = cal.image_to_world(cam.project(GRID))
+    assert np.allclose(w, GRID, atol=1e-4)            # the world frame is the points' one
+    assert "x0" in cal.param_names
+
+
+def test_csv_reader_and_its_errors(tmp_path):
+    cam = camera()
+    df = pd.DataFrame(scene(cam))
+    p = tmp_path / "segments.csv"
+    df[["id", "kind", "u1", "v1", "u2", "v2", "length_m", "sigma_m", "direction"]].to_csv(p, index=False)
+    seg = read_segments(p, SIZE)
+    assert set(seg.kind) == {"along", "length"} and (seg.sigma_px == 1.0).all()
+    cal = fit_lines(p, SIZE)
+    assert cal.params["focal_px"] == pytest.approx(1600.0, rel=1e-4)
+    bad = df.copy()
+    bad["length_m"] = bad["length_m"].astype(object)
+    bad.loc[5, "length_m"] = "six"
+    bad.to_csv(p, index=False)
+    with pytest.raises(CalibrationError, match=r"segments\.csv: id dash0_3\.5: field length_m: 'six'"):
+        read_segments(p, SIZE)
+    bad = df.copy()
+    bad.loc[0, "kind"] = "diagonal"
+    bad.to_csv(p, index=False)
+    with pytest.raises(CalibrationError, match="id lane0: field kind: 'diagonal'"):
+        read_segments(p, SIZE)
+    with pytest.raises(CalibrationError, match="not found"):
+        read_segments(tmp_path / "missing.csv")
+
+
+def test_bad_inputs_name_the_constraint():
+    cam = camera()
+    rows = scene(cam)
+    lanes = [r for r in rows if r["kind"] == "along"]
+    with pytest.raises(CalibrationError, match="scale undetermined: no length"):
+        fit_lines(lanes, SIZE)
+    with pytest.raises(CalibrationError, match="road direction undetermined"):
+        fit_lines([lanes[0]] + [r for r in rows if r.get("direction") == "across"], SIZE)
+    out = [dict(r) for r in rows]
+    out[3]["u2"] = 2500.0
+    with pytest.raises(CalibrationError, match=r"id lane3: field u2 = 2500 px is outside the image"):
+        fit_lines(out, SIZE)
+    out = [dict(r) for r in rows]
+    out[4]["sigma_m"] = 0.0
+    with pytest.raises(CalibrationError, match=f"id {out[4]['id']}: field sigma_m must be > 0"):
+        fit_lines(out, SIZE)
+    with pytest.raises(CalibrationError, match="a along line has no length_m"):
+        fit_lines([{**lanes[0], "length_m": 3.0}] + rows[1:], SIZE)
+
+
+def test_all_lines_parallel_without_across_information_leaves_focal_undetermined():
+    """Camera looking square across the road (pan 90 deg, road direction parallel to the image
+    plane): the along lines are parallel in the image; without across information the focal
+    length is not determined; the message names it and the undirected lengths."""
+    cam = camera(yaw_deg=90.0, roll_deg=0.0, distance_m=25.0)
+    kw = {"xs": (-12.0, 12.0), "dash_x": (-10.0, -2.0, 5.0), "width_x": (-8.0, 6.0)}
+    with pytest.raises(CalibrationError, match="focal_px.* undetermined.*no across information"):
+        fit_lines(scene(cam, lengths="along", **kw), SIZE)
+    with pytest.raises(CalibrationError, match=r"lengths without direction \(dash0_0"):
+        fit_lines(scene(cam, lengths="undirected", **kw), SIZE)
+    # a lane width across fixes it
+    cal = fit_lines(scene(cam, lengths="both", **kw), SIZE)
+    assert cal.params["focal_px"] == pytest.approx(1600.0, rel=1e-4)
+
+
+def test_free_principal_point_undetermined_is_named():
+    cam = camera()
+    with pytest.raises(CalibrationError, match="principal point"):
+        fit_lines(scene(cam), SIZE, free_principal_point=True)
+
+
+def test_contradictory_length_warns_or_raises_with_its_id():
+    cam = camera()
+    rows = scene(cam, sigma_m=0.02)
+    rows[6] = {**rows[6], "length_m": 7.0}           # a dash said to be 7 m, truly 6
+    rid = rows[6]["id"]
+    with pytest.warns(CalibrationWarning, match=f"contradictory constraint.*{rid} \\(length"):
+        cal = fit_lines(rows, SIZE)
+    assert cal.variance_factor > 10
+    assert not np.allclose(cal.cov, cal.cov_apriori)     # eq. 10: inflated, both reported
+    with pytest.raises(CalibrationError, match=rid):
+        fit_lines(rows, SIZE, contradiction="raise")
+
+
+def test_distance_sigma_coverage_monte_carlo():
+    """The covariance's 1-sigma interval of a projected road distance holds the truth in
+    60-76 % of 240 noise draws (68 % expected): with the a-priori covariance (eq. 8; 67.5 %
+    with this seed) and with the one reported, inflated when s0^2 > 1 (eq. 10; 72.5 %)."""
+    cam = camera()
+    truth = scene(cam, sigma_m=0.03)
+    a, b = cam.project(np.array([[5.0, 0.0], [45.0, 3.5]]))
+    d_true = float(np.hypot(40.0, 3.5))
+    rng = np.random.default_rng(12345)
+    hit, hit_a, n = 0, 0, 240
+    for _ in range(n):
+        rows = []
+        for r in truth:
+            r = dict(r)
+            for c in ("u1", "v1", "u2", "v2"):
+                r[c] += rng.normal(0, 1.0)
+            r["sigma_px"] = 1.0
+            if r["kind"] == "length":
+                r["length_m"] += rng.normal(0, r["sigma_m"])
+            rows.append(r)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", CalibrationWarning)
+            cal = fit_lines(rows, SIZE)
+        d, s = cal.distance(a, b)
+        hit += abs(d[0] - d_true) <= s[0]
+        d, s = cal.distance(a, b, apriori=True)
+        hit_a += abs(d[0] - d_true) <= s[0]
+    assert 0.60 <= hit / n <= 0.76, hit / n
+    assert 0.60 <= hit_a / n <= 0.76, hit_a / n
+
+
+# ---- benchmark scoring --------------------------------------------------------------------
+def tiny_gt() -> dict:
+    """Image = road plane scaled 10 px/m (x_img = 10 y_road, y_img = 10 x_road); three lane
+    dividers x_img = 100, 135, 170 (3.5 m lanes), measurement lines y_img = 200 and 600."""
+    return {"measurementLines": [[0.0, 1.0, -200.0], [0.0, 1.0, -400.0], [0.0, 1.0, -600.0]],
+            "laneDivLines": [[1.0, 0.0, -100.0], [1.0, 0.0, -135.0], [1.0, 0.0, -170.0]],
+            "invalidLanes": {1},
+            "cars": [
+                # 40 m in 2 s -> 72 km/h; LiDAR says 71
+                {"valid": True, "laneIndex": {0}, "speed": 71.0,
+                 "intersections": [{"measurementLineId": 0, "videoTime": 10.0},
+                                   {"measurementLineId": 2, "videoTime": 12.0}]},
+                {"valid": True, "laneIndex": {0}, "speed": 36.0,     # 40 m in 4 s: exact
+                 "intersections": [{"measurementLineId": 2, "videoTime": 5.0},
+                                   {"measurementLineId": 0, "videoTime": 9.0}]},
+                {"valid": False, "laneIndex": {0}, "speed": 0.0, "intersections": []},
+                {"valid": True, "laneIndex": {1}, "speed": 50.0,     # invalid lane
+                 "intersections": [{"measurementLineId": 0, "videoTime": 1.0},
+                                   {"measurementLineId": 2, "videoTime": 2.0}]},
+                {"valid": True, "laneIndex": {0}, "speed": 50.0,     # misses the last line
+                 "intersections": [{"measurementLineId": 0, "videoTime": 1.0}]}],
+            "distanceMeasurement": [{"p1": [100, 200, 1], "p2": [100, 270, 1], "distance": 7.0,
+                                     "toVP1": True}]}
+
+
+def test_benchmark_scoring_on_a_tiny_synthetic_case():
+    gt = tiny_gt()
+
+    def to_world(uv):
+        uv = np.asarray(uv, float)
+        return np.column_stack([uv[:, 1] / 10.0, uv[:, 0] / 10.0])
+
+    e = B.speed_errors(gt, to_world)
+    assert len(e) == 2 and (e.lane == 0).all()
+    assert e.zone_m.iloc[0] == pytest.approx(40.0)
+    assert e.err_kmh.tolist() == pytest.approx([1.0, 0.0])
+    s = B.summary(e.err_kmh)
+    assert s["n"] == 2 and s["mean_abs_kmh"] == pytest.approx(0.5) and s["bias_kmh"] == pytest.approx(0.5)
+    # lane lines clipped to the road mask; distance segments as directed lengths
+    mask = np.zeros((800, 300), bool)
+    mask[150:700, 80:200] = True
+    (p, q) = B.clip_line(gt["laneDivLines"][1], mask)
+    assert p == pytest.approx([135, 150]) and q == pytest.approx([135, 699])
+    seg = B.segments_from_gt(gt, mask)
+    assert seg.kind.tolist() == ["along"] * 3 + ["length"]
+    assert seg.direction.iloc[-1] == "along" and seg.length_m.iloc[-1] == 7.0
+    validate_segments(seg, "tiny", image_size=(300, 800))
+
+
+def test_benchmark_on_real_session0_left():
+    d = require_shared("brnocompspeed", "session0_left")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", CalibrationWarning)
+        r = B.calibrate_video(d, None, B.SIGMA_PX, B.SIGMA_M, loo=False)
+    assert r["n"] >= 80
+    assert r["mean_abs_kmh"] < 1.0 and abs(r["bias_kmh"]) < 0.5
+    ref = B.speed_errors(B.read_gt(d), lambda uv: _ref(d).image_to_world(uv))
+    assert B.summary(ref.err_kmh)["mean_abs_kmh"] == pytest.approx(0.19, abs=0.01)  # the issue's figure
+
+
+def _ref(d):
+    import json
+
+    from lib.calibration import VanishingPointCalibration
+
+    c = json.loads((d / "system_dubska_optimal_calib.json").read_text())["camera_calibration"]
+    return VanishingPointCalibration(c["vp1"], c["vp2"], c["pp"], c["scale"], SIZE)
