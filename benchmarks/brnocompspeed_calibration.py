@@ -31,8 +31,10 @@ For every video folder under ``--data`` (default ``../shared/data/brnocompspeed`
 JSON (``--json F``)::
 
     {"settings": {...}, "videos": {NAME: {n, mean_abs_kmh, median_abs_kmh, p95_abs_kmh,
-      bias_kmh, params, variance_factor, warnings, loo: {segments: [...], median_abs_rel}}},
-     "pooled": {...}, "reference": {NAME: {...}}, "reference_pooled": {...},
+      bias_kmh, params, param_sigma, variance_factor, chi2, dof, warnings,
+      dropped_constraints, loo: {segments: [...], median_abs_rel}} or {..., error}},
+     "pooled": {...}, "per_video_mean_abs_kmh": x, "reference": {NAME: {...}},
+     "reference_pooled": {...},
      "loo_pooled": {median_abs_rel, n}}
 
 Usage::
@@ -114,11 +116,15 @@ def clip_line(line, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
 
 def segments_from_gt(gt: dict, mask: np.ndarray, sigma_px: float = SIGMA_PX,
                      sigma_m: float = SIGMA_M) -> pd.DataFrame:
-    """The clickable constraints of one video as a segments table (module docstring, 1)."""
-    rows = []
+    """The clickable constraints of one video as a segments table (module docstring, 1).
+    A divider line that misses the road area and a measured segment with an endpoint outside
+    the frame (nobody could click it) are left out; ``df.attrs["dropped"]`` names them."""
+    h, w = mask.shape
+    rows, dropped = [], []
     for i, l in enumerate(gt["laneDivLines"]):
         seg = clip_line(np.asarray(l, float), mask)
         if seg is None:
+            dropped.append(f"lane{i}: does not cross the road area")
             continue
         (u1, v1), (u2, v2) = seg
         rows.append({"id": f"lane{i}", "kind": "along", "u1": u1, "v1": v1, "u2": u2, "v2": v2,
@@ -127,10 +133,15 @@ def segments_from_gt(gt: dict, mask: np.ndarray, sigma_px: float = SIGMA_PX,
         p1 = np.asarray(d["p1"], float)
         p2 = np.asarray(d["p2"], float)
         p1, p2 = p1[:2] / p1[2], p2[:2] / p2[2]
+        if not all(0 <= p[0] <= w and 0 <= p[1] <= h for p in (p1, p2)):
+            dropped.append(f"dist{i}: an endpoint is outside the frame")
+            continue
         rows.append({"id": f"dist{i}", "kind": "length", "u1": p1[0], "v1": p1[1], "u2": p2[0],
                      "v2": p2[1], "length_m": float(d["distance"]), "sigma_m": sigma_m,
                      "direction": "along" if d["toVP1"] else "across", "sigma_px": sigma_px})
-    return pd.DataFrame(rows)
+    df = pd.DataFrame(rows)
+    df.attrs["dropped"] = dropped
+    return df
 
 
 def _meet(l1, l2) -> np.ndarray:
@@ -233,7 +244,7 @@ def calibrate_video(folder: Path, out_dir: Path | None, sigma_px: float, sigma_m
            "param_sigma": cal.to_dict()["param_sigma"],
            "variance_factor": cal.variance_factor, "chi2": cal.chi2, "dof": cal.dof,
            "n_segments": {k: int(v) for k, v in seg.kind.value_counts().items()},
-           "warnings": warns}
+           "warnings": warns, "dropped_constraints": seg.attrs.get("dropped", [])}
     if loo:
         L = leave_one_out(seg, size, sigma_px=sigma_px)
         rel = [abs(x["rel_err"]) for x in L if x["rel_err"] is not None]
@@ -279,17 +290,24 @@ def main(argv=None) -> int:
     ours, ref, loo = [], [], []
     print(f"{'video':18s} {'n':>4s} {'mean':>6s} {'median':>6s} {'p95':>6s} {'bias':>6s} "
           f"{'f px':>7s} {'h m':>6s} {'s0^2':>6s} {'LOO':>6s} | ref mean / bias")
+    from lib.calibration import CalibrationError
+
     for f in folders:
-        r = calibrate_video(f, a.out, a.sigma_px, a.sigma_m, loo=not a.no_loo)
-        e = r.pop("_errors")
-        ours.append(e.err_kmh.to_numpy())
-        out["videos"][f.name] = r
         rr = reference_video(f)
         rs = None
         if rr is not None:
             rs = summary(rr.err_kmh)
             out["reference"][f.name] = rs
             ref.append(rr.err_kmh.to_numpy())
+        try:
+            r = calibrate_video(f, a.out, a.sigma_px, a.sigma_m, loo=not a.no_loo)
+        except CalibrationError as exc:      # the clickable constraints do not suffice
+            out["videos"][f.name] = {**summary([]), "error": str(exc)}
+            print(f"{f.name:18s} calibration failed: {exc}")
+            continue
+        e = r.pop("_errors")
+        ours.append(e.err_kmh.to_numpy())
+        out["videos"][f.name] = r
         if "loo" in r:
             loo += [abs(x["rel_err"]) for x in r["loo"]["segments"] if x["rel_err"] is not None]
         m = r["loo"]["median_abs_rel"] if "loo" in r and r["loo"]["median_abs_rel"] is not None else np.nan
@@ -303,6 +321,9 @@ def main(argv=None) -> int:
         p = out["pooled"]
         print(f"{'pooled':18s} {p['n']:4d} {p['mean_abs_kmh']:6.2f} {p['median_abs_kmh']:6.2f} "
               f"{p['p95_abs_kmh']:6.2f} {p['bias_kmh']:+6.2f}")
+    done = [v["mean_abs_kmh"] for v in out["videos"].values() if v.get("mean_abs_kmh") is not None]
+    if done:                 # every video weighs the same (the pooled figure counts cars)
+        out["per_video_mean_abs_kmh"] = float(np.mean(done))
     if ref:
         out["reference_pooled"] = summary(np.concatenate(ref))
     if loo:

@@ -125,6 +125,25 @@ def test_without_across_lines_focal_guess_start():
     assert road_error(cal, cam, GRID) < 1e-4
 
 
+def test_position_covariance_and_homography_samples():
+    """The stage-facing pieces: position covariances (N, 2, 2) and H samples agree with the
+    distance sigma of the delta method."""
+    rng = np.random.default_rng(7)
+    cam = camera()
+    cal = fit_lines(scene(cam, rng, noise_px=0.5, sigma_m=0.02), SIZE)
+    uv = cam.project(np.array([[5.0, 0.0], [45.0, 3.5]]))
+    C = cal.covariance(uv, point_sigma_px=0.5)
+    assert C.shape == (2, 2, 2) and np.all(np.linalg.eigvalsh(C) > 0)
+    Hs = cal.homography_samples(400, rng=1)
+    assert Hs.shape == (400, 3, 3)
+    q = np.einsum("nij,kj->nki", Hs, np.column_stack([uv, np.ones(2)]))
+    w = q[..., :2] / q[..., 2:]
+    dd = np.linalg.norm(w[:, 1] - w[:, 0], axis=1)
+    d, s = cal.distance(uv[:1], uv[1:])
+    assert np.std(dd) == pytest.approx(s[0], rel=0.15)
+    assert np.mean(dd) == pytest.approx(d[0], abs=0.2 * s[0])
+
+
 def test_points_of_known_position_fix_the_origin():
     cam = camera()
     rows = scene(cam)
@@ -294,6 +313,51 @@ def test_benchmark_scoring_on_a_tiny_synthetic_case():
     assert seg.kind.tolist() == ["along"] * 3 + ["length"]
     assert seg.direction.iloc[-1] == "along" and seg.length_m.iloc[-1] == 7.0
     validate_segments(seg, "tiny", image_size=(300, 800))
+
+
+def test_benchmark_runs_on_an_unseen_synthetic_folder(tmp_path):
+    """A folder of the data set's layout made from a known camera (exact clicks): the
+    benchmark finds it, calibrates it from lines and lengths only and scores ~0 km/h."""
+    import json
+    import pickle
+
+    import cv2
+
+    cam = camera()
+    d = tmp_path / "data" / "synthetic_video"
+    d.mkdir(parents=True)
+    cv2.imwrite(str(d / "screen.png"), np.zeros((SIZE[1], SIZE[0]), np.uint8))
+
+    def image_line(A, Bp):
+        uv = cam.project(np.array([A, Bp], float))
+        l = np.cross(np.r_[uv[0], 1.0], np.r_[uv[1], 1.0])
+        return (l / np.hypot(l[0], l[1])).tolist()
+
+    rows = scene(cam)
+    dm = [{"p1": [r["u1"], r["v1"], 1.0], "p2": [r["u2"], r["v2"], 1.0], "distance": r["length_m"],
+           "toVP1": r["direction"] == "along"} for r in rows if r["kind"] == "length"]
+    cars = []
+    for k in range(30):
+        v = 60.0 + k                                     # km/h
+        t0 = 2.0 * k
+        cars.append({"carId": k, "valid": True, "laneIndex": {k % 3}, "speed": v,
+                     "intersections": [{"measurementLineId": 0, "videoTime": t0},
+                                       {"measurementLineId": 1, "videoTime": t0 + 35.0 / (v / 3.6)}]})
+    gt = {"fps": 50.0, "invalidLanes": set(), "cars": cars, "distanceMeasurement": dm,
+          "measurementLines": [image_line((5, -5), (5, 10)), image_line((40, -5), (40, 10))],
+          "laneDivLines": [image_line((0, y), (50, y)) for y in LANES]}
+    with open(d / "gt_data.pkl", "wb") as f:
+        pickle.dump(gt, f, protocol=2)
+    out = tmp_path / "out"
+    assert B.main(["--data", str(tmp_path / "data"), "--out", str(out), "--json",
+                   str(tmp_path / "b.json")]) == 0
+    r = json.loads((tmp_path / "b.json").read_text())
+    v = r["videos"]["synthetic_video"]
+    assert v["n"] == 30 and v["mean_abs_kmh"] < 0.01
+    assert r["loo_pooled"]["median_abs_rel"] < 1e-4 and r["reference"] == {}
+    cal = json.loads((out / "synthetic_video" / "calibration.json").read_text())
+    assert np.asarray(cal["H_image_to_world"]).shape == (3, 3)
+    assert cal["params"]["focal_px"] == pytest.approx(1600.0, rel=1e-4)
 
 
 def test_benchmark_on_real_session0_left():

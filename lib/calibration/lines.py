@@ -377,9 +377,49 @@ class LineCalibration:
     fixed: dict = field(default_factory=dict)
 
     @property
-    def covariance(self) -> np.ndarray:
-        """The parameter covariance of eq. (10) (angles in rad^2)."""
+    def param_covariance(self) -> np.ndarray:
+        """The parameter covariance of eq. (10) (order :attr:`param_names`; angles in rad)."""
         return self.cov
+
+    def _pjac(self, fun, x: np.ndarray) -> np.ndarray:
+        """Central-difference Jacobian of ``fun`` (flat output) in the parameters."""
+        cols = []
+        for j in range(len(x)):
+            e = np.zeros_like(x)
+            e[j] = 1e-6 * max(1.0, abs(x[j]))
+            cols.append((fun(x + e) - fun(x - e)) / (2 * e[j]))
+        return np.column_stack(cols)
+
+    def jacobian(self, uv) -> np.ndarray:
+        """``d(x, y)/d(u, v)`` (N, 2, 2), metres per pixel, at pixels ``uv``."""
+        return _world_jac(self.H_image_to_world, np.asarray(uv, float).reshape(-1, 2))
+
+    def covariance(self, uv, point_sigma_px: float = 0.0, apriori: bool = False) -> np.ndarray:
+        """Covariance (N, 2, 2) m^2 of the road positions of pixels ``uv`` from the parameter
+        covariance (delta method; eq. 10, or eq. 8 with ``apriori``), plus
+        ``point_sigma_px^2 J J^T`` for an isotropic error of the pixel itself -- the
+        signature of :meth:`lib.calibration.Calibration.covariance`. Without points of known
+        position the positions are relative to the camera's foot (the world origin), so a
+        distance's sigma is best taken from :meth:`distance`."""
+        uv = np.asarray(uv, float).reshape(-1, 2)
+        Jp = self._pjac(lambda x: _to_world(self._H(x), uv).ravel(), self.x)
+        C = self.cov_apriori if apriori else self.cov
+        P = (Jp @ C @ Jp.T).reshape(len(uv), 2, len(uv), 2)
+        out = np.stack([P[i, :, i, :] for i in range(len(uv))])
+        if point_sigma_px > 0:
+            J = self.jacobian(uv)
+            out = out + point_sigma_px ** 2 * np.einsum("nik,njk->nij", J, J)
+        return out
+
+    def homography_samples(self, n: int, rng: np.random.Generator | int | None = 0,
+                           apriori: bool = False) -> np.ndarray:
+        """``n`` homographies (n, 3, 3) image -> world of parameter vectors drawn from
+        ``N(x, Cov)`` (eq. 10, or eq. 8 with ``apriori``): the form of
+        :attr:`lib.calibration.Calibration.H_samples`, for a Monte-Carlo consumer."""
+        rng = np.random.default_rng(rng)
+        C = self.cov_apriori if apriori else self.cov
+        X = rng.multivariate_normal(self.x, C, size=int(n), method="eigh")
+        return np.stack([self._H(x) for x in X])
 
     @property
     def H_world_to_image(self) -> np.ndarray:
@@ -425,11 +465,7 @@ class LineCalibration:
             return np.linalg.norm(_to_world(H, b) - _to_world(H, a), axis=1)
 
         d0 = dist(self.x)
-        Jd = np.empty((len(d0), len(self.x)))
-        for j in range(len(self.x)):
-            e = np.zeros_like(self.x)
-            e[j] = 1e-6 * max(1.0, abs(self.x[j]))
-            Jd[:, j] = (dist(self.x + e) - dist(self.x - e)) / (2 * e[j])
+        Jd = self._pjac(dist, self.x)
         C = self.cov_apriori if apriori else self.cov
         return d0, np.sqrt(np.einsum("ij,jk,ik->i", Jd, C, Jd))
 
