@@ -64,8 +64,9 @@ reflective with ``f, h > 0``). Starting values: ``v1`` the least-squares interse
 along-direction segments (the unit null vector of their stacked homogeneous lines), ``v2``
 that of the across-direction segments when there are >= 2 of them; then ``f`` from the
 orthogonality of the two directions (eq. 1 of :mod:`lib.calibration.vanishing`) and the
-rotation from ``K^-1 v1, K^-1 v2``; without across information the rotation from ``v1`` with
-roll 0 and several focal guesses (``0.5 ... 4`` image widths; the lowest cost is kept); ``h``
+rotation from ``K^-1 v1, K^-1 v2``; without across information (or when that start fails or
+ends with ``chi2 > 4 dof``) the rotation from ``v1`` with roll 0 and several focal guesses
+(:data:`FOCAL_GUESSES`, 0.5 ... 4 image widths; the lowest cost is kept); ``h``
 from the median ratio of the known to the back-projected lengths (lengths scale with ``h``).
 
 With ``J`` the Jacobian of the normalised residuals at the solution (``n`` residuals, ``p``
@@ -76,9 +77,9 @@ parameters, ``chi2 = sum r^2``, ``dof = n - p``)::
     Cov = Cov_apriori max(1, s0^2)                                                      (10)
 
 i.e. the covariance is inflated when the chi-square says the sigmas were too optimistic,
-never deflated; both are reported. A parameter the constraints cannot determine (a
-Jacobian column of unit norm scaled that leaves the smallest singular value below
-``RANK_TOL`` of the largest) raises :class:`CalibrationError` naming the parameter and the
+never deflated; both are reported. A parameter the constraints cannot determine (with the
+Jacobian's columns scaled to unit norm, a smallest singular value below ``RANK_TOL`` times the
+largest; the parameters named are the large components of its singular vector) raises :class:`CalibrationError` naming the parameter and the
 missing constraint; so do missing inputs checked before the fit (no along direction, no
 length and no point: the scale), a segment outside the image, bad cells. A residual beyond
 ``max_residual`` sigmas is a :class:`CalibrationWarning` (or, with ``contradiction="raise"``,
@@ -317,9 +318,7 @@ def vanishing_point(p1: np.ndarray, p2: np.ndarray, scale: float = 1000.0,
     c = np.asarray(centre, float)
     a = np.column_stack([(p1 - c) / scale, np.ones(len(p1))])
     b = np.column_stack([(p2 - c) / scale, np.ones(len(p2))])
-    L = np.cross(a, b)
-    n = np.linalg.norm(L[:, :2], axis=1)
-    L = L / n[:, None] * n[:, None]                   # unit normal times the length
+    L = np.cross(a, b)            # |(l_1, l_2)| = the segment's length: length-weighted lines
     _, _, Vt = np.linalg.svd(L)
     v = Vt[-1]
     T = np.array([[scale, 0, c[0]], [0, scale, c[1]], [0, 0, 1.0]])
