@@ -74,13 +74,16 @@ def raw_files(c: str, P: Mapping) -> dict[str, Path]:
     """The raw files of crossing ``c`` that the stages read, each a declared input (an edited
     ``points.csv`` reruns calibration and what follows).
 
-    Keys: ``points`` (the control points), ``scene`` (synthetic crossings), and per clip
+    Keys: ``points`` (the control points), ``segments`` (the lines and lengths of
+    ``calibration.source: lines``; only with that source), ``scene`` (synthetic crossings), and per clip
     ``video:<clip>``, ``timestamps:<clip>`` (always for a synthetic crossing, else when the file
     exists) and ``truth:<clip>`` (likewise). For a synthetic crossing they are what the
     simulator writes: the same set whether the folder exists yet or not.
     """
     syn = synthetic(P)
     out = {"points": paths.raw_dir(c) / P["calibration"]["points_file"]}
+    if P["calibration"]["source"] == "lines":
+        out["segments"] = paths.raw_dir(c) / P["calibration"]["segments_file"]
     if syn:
         out["scene"] = paths.scene_file(c)
     for clip in P["clips"]:
@@ -92,6 +95,11 @@ def raw_files(c: str, P: Mapping) -> dict[str, Path]:
         if syn or tr.is_file():
             out[f"truth:{clip}"] = tr
     return out
+
+
+def _calibration_input(P: Mapping) -> str:
+    """Stage 10's input of its ``calibration.source``: ``points`` or ``segments`` (lines)."""
+    return "segments" if P["calibration"]["source"] == "lines" else "points"
 
 
 def preview_clip(P: Mapping) -> str:
@@ -167,7 +175,7 @@ def _report_inputs(c: str, clip: str | None, P: Mapping) -> Files:
 STAGES: dict[str, Stage] = {s.name: s for s in [
     Stage("05-simulate-scene", ("scene",), False, _raw_inputs, lambda c, clip: {}),
     Stage("10-calibrate-camera", ("calibration",), False,
-          lambda c, clip, P: {"points": raw_files(c, P)["points"],
+          lambda c, clip, P: {_calibration_input(P): raw_files(c, P)[_calibration_input(P)],
                               "video": paths.video_file(c, preview_clip(P))},
           lambda c, clip: {"calibration": paths.calibration_file(c)}),
     Stage("20-detect-vehicles", ("detection",), True,

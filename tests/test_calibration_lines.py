@@ -378,3 +378,79 @@ def _ref(d):
 
     c = json.loads((d / "system_dubska_optimal_calib.json").read_text())["camera_calibration"]
     return VanishingPointCalibration(c["vp1"], c["vp2"], c["pp"], c["scale"], SIZE)
+
+
+# --- the calibration stage with source: lines -------------------------------------------
+
+def _lines_crossing(data_root, rows, name="x") -> "Path":
+    """A tiny crossing folder: ``raw/<name>/calibration/segments.csv`` (no video)."""
+    p = data_root / "raw" / name / "calibration" / "segments.csv"
+    p.parent.mkdir(parents=True, exist_ok=True)
+    pd.DataFrame(rows).to_csv(p, index=False)
+    return p
+
+
+LINES_PARAMS = {"source": "lines", "image_size": list(SIZE), "n_monte_carlo": 200}
+
+
+def test_stage_source_lines_writes_the_point_methods_keys(data_root):
+    import json
+
+    from lib import calibration as C
+    from lib import events, stages
+    from lib.params import validate
+
+    cam = camera()
+    src = _lines_crossing(data_root, scene(cam, np.random.default_rng(5), noise_px=0.5))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", CalibrationWarning)
+        cal = C.calibrate("x", {"calibration": LINES_PARAMS})
+    out = paths.calibration_file("x")
+    d = json.loads(out.read_text())
+    # every key the point methods write (and the readers of calibration.json use) is there
+    ref = C.Calibration(H=np.eye(3), method="lsq").to_dict()
+    assert set(ref) <= set(d) and d["method"] == "lines" and "lines" in d
+    assert len(d["uncertainty"]["H_samples"]) == 200 and d["provenance"]["inputs"]
+    assert str(src) in json.dumps(d["provenance"])
+    back = C.Calibration.load(out)
+    assert back.lines["params"]["focal_px"] == pytest.approx(cal.lines["params"]["focal_px"])
+    # the stage's homography is fit_lines' on the same file (click sigma: click_sigma_px)
+    lc = fit_lines(src, SIZE, sigma_px=0.5)
+    uv = cam.project(GRID)
+    assert np.allclose(back.image_to_world(uv, warn=False), lc.image_to_world(uv), atol=1e-6)
+    assert road_error(lc, cam, GRID) < 0.02 * 45.0      # the tolerance of the noisy fit test
+    # the uncertainty of the point methods' form: covariance from the samples, > 0, finite
+    cov = back.covariance(uv, warn=False)
+    assert np.all(np.isfinite(cov)) and np.all(np.linalg.eigvalsh(cov)[:, -1] > 0)
+    # the hull of the endpoints is the measured region of the events stage
+    hull = events.calibration_hull_world(out)
+    assert hull is not None and len(hull) >= 3
+    assert back.inside_hull(cam.project(np.array([[20.0, 1.0]]))).all()
+    # the DAG's stage-10 input is the segments file
+    P = validate({"crossing": "x", "calibration": LINES_PARAMS})
+    ins = stages.inputs("10-calibrate-camera", "x", None, P)
+    assert ins["segments"] == src and "points" not in ins
+    assert stages.raw_files("x", P)["segments"] == src
+    # the grid / bird's-eye helpers work without control points
+    assert len(C.world_grid_lines(back, 10.0)) > 2
+
+
+def test_stage_source_lines_errors_name_file_and_field(data_root):
+    from lib import calibration as C
+
+    with pytest.raises(CalibrationError, match=r"segments\.csv: segments file not found"):
+        C.calibrate("x", {"calibration": LINES_PARAMS})
+    rows = scene(camera())
+    rows[0]["u1"] = "abc"
+    src = _lines_crossing(data_root, rows)
+    with pytest.raises(CalibrationError, match=r"id lane0: field u1: 'abc' is not a number") as ei:
+        C.calibrate("x", {"calibration": LINES_PARAMS})
+    assert str(src) in str(ei.value)
+    _lines_crossing(data_root, scene(camera()))
+    with pytest.raises(CalibrationError, match=r"calibration\.image_size is needed by source lines"):
+        C.calibrate("x", {"calibration": {"source": "lines"}})
+    with pytest.raises(CalibrationError, match=r"calibration\.lines: unknown key\(s\) \[.nope.\]"):
+        C.calibrate("x", {"calibration": {"source": "lines", "lines": {"nope": 1}}})
+    assert not paths.calibration_file("x").exists()
+    with pytest.raises(CalibrationError, match=r"calibration\.source: 'survey' is not one of points, lines"):
+        C.calibrate("x", {"calibration": {"source": "survey"}})

@@ -59,10 +59,11 @@ Modules
 ``lines``         calibration without a survey: a pinhole camera (focal length, tilt, roll,
                   pan, height) fitted to line segments along / across the road and known
                   lengths (:func:`fit_lines`, ``segments.csv`` via :func:`read_segments`);
-                  not yet wired into the stage
+                  the stage's ``calibration.source: lines``
 ``result``        the fitted :class:`Calibration` (projection, hull, covariance, JSON IO)
 ``fitting``       residuals, leave-one-out, method selection, :func:`fit`
-``stage``         the stage entry :func:`calibrate` (``points.csv`` -> ``calibration.json``)
+``stage``         the stage entry :func:`calibrate` (``points.csv`` or ``segments.csv`` ->
+                  ``calibration.json``)
 ``picking``       picking control points by hand and the clicking UI :class:`PointPicker`
                   (notebook 01)
 ``drawing``       world grid and bird's-eye view (notebook 10)
@@ -89,7 +90,8 @@ from .points import check_geometry, load_points, read_points_table, validate_poi
 from .result import Calibration
 from .vanishing import VanishingPointCalibration
 from .stage import (
-    STAGE, calibrate, points_path, preview_video, read_frame, run_stage, video_size)
+    STAGE, calibrate, fit_segments, points_path, preview_video, read_frame, run_stage,
+    segments_path, video_size)
 from .uncertainty import monte_carlo
 
 __all__ = ["METHODS", "POINT_COLUMNS", "SELECT_BY", "STAGE", "TIE_REL", "WORLD_GROUPS",
@@ -100,4 +102,4 @@ __all__ = ["METHODS", "POINT_COLUMNS", "SELECT_BY", "STAGE", "TIE_REL", "WORLD_G
            "monte_carlo", "normalised_residuals", "orient", "picked_points_path", "pinhole_check",
            "points_frame", "points_path", "preview_video", "read_frame", "read_points_table",
            "refine", "refine_ml", "run_stage", "save_points", "section", "undistort_px", "validate_points",
-           "video_size", "world_grid_lines", "write_points_template"]
+           "video_size", "fit_segments", "segments_path", "world_grid_lines", "write_points_template"]

@@ -9,11 +9,20 @@ import numpy as np
 from .result import Calibration, _none_to_nan
 
 
+def _world_points(cal: Calibration) -> np.ndarray:
+    """World points (N, 2) m spanning the calibrated area: the control points, or without
+    them (``source: lines``) the hull of the segments' endpoints projected to the road."""
+    if cal.residuals:
+        return _none_to_nan([[r["x"], r["y"]] for r in cal.residuals])
+    xy = cal.image_to_world(np.asarray(cal.hull_uv, float), warn=False)
+    return xy[np.isfinite(xy).all(1)]
+
+
 def world_grid_lines(cal: Calibration, step_m: float = 5.0, n_seg: int = 60
                      ) -> list[np.ndarray]:
     """Lines of a metric grid over the control points' world extent (plus one step), as image
     polylines (each (n_seg,2) px, NaN beyond the horizon)."""
-    xy = _none_to_nan([[r["x"], r["y"]] for r in cal.residuals])
+    xy = _world_points(cal)
     lo = np.floor(xy.min(0) / step_m - 1) * step_m
     hi = np.ceil(xy.max(0) / step_m + 1) * step_m
     lines = []
@@ -36,7 +45,7 @@ def birdseye(cal: Calibration, frame: np.ndarray, px_per_m: float = 10.0,
     """
     import cv2
 
-    xy = _none_to_nan([[r["x"], r["y"]] for r in cal.residuals])
+    xy = _world_points(cal)
     lo = xy.min(0) - margin_m
     hi = xy.max(0) + margin_m
     s = min(px_per_m, max_px / max(hi - lo))

@@ -26,10 +26,24 @@ def section(params: Mapping | None) -> dict:
         params = params["calibration"]
     elif any(k in params for k in ("crossing", "clips", "description", "scene")):
         params = params.get("calibration") or {}        # full params without the section
-    unknown = set(params) - set(section_schema("calibration")["properties"])
+    props = section_schema("calibration")["properties"]
+    unknown = set(params) - set(props)
     if unknown:
         raise CalibrationError(f"calibration: unknown key(s) {sorted(unknown)}")
-    return section_params("calibration", params)
+    sub = params.get("lines")
+    if isinstance(sub, Mapping):
+        unknown = set(sub) - set(props["lines"]["properties"])
+        if unknown:
+            raise CalibrationError(f"calibration.lines: unknown key(s) {sorted(unknown)} (known: "
+                                   f"{', '.join(props['lines']['properties'])})")
+    sec = section_params("calibration", params)
+    for where, val, allowed in (("source", sec["source"], props["source"]["enum"]),
+                                ("lines.contradiction", sec["lines"]["contradiction"],
+                                 props["lines"]["properties"]["contradiction"]["enum"])):
+        if val not in allowed:
+            raise CalibrationError(f"calibration.{where}: {val!r} is not one of "
+                                   f"{', '.join(allowed)}")
+    return sec
 
 
 def _camera(sec: Mapping) -> dict | None:

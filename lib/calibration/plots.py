@@ -177,6 +177,55 @@ def plot_uncertainty(ax, frame: np.ndarray, cal, step_px: int = 40, colorbar=Non
     ax.set_xlim(0, W_img)
     ax.set_ylim(H_img, 0)
     unc = cal.uncertainty
-    ax.set_title(f"1-sigma from click {unc['click_sigma_px']} px, survey {unc['survey_sigma_m']} m, "
+    what = (f"survey {unc['survey_sigma_m']} m" if cal.method != "lines" else
+            "the segments' lengths (camera-parameter draws)")
+    ax.set_title(f"1-sigma from click {unc['click_sigma_px']} px, {what}, "
                  f"{unc['n_samples']} MC samples (ellipses x{scale:.0f} in image space)")
     return {**G, "scale": scale}
+
+
+def segment_points(cal, seg: pd.DataFrame) -> pd.DataFrame:
+    """The endpoints of a segments table (``calibration.source: lines``) in the layout of
+    the control-point table the other figures take: ``point_id`` (``<id>.1``, ``<id>.2``),
+    ``u, v`` (px) and ``x, y`` (m) their projections through ``cal`` (so the reprojection
+    residuals are zero: the constraints' own residuals are in ``cal.lines``)."""
+    rows = []
+    for r in seg.itertuples(index=False):
+        ends = [(r.u1, r.v1)] if r.kind == "point" else [(r.u1, r.v1), (r.u2, r.v2)]
+        for k, (u, v) in enumerate(ends, 1):
+            rows.append({"point_id": f"{r.id}.{k}", "u": float(u), "v": float(v)})
+    out = pd.DataFrame(rows, columns=["point_id", "u", "v"])
+    xy = cal.image_to_world(out[["u", "v"]].to_numpy(float), warn=False)
+    out["x"], out["y"] = xy[:, 0], xy[:, 1]
+    return out
+
+
+#: Colour of each segment kind in :func:`plot_segments`.
+KIND_COLOURS = {"along": "yellow", "across": "cyan", "length": "magenta", "point": "orange"}
+
+
+def plot_segments(ax, frame: np.ndarray, cal, seg: pd.DataFrame, note: str = "") -> None:
+    """The segments of ``calibration.source: lines`` on the frame, coloured by kind, each
+    labelled with its id and its normalised residual (sigmas; the largest of its terms),
+    with the hull of the endpoints."""
+    res = pd.DataFrame((cal.lines or {}).get("residuals") or [])
+    worst = (res.assign(a=res["norm"].abs()).groupby("id")["a"].max().to_dict()
+             if len(res) else {})
+    _image_axes(ax, frame)
+    hull = _hull(cal)
+    ax.plot(hull[:, 0], hull[:, 1], "--", color="w", lw=1, label="hull of the endpoints")
+    seen = set()
+    for r in seg.itertuples(index=False):
+        c = KIND_COLOURS.get(r.kind, "white")
+        lab = r.kind if r.kind not in seen else None
+        seen.add(r.kind)
+        if r.kind == "point":
+            ax.plot([r.u1], [r.v1], "o", mfc="none", mec=c, ms=9, label=lab)
+        else:
+            ax.plot([r.u1, r.u2], [r.v1, r.v2], "-", color=c, lw=2, label=lab)
+        ax.annotate(f"{r.id} ({worst.get(r.id, float('nan')):.1f}σ)", (r.u1, r.v1),
+                    xytext=(5, -5), textcoords="offset points", color=c, fontsize=8)
+    p = (cal.lines or {}).get("params") or {}
+    ax.set_title(f"Segments ({note}); f {p.get('focal_px', float('nan')):.0f} px, tilt "
+                 f"{p.get('tilt_deg', float('nan')):.1f}°, height {p.get('height_m', float('nan')):.2f} m")
+    ax.legend(loc="lower right", fontsize=8)

@@ -68,6 +68,11 @@ class Calibration:
         ``click_sigma_px, survey_sigma_m, n_monte_carlo, seed``.
     H_samples : ndarray (K,3,3) or None
         Monte-Carlo homographies (stored in the JSON as ``uncertainty.H_samples``).
+    lines : dict or None
+        ``calibration.source: lines`` only: the fitted camera
+        (:meth:`lib.calibration.lines.LineCalibration.to_dict`: parameters, their sigmas and
+        covariance, the residual of every segment); ``residuals`` and ``loo`` are then empty
+        (no control points) and ``hull_uv`` is the hull of the segments' endpoints.
     """
 
     H: np.ndarray
@@ -85,6 +90,7 @@ class Calibration:
     uncertainty: dict = field(default_factory=dict)
     H_samples: np.ndarray | None = None
     provenance: dict | None = None
+    lines: dict | None = None
 
     # -- geometry -------------------------------------------------------------------------
     @property
@@ -228,6 +234,8 @@ class Calibration:
             "uncertainty": unc,
             "provenance": self.provenance,
         }
+        if self.lines is not None:
+            d["lines"] = self.lines
         return _nan_to_none(d)
 
     @classmethod
@@ -252,7 +260,8 @@ class Calibration:
                        world_frame=dict(d.get("world_frame") or LocalFrame().to_dict()),
                        camera=d.get("camera"), image_size=d.get("image_size"),
                        hull_uv=np.asarray(d.get("hull_uv") or np.zeros((0, 2)), float),
-                       uncertainty=unc, H_samples=samples, provenance=d.get("provenance"))
+                       uncertainty=unc, H_samples=samples, provenance=d.get("provenance"),
+                       lines=d.get("lines"))
         except (KeyError, TypeError, ValueError) as exc:
             raise CalibrationError(f"{source}: not a valid calibration file: {exc!r}") from exc
 
