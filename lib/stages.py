@@ -75,14 +75,15 @@ def raw_files(c: str, P: Mapping) -> dict[str, Path]:
     ``points.csv`` reruns calibration and what follows).
 
     Keys: ``points`` (the control points), ``segments`` (the lines and lengths of
-    ``calibration.source: lines``; only with that source), ``scene`` (synthetic crossings), and per clip
+    ``calibration.source: lines``; with that source, and for a synthetic crossing, whose
+    simulator writes it), ``scene`` (synthetic crossings), and per clip
     ``video:<clip>``, ``timestamps:<clip>`` (always for a synthetic crossing, else when the file
     exists) and ``truth:<clip>`` (likewise). For a synthetic crossing they are what the
     simulator writes: the same set whether the folder exists yet or not.
     """
     syn = synthetic(P)
     out = {"points": paths.raw_dir(c) / P["calibration"]["points_file"]}
-    if P["calibration"]["source"] == "lines":
+    if syn or P["calibration"]["source"] == "lines":
         out["segments"] = paths.raw_dir(c) / P["calibration"]["segments_file"]
     if syn:
         out["scene"] = paths.scene_file(c)

@@ -454,3 +454,68 @@ def test_stage_source_lines_errors_name_file_and_field(data_root):
     assert not paths.calibration_file("x").exists()
     with pytest.raises(CalibrationError, match=r"calibration\.source: 'survey' is not one of points, lines"):
         C.calibrate("x", {"calibration": {"source": "survey"}})
+
+
+# --- synthetic scenes: the simulator's segments.csv ----------------------------------------
+
+def _shipped_scene(name="sim-brake4-30"):
+    import yaml
+
+    from lib.simulate import build_scene
+
+    P = yaml.safe_load((paths.ROOT / "params" / f"{name}.yaml").read_text())
+    return build_scene(P["scene"], source=name)
+
+
+def test_simulated_segments_are_the_painted_markings_with_click_noise():
+    from lib.simulate import DASH_M, DASH_PERIOD_M
+
+    sc = _shipped_scene()
+    seg = sc.segments_table()
+    assert seg.equals(sc.segments_table())                      # seeded: [seed, 8]
+    v = validate_segments(seg, image_size=sc.camera.image_size)
+    assert set(v.kind) == {"along", "across", "length"}
+    assert {"edge_r", "divr1", "zebra_near", "zebra_width", "divl1_run"} <= set(v.id)
+    rows = sc.marking_segments()
+    sig = float(sc.spec["noise"]["click_sigma_px"])
+    for r, t in zip(rows, v.itertuples()):
+        uv = sc.camera.project(np.array([r["p1"], r["p2"]], float))
+        e = np.abs(uv - [[t.u1, t.v1], [t.u2, t.v2]])
+        assert r["id"] == t.id and e.max() < 5 * sig and e.max() > 0
+        if r["kind"] == "length":                               # the scene's true length
+            assert np.hypot(*np.subtract(r["p2"], r["p1"])) == pytest.approx(r["length_m"])
+        if "_dash" in r["id"]:                                  # dash ends, as painted
+            ph = np.mod(np.array([r["p1"][0], r["p2"][0]]) + sc.road.length / 2 + 300, DASH_PERIOD_M)
+            assert np.allclose(ph, [0.0, DASH_M], atol=1e-9)
+
+
+def test_simulated_scene_calibrated_from_lane_lines_only():
+    """sim-brake4-30 from its segments.csv alone: f, height within 1 %, tilt and pan within
+    0.3 deg, and road distances over the measured area within 0.3 m RMS."""
+    sc = _shipped_scene()
+    cam = sc.camera
+    lc = fit_lines(sc.segments_table(), cam.image_size, sigma_px=sc.spec["noise"]["click_sigma_px"])
+    p = cal_p = lc.params
+    assert p["focal_px"] == pytest.approx(cam.K[0, 0], rel=0.01)
+    assert p["height_m"] == pytest.approx(cam.center[2], rel=0.01)
+    assert p["tilt_deg"] == pytest.approx(np.degrees(np.arctan2(20.0, 30.0)), abs=0.3)
+    assert p["pan_deg"] == pytest.approx(30.0, abs=0.3)
+    assert 0.2 < lc.variance_factor < 3.0 and cal_p["roll_deg"] == pytest.approx(0.0, abs=0.5)
+    g = np.array([[x, y] for x in np.arange(-20.0, 60.0, 5.0) for y in (-5.0, -1.5, 1.5, 5.0)])
+    assert road_error(lc, cam, g) < 0.6
+
+
+def test_cheirality_rejects_the_mirrored_camera():
+    from lib.calibration.lines import _Problem
+
+    cam = camera()
+    seg = validate_segments(scene(cam), image_size=SIZE)
+    names = ["f", "tilt", "roll", "pan", "h"]
+    prob = _Problem(seg, names, {"cx": SIZE[0] / 2, "cy": SIZE[1] / 2, "x0": 0.0, "y0": 0.0})
+    lc = fit_lines(seg, SIZE)
+    assert prob.in_front(lc.x)
+    # the same image lines seen by the camera rolled half a turn and looking up: the road
+    # behind it
+    x = lc.x.copy()
+    x[1], x[2] = -x[1], x[2] + np.pi
+    assert not prob.in_front(x)

@@ -214,12 +214,12 @@ def test_deterministic(raw, tmp_path):
                             "--no-params", "-q"], capture_output=True, text=True, timeout=120)
         assert r.returncode == 0, r.stderr
         outs.append(out)
-    files = ("truth/cam1.csv", "calibration/points.csv", "gnss/v01.nmea", "scene.yaml",
-             "videos/cam1.timestamps.csv", "videos/cam1.mp4")
+    files = ("truth/cam1.csv", "calibration/points.csv", "calibration/segments.csv",
+             "gnss/v01.nmea", "scene.yaml", "videos/cam1.timestamps.csv", "videos/cam1.mp4")
     for f in files:
         assert (outs[0] / f).read_bytes() == (outs[1] / f).read_bytes(), f
-    for f in ("truth/cam1.csv", "calibration/points.csv", "gnss/v01.nmea",
-              "videos/cam1.timestamps.csv"):  # scene.yaml names its spec source, so not here
+    for f in ("truth/cam1.csv", "calibration/points.csv", "calibration/segments.csv",
+              "gnss/v01.nmea", "videos/cam1.timestamps.csv"):  # scene.yaml names its spec source, so not here
         assert (outs[0] / f).read_bytes() == (raw / f).read_bytes(), f
     import av
 

@@ -65,8 +65,10 @@ along-direction segments (the unit null vector of their stacked homogeneous line
 that of the across-direction segments when there are >= 2 of them; then ``f`` from the
 orthogonality of the two directions (eq. 1 of :mod:`lib.calibration.vanishing`) and the
 rotation from ``K^-1 v1, K^-1 v2``; without across information (or when that start fails or
-ends with ``chi2 > 4 dof``) the rotation from ``v1`` with roll 0 and several focal guesses
-(:data:`FOCAL_GUESSES`, 0.5 ... 4 image widths; the lowest cost is kept); ``h``
+ends with ``chi2 > 4 dof``) several focal guesses (:data:`FOCAL_GUESSES`, 0.5 ... 4 image
+widths), each with the rotation from ``v1`` and roll 0 and, when ``v2`` exists, from ``v1``
+and ``v2`` (the start that works when ``v1`` is near infinity: a camera looking across the
+road, where eq. 1 gives no focal length); the lowest cost is kept; ``h``
 from the median ratio of the known to the back-projected lengths (lengths scale with ``h``).
 
 With ``J`` the Jacobian of the normalised residuals at the solution (``n`` residuals, ``p``
@@ -545,6 +547,23 @@ class _Problem:
         p = np.column_stack([self.d_p1, np.ones(len(self.d_p1))])
         return np.sum(l * p, axis=1) / np.hypot(l[:, 0], l[:, 1])
 
+    def in_front(self, x) -> bool:
+        """Cheirality: the road point of every length's endpoint and of every point lies in
+        front of the camera (positive depth ``fwd . (X - C)``, eq. 1). The residuals (4)-(7)
+        do not tell a camera from its mirror image through the centre, which sees the road
+        behind it. (Direction segments are left out: only their image line counts, and a
+        line clipped to the frame may run past the horizon.)"""
+        d = self.full(x)
+        G, H = self.GH(x)
+        R = camera_rotation(d["tilt"], d["roll"], d["pan"])
+        C = np.array([d["x0"], d["y0"], d["h"]])
+        uv = np.vstack([self.l_p1, self.l_p2, self.p_uv])
+        q = np.column_stack([uv, np.ones(len(uv))]) @ H.T
+        with np.errstate(all="ignore"):
+            X = np.column_stack([q[:, :2] / q[:, 2:3], np.zeros(len(q))])
+            depth = (X - C) @ R[2]
+        return bool(np.all(np.isfinite(depth)) and np.all(depth > 0))
+
     def lengths(self, H) -> np.ndarray:
         return np.linalg.norm(_to_world(H, self.l_p2) - _to_world(H, self.l_p1), axis=1)
 
@@ -641,6 +660,12 @@ def _start(prob: _Problem, seg: pd.DataFrame, fixed: dict, names: list,
         if den != 0 and q / den > 0:
             focals.append((np.sqrt(q / den), True))
     focals += [(g * w, False) for g in FOCAL_GUESSES]
+    if v2 is not None:
+        # both vanishing points at each guessed focal length: when the along vanishing point
+        # is (nearly) at infinity -- a camera looking across the road -- eq. (1) of
+        # lib.calibration.vanishing gives no focal length and roll 0 no tilt; the across
+        # direction does
+        focals += [(g * w, True) for g in FOCAL_GUESSES]
     starts = []
     for f, use_v2 in focals:
         Kinv = np.linalg.inv(np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]]))
@@ -786,7 +811,9 @@ def fit_lines(segments: pd.DataFrame | Sequence[Mapping] | str | os.PathLike,
                                 jac="3-point", max_nfev=200 * len(names))
         except (ValueError, np.linalg.LinAlgError):
             return None
-        return res if np.all(np.isfinite(res.fun)) else None
+        if not np.all(np.isfinite(res.fun)) or not prob.in_front(res.x):
+            return None            # a mirrored camera that sees the road behind it
+        return res
 
     best = None
     starts = _start(prob, seg, {**fixed, "cx": cx, "cy": cy}, names, image_size)
@@ -796,11 +823,13 @@ def fit_lines(segments: pd.DataFrame | Sequence[Mapping] | str | os.PathLike,
             best = res
         # the start from both vanishing points comes first; the roll-0 focal guesses are
         # fallbacks, tried when it fails or leaves the residuals far beyond their sigmas
-        if k == 0 and len(starts) > len(FOCAL_GUESSES) and best is not None and \
+        if k == 0 and len(starts) % len(FOCAL_GUESSES) == 1 and best is not None and \
                 2 * best.cost <= 4.0 * max(len(best.fun) - len(names), 1):
             break
     if best is None:
-        raise CalibrationError(f"{source}: the fit failed from every start (no finite residuals)")
+        raise CalibrationError(f"{source}: the fit failed from every start (no finite residuals "
+                               "with the road in front of the camera); check the segments' "
+                               "kinds and directions")
     prob.refresh_sigmas(best.x)
     x = best.x
     r = prob(x)
@@ -830,8 +859,11 @@ def fit_lines(segments: pd.DataFrame | Sequence[Mapping] | str | os.PathLike,
     d = prob.full(x)
     G, H = prob.GH(x)
     table = prob.table(x)
+    def wrap(a):                                                   # degrees in (-180, 180]
+        return float(-((-np.degrees(a) + 180.0) % 360.0 - 180.0))
+
     params = {"focal_px": float(d["f"]), "tilt_deg": float(np.degrees(d["tilt"])),
-              "roll_deg": float(np.degrees(d["roll"])), "pan_deg": float(np.degrees(d["pan"])),
+              "roll_deg": wrap(d["roll"]), "pan_deg": wrap(d["pan"]),
               "height_m": float(d["h"]), "cx_px": float(d["cx"]), "cy_px": float(d["cy"]),
               "x0_m": float(d["x0"]), "y0_m": float(d["y0"]),
               "vp_along_px": (G[:2, 0] / G[2, 0]).tolist() if abs(G[2, 0]) > 1e-12 else None,

@@ -14,6 +14,9 @@ folder beside it, then renamed; an existing folder is refused unless ``--force``
     truth/cam1.csv                frame,t,vehicle_id,cls,x,y,antenna_x,antenna_y,heading,s,v,a,
                                   x1,y1,x2,y2,visibility,phase
     calibration/points.csv        point_id,u,v,x,y,lat,lon,h  (u,v with click noise)
+    calibration/segments.csv      id,kind,u1,v1,u2,v2,length_m,sigma_m,direction,sigma_px
+                                  (lane lines along, dash / gap / lane-width lengths; endpoints
+                                  with click noise; calibration.source: lines)
     gnss/<vehicle_id>.nmea        20 Hz GGA + RMC of the roof antenna (vehicles with gnss: true)
     scene.yaml                    filled spec + true camera {K, R, t, dist, image_size} + markers
                                   + vehicles (evaluation only)
@@ -127,6 +130,7 @@ class Scene:
         except SpecError as exc:
             raise SpecError(f"{source}: {prefix + '.' if prefix else ''}{exc}") from None
         self.marker_uv = self.camera.project(self.markers)
+        self._blocked = blocked
 
     @property
     def renderer(self) -> Renderer:
@@ -169,6 +173,173 @@ class Scene:
         return pd.DataFrame({"point_id": [f"P{i + 1:02d}" for i in range(len(self.markers))],
                              "u": uv[:, 0], "v": uv[:, 1], "x": self.markers[:, 0],
                              "y": self.markers[:, 1], "lat": lat, "lon": lon, "h": h})
+
+    def marking_segments(self) -> list[dict]:
+        """The painted markings a user would click for ``calibration.source: lines``, without
+        noise: ``[{id, kind, p1, p2 (world (x, y) m), length_m, sigma_m, direction}]``.
+
+        The markings are those :class:`lib.simulate.render.Renderer` paints: edge lines at
+        ``y = +-(half - 0.2)``, the double centre line at ``y = +-0.12``, dashed lane
+        dividers at ``y = +-k w`` (dashes :data:`DASH_M` long every :data:`DASH_PERIOD_M`),
+        cut at the zebra and the junction. A point is clickable (:func:`_clickable`) where it
+        projects inside the image (5 % margin, the markers' rule), not under a static
+        occluder, and no deeper than ``f LINE_WIDTH_M / 1 px`` (the 0.15 m paint at least a
+        pixel wide, as the markers must be 4 px wide). Constraints:
+
+        - ``along``: every line between its first and last clickable painted point;
+        - ``length`` (direction along): each fully clickable dash (:data:`DASH_M`) and the gap
+          after it (:data:`DASH_PERIOD_M` - :data:`DASH_M`), at most
+          :data:`MAX_LENGTHS_PER_LINE` of each per divider, spread near to far;
+        - ``length`` (direction along): the dashes counted, from the first fully clickable
+          dash's start to the last one's (``k`` periods, sigma ``sqrt(k)`` times
+          :data:`LENGTH_SIGMA_M`);
+        - ``length`` (direction across): the width between neighbouring lines of one
+          carriageway at the centres of up to :data:`MAX_LENGTHS_PER_LINE` dashes;
+        - the zebra (when clickable): the two lines through its stripes' ends (``across``),
+          its width from the first stripe's edge to the last one's (``length`` across) and
+          up to :data:`MAX_LENGTHS_PER_LINE` stripe lengths (``length`` along); the stop
+          line (``across``).
+
+        Lengths are the scene's true ones, with the user's stated ``sigma_m``
+        (:data:`LENGTH_SIGMA_M`).
+        """
+        road, cam = self.road, self.camera
+        half, n, w = road.half, road.n, road.w
+        f = float(cam.K[0, 0])
+        max_depth = f * LINE_WIDTH_M / 1.0
+        gaps = []
+        zx = road.cfg["zebra_x_m"]
+        if zx is not None:
+            gaps.append((zx - 2.2, zx + 2.2))
+        if road.cross_x is not None:
+            gaps.append((road.cross_x - road.cross_half - 0.2,
+                         road.cross_x + road.cross_half + 0.2))
+
+        def painted_cont(x):
+            ok = np.ones(len(x), bool)
+            for g0, g1 in gaps:
+                ok &= ~((x > g0) & (x < g1))
+            return ok
+
+        def clickable(xy):
+            return _clickable(cam, xy, max_depth, self._blocked)
+
+        xs = np.arange(-road.length / 2 - 300.0, road.length / 2 + 300.0, 0.25)
+        rows: list[dict] = []
+        lines = [("edge_r", -half + 0.2), ("centre_r", -0.12), ("centre_l", 0.12),
+                 ("edge_l", half - 0.2)]
+        divs = [(f"div{'r' if s < 0 else 'l'}{k}", s * k * w) for k in range(1, n) for s in (-1, 1)]
+        x0d = -road.length / 2 - 300.0                 # first dash start, as rendered
+        for name, y in lines + divs:
+            dashed = name.startswith("div")
+            if dashed:
+                ph = np.mod(xs - x0d, DASH_PERIOD_M)
+                paint = (ph >= 0) & (ph <= DASH_M) & painted_cont(xs)
+            else:
+                paint = painted_cont(xs)
+            ok = paint & clickable(np.column_stack([xs, np.full(len(xs), y)]))
+            if ok.sum() < 2:
+                continue
+            xa, xb = xs[ok].min(), xs[ok].max()
+            if xb - xa < 2 * DASH_PERIOD_M:
+                continue
+            rows.append({"id": name, "kind": "along", "p1": (xa, y), "p2": (xb, y),
+                         "length_m": None, "sigma_m": None, "direction": "none"})
+            if not dashed:
+                continue
+            starts = x0d + DASH_PERIOD_M * np.arange(
+                np.ceil((xa - x0d) / DASH_PERIOD_M), np.floor((xb - x0d) / DASH_PERIOD_M) + 1)
+            full = [x for x in starts if clickable(np.array([[x, y], [x + DASH_M, y]])).all()
+                    and painted_cont(np.array([x, x + DASH_M])).all()]
+            if len(full) >= 3:
+                # the dashes counted: from the first clickable dash's start to the last one's,
+                # k periods (the stated sigma of one period, independent per period)
+                k = int(round((full[-1] - full[0]) / DASH_PERIOD_M))
+                rows.append({"id": f"{name}_run", "kind": "length", "p1": (full[0], y),
+                             "p2": (full[-1], y), "length_m": k * DASH_PERIOD_M,
+                             "sigma_m": LENGTH_SIGMA_M * np.sqrt(k), "direction": "along"})
+            pick = _spread(full, MAX_LENGTHS_PER_LINE)
+            for j, x in enumerate(pick):
+                rows.append({"id": f"{name}_dash{j}", "kind": "length", "p1": (x, y),
+                             "p2": (x + DASH_M, y), "length_m": DASH_M, "sigma_m": LENGTH_SIGMA_M,
+                             "direction": "along"})
+                x2 = x + DASH_PERIOD_M
+                if clickable(np.array([[x + DASH_M, y], [x2, y]])).all() and \
+                        painted_cont(np.array([x + DASH_M, x2])).all():
+                    rows.append({"id": f"{name}_gap{j}", "kind": "length",
+                                 "p1": (x + DASH_M, y), "p2": (x2, y),
+                                 "length_m": DASH_PERIOD_M - DASH_M, "sigma_m": LENGTH_SIGMA_M,
+                                 "direction": "along"})
+        # the zebra: its stripes (ZEBRA_STRIPE_M across every ZEBRA_PERIOD_M, ZEBRA_LENGTH_M
+        # along) end on two across lines; each stripe's length, and the width from the first
+        # stripe's edge to the last one's (the stripes counted) are known
+        if zx is not None:
+            yk = [-half + 0.25]
+            while yk[-1] + ZEBRA_PERIOD_M + ZEBRA_STRIPE_M <= half - 0.2:
+                yk.append(yk[-1] + ZEBRA_PERIOD_M)
+            ya, yb = yk[0], yk[-1] + ZEBRA_STRIPE_M
+            for tag, xe in (("near", zx - ZEBRA_LENGTH_M / 2), ("far", zx + ZEBRA_LENGTH_M / 2)):
+                ends = [y for y in (ya, yb) if clickable(np.array([[xe, y]]))[0]]
+                if len(ends) == 2:
+                    rows.append({"id": f"zebra_{tag}", "kind": "across", "p1": (xe, ya),
+                                 "p2": (xe, yb), "length_m": None, "sigma_m": None,
+                                 "direction": "none"})
+                    if tag == "near":
+                        rows.append({"id": "zebra_width", "kind": "length", "p1": (xe, ya),
+                                     "p2": (xe, yb), "length_m": round(yb - ya, 6),
+                                     "sigma_m": LENGTH_SIGMA_M, "direction": "across"})
+            ok = [y + ZEBRA_STRIPE_M / 2 for y in yk
+                  if clickable(np.array([[zx - ZEBRA_LENGTH_M / 2, y + ZEBRA_STRIPE_M / 2],
+                                         [zx + ZEBRA_LENGTH_M / 2, y + ZEBRA_STRIPE_M / 2]])).all()]
+            for j, y in enumerate(_spread(ok, MAX_LENGTHS_PER_LINE)):
+                rows.append({"id": f"zebra_stripe{j}", "kind": "length",
+                             "p1": (zx - ZEBRA_LENGTH_M / 2, y), "p2": (zx + ZEBRA_LENGTH_M / 2, y),
+                             "length_m": ZEBRA_LENGTH_M, "sigma_m": LENGTH_SIGMA_M,
+                             "direction": "along"})
+        sx = road.cfg["stop_line_x_m"]
+        if sx is not None:
+            a, b = (sx, -half + 0.2), (sx, -0.2)
+            if clickable(np.array([a, b])).all():
+                rows.append({"id": "stop_line", "kind": "across", "p1": a, "p2": b,
+                             "length_m": None, "sigma_m": None, "direction": "none"})
+        # lane widths between neighbouring lines of each carriageway, at dash centres (where
+        # every line is painted)
+        ys = sorted([y for _, y in lines] + [y for _, y in divs])
+        pairs = [(a, b) for a, b in zip(ys[:-1], ys[1:]) if not (a < 0 < b)]   # not across the centre
+        centres = x0d + DASH_PERIOD_M * np.arange(int(np.ceil((road.length + 600) / DASH_PERIOD_M))) \
+            + DASH_M / 2
+        if n == 1:
+            centres = xs[::12]
+        centres = centres[painted_cont(centres)]
+        for a, b in pairs:
+            ok = [x for x in centres if clickable(np.array([[x, a], [x, b]])).all()]
+            for j, x in enumerate(_spread(ok, MAX_LENGTHS_PER_LINE)):
+                rows.append({"id": f"width{a:+.2f}_{b:+.2f}_{j}", "kind": "length", "p1": (x, a),
+                             "p2": (x, b), "length_m": round(b - a, 6), "sigma_m": LENGTH_SIGMA_M,
+                             "direction": "across"})
+        return rows
+
+    def segments_table(self, rng: np.random.Generator | None = None) -> pd.DataFrame:
+        """``calibration/segments.csv`` (:mod:`lib.calibration.lines`): the
+        :meth:`marking_segments` with their endpoints projected through the true camera
+        (lens distortion included) plus the click noise of :meth:`points_table`
+        (``noise.click_sigma_px`` per axis; generator ``default_rng([seed, 8])``), clipped to
+        the image; ``sigma_px`` = that click sigma."""
+        if rng is None:
+            rng = np.random.default_rng([self.spec["seed"], 8])
+        sig = float(self.spec["noise"]["click_sigma_px"])
+        w, h = self.camera.image_size
+        out = []
+        for r in self.marking_segments():
+            uv = self.camera.project(np.array([r["p1"], r["p2"]], float))
+            uv = uv + rng.normal(0, sig, uv.shape)
+            uv = np.clip(uv, 0, [w, h])
+            out.append({"id": r["id"], "kind": r["kind"], "u1": uv[0, 0], "v1": uv[0, 1],
+                        "u2": uv[1, 0], "v2": uv[1, 1], "length_m": r["length_m"],
+                        "sigma_m": r["sigma_m"], "direction": r["direction"],
+                        "sigma_px": sig if sig > 0 else None})
+        return pd.DataFrame(out, columns=["id", "kind", "u1", "v1", "u2", "v2", "length_m",
+                                          "sigma_m", "direction", "sigma_px"])
 
     def start_utc(self) -> dt.datetime:
         s = self.spec["start_utc"].replace("Z", "+00:00")
@@ -233,6 +404,49 @@ class Scene:
                      "clock_offset_meaning": "NMEA UTC = start_utc + video t + clock_offset_s",
                      "geoid_separation_m": 0.0},
         }
+
+
+#: Painted line width (m) and the dashed dividers' dash length and period (m), as
+#: :class:`lib.simulate.render.Renderer` paints them.
+LINE_WIDTH_M = 0.15
+DASH_M = 3.0
+DASH_PERIOD_M = 9.0
+#: The zebra's stripes as painted: ZEBRA_STRIPE_M wide across every ZEBRA_PERIOD_M,
+#: ZEBRA_LENGTH_M long along the road (m).
+ZEBRA_STRIPE_M = 0.5
+ZEBRA_PERIOD_M = 1.0
+ZEBRA_LENGTH_M = 4.0
+#: 1-sigma (m) a user states for a known marking length (dash, gap, lane width).
+LENGTH_SIGMA_M = 0.05
+#: Most dash / gap / width lengths written per line.
+MAX_LENGTHS_PER_LINE = 4
+
+
+def _clickable(cam: PinholeCamera, xy: np.ndarray, max_depth: float, blocked=None) -> np.ndarray:
+    """Road points (N, 2) m a user can click: in front of the camera and at most
+    ``max_depth`` m deep, imaged inside the frame with the markers' 5 % margin, not under a
+    static occluder (``blocked(uv)``)."""
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    X = np.column_stack([xy, np.zeros(len(xy))])
+    uv = cam.project(X)
+    w, h = cam.image_size
+    ok = np.isfinite(uv).all(1)
+    ok &= cam.depth(X) < max_depth
+    mx, my = 0.05 * w, 0.05 * h
+    with np.errstate(invalid="ignore"):
+        ok &= (uv[:, 0] > mx) & (uv[:, 0] < w - mx) & (uv[:, 1] > my) & (uv[:, 1] < h - my)
+    if blocked is not None and ok.any():
+        ok[ok] &= ~blocked(uv[ok])
+    return ok
+
+
+def _spread(vals, k: int) -> list:
+    """At most ``k`` of the sorted values, evenly spread from the first to the last."""
+    vals = sorted(vals)
+    if len(vals) <= k:
+        return vals
+    idx = np.unique(np.round(np.linspace(0, len(vals) - 1, k)).astype(int))
+    return [vals[i] for i in idx]
 
 
 def build_scene(spec: dict | str | os.PathLike, source: str | None = None) -> Scene:
@@ -439,6 +653,7 @@ def _write_raw(sc: Scene, d: Path, verbose: bool = False) -> None:
     truth = truth.astype({"frame": "int64"})
     truth.to_csv(d / "truth" / f"{CLIP}.csv", index=False)
     sc.points_table().to_csv(d / "calibration" / "points.csv", index=False)
+    sc.segments_table().to_csv(d / "calibration" / "segments.csv", index=False)
     grng = np.random.default_rng([spec["seed"], 7])
     for v in sc.vehicles:
         if v.gnss:
