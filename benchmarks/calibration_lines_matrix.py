@@ -34,11 +34,20 @@ over all draws of a scene, ``ratio_rigid`` the same after the alignment (the tar
 The in-frame figure carries the error of the lines frame's origin (the fitted camera foot,
 some 30 m from the road: a relative height or tilt error moves it), which no distance sees.
 
-Run:  .venv/bin/python benchmarks/calibration_lines_matrix.py [--draws 20] [--json FILE]
+``--k1``: lens distortion from the lines (plumb line) instead. The cameras of
+``sim-brake4-{0,30,60,90}`` (the four geometries of the matrix) with ``camera.k1`` set to
+-0.05 and -0.15 (the renderer's model); ``Scene.segments_table`` then writes every line as an
+8-click polyline; ``fit_lines(distortion="k1")`` on ``--draws`` noise draws
+(``default_rng([seed, 300 + d])``). Reported per camera and k1: median and largest relative
+error of k1, the share within 10 %, the empirical sd of k1 over the draws and the median
+reported sigma.
+
+Run:  .venv/bin/python benchmarks/calibration_lines_matrix.py [--draws 20] [--json FILE] [--k1]
 """
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import sys
 import time
@@ -174,12 +183,65 @@ def run_scene(name: str, draws: int) -> dict:
     return out
 
 
+K1_SCENES = [f"sim-brake4-{y}" for y in (0, 30, 60, 90)]
+K1_VALUES = (-0.05, -0.15)
+
+
+def run_k1(name: str, k1: float, draws: int) -> dict:
+    """k1 recovery on one camera (module docstring, ``--k1``)."""
+    pf = ROOT / "params" / f"{name}.yaml"
+    P = yaml.safe_load(pf.read_text())
+    spec = copy.deepcopy(P["scene"])
+    spec["camera"]["k1"] = k1
+    sc = build_scene(spec, source=str(pf))
+    click = float(sc.spec["noise"]["click_sigma_px"])
+    est, sig, vf = [], [], []
+    for d in range(draws):
+        seg = sc.segments_table(np.random.default_rng([int(sc.spec["seed"]), 300 + d]))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", C.CalibrationWarning)
+            lc = fit_lines(seg, sc.camera.image_size, sigma_px=click, distortion="k1", source=name)
+        est.append(lc.params["k1"])
+        sig.append(lc.to_dict()["param_sigma"]["k1"])
+        vf.append(lc.variance_factor)
+    e = (np.asarray(est) - k1) / abs(k1)
+    return {"scene": name, "yaw_deg": float(sc.spec["camera"]["yaw_deg"]), "k1": k1,
+            "draws": draws, "median_abs_rel": float(np.median(np.abs(e))),
+            "max_abs_rel": float(np.max(np.abs(e))), "mean_rel": float(np.mean(e)),
+            "share_within_10pct": float(np.mean(np.abs(e) <= 0.10)),
+            "sd_k1": float(np.std(est, ddof=1)) if draws > 1 else None,
+            "median_sigma_k1": float(np.median(sig)), "median_variance_factor": float(np.median(vf))}
+
+
+def main_k1(a) -> int:
+    t0 = time.perf_counter()
+    rows = []
+    print(f"{'scene':16s} {'k1':>6s} {'med|e|':>7s} {'max|e|':>7s} {'<=10%':>6s} {'sd':>8s} "
+          f"{'sigma':>8s} {'s0^2':>5s}")
+    for name in K1_SCENES:
+        for k1 in K1_VALUES:
+            r = run_k1(name, k1, a.draws)
+            rows.append(r)
+            print(f"{name:16s} {k1:6.2f} {100 * r['median_abs_rel']:6.1f}% {100 * r['max_abs_rel']:6.1f}% "
+                  f"{100 * r['share_within_10pct']:5.0f}% {r['sd_k1'] or float('nan'):8.4f} "
+                  f"{r['median_sigma_k1']:8.4f} {r['median_variance_factor']:5.2f}", flush=True)
+    res = {"draws": a.draws, "k1": rows, "runtime_s": time.perf_counter() - t0}
+    print(f"{res['runtime_s']:.0f} s")
+    if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.json).write_text(json.dumps(res, indent=1))
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--draws", type=int, default=20, help="noise draws per scene")
     ap.add_argument("--scenes", nargs="*", default=SCENES)
     ap.add_argument("--json", default=None, help="write the results here")
+    ap.add_argument("--k1", action="store_true", help="lens distortion recovery instead")
     a = ap.parse_args(argv)
+    if a.k1:
+        return main_k1(a)
     t0 = time.perf_counter()
     rows = []
     print(f"{'scene':20s} {'region':6s} {'points':>8s} {'lines':>8s} {'ratio':>6s} "

@@ -519,3 +519,84 @@ def test_cheirality_rejects_the_mirrored_camera():
     x = lc.x.copy()
     x[1], x[2] = -x[1], x[2] + np.pi
     assert not prob.in_front(x)
+
+
+# --- lens distortion from the lines (plumb line) ------------------------------------------
+
+def test_undistort_inverts_the_radial_model():
+    from lib.calibration.lines import distort, undistort
+
+    rng = np.random.default_rng(0)
+    uv = rng.uniform([0, 0], SIZE, (200, 2))
+    for k1, k2 in ((-0.05, 0.0), (-0.15, 0.0), (0.08, -0.01), (-0.1, 0.02)):
+        d = distort(uv, 1000.0, 960.0, 540.0, k1, k2)
+        assert np.abs(undistort(d, 1000.0, 960.0, 540.0, k1, k2) - uv).max() < 1e-6
+    # the model of lib.camera.PinholeCamera
+    cam = camera(k1=-0.1)
+    X = np.array([[5.0, -3.0], [30.0, 6.0], [45.0, 0.0]])
+    raw = cam.project(X)
+    f, cx, cy = cam.K[0, 0], cam.K[0, 2], cam.K[1, 2]
+    assert np.allclose(undistort(raw, f, cx, cy, -0.1), cam.project(X, distort=False), atol=1e-6)
+
+
+def _distorted_scene(k1: float):
+    import copy
+
+    import yaml
+
+    from lib.simulate import build_scene
+
+    P = yaml.safe_load((paths.ROOT / "params" / "sim-brake4-30.yaml").read_text())
+    spec = copy.deepcopy(P["scene"])
+    spec["camera"]["k1"] = k1
+    return build_scene(spec, source="sim-brake4-30 with k1")
+
+
+def test_k1_from_polylines_and_the_stage_lens_block(data_root):
+    """sim-brake4-30's camera with k1 = -0.05: the simulator writes polylines; the fit
+    recovers k1 within 10 % (benchmarks/calibration_lines_matrix.py --k1 for the matrix), and
+    the stage writes the lens as camera {K, dist} that Calibration's (OpenCV) projections use."""
+    import json
+
+    from lib import calibration as C
+
+    sc = _distorted_scene(-0.05)
+    seg = sc.segments_table()
+    assert "points" in seg and (seg.points.str.len() > 0).sum() >= 4
+    lc = fit_lines(seg, sc.camera.image_size, sigma_px=0.5, distortion="k1")
+    assert lc.params["k1"] == pytest.approx(-0.05, rel=0.10)
+    assert abs(lc.params["k1"] + 0.05) < 4 * lc.to_dict()["param_sigma"]["k1"]
+    # without the lens term the same lines are bent: far worse chi-square
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", CalibrationWarning)
+        flat = fit_lines(seg, sc.camera.image_size, sigma_px=0.5)
+    assert flat.variance_factor > 3 * lc.variance_factor
+    src = _lines_crossing(data_root, seg)
+    cal = C.calibrate("x", {"calibration": {"source": "lines", "n_monte_carlo": 50,
+                                            "image_size": list(sc.camera.image_size),
+                                            "lines": {"distortion": "k1"}}})
+    d = json.loads(paths.calibration_file("x").read_text())
+    assert d["camera"]["dist"][0] == pytest.approx(lc.params["k1"])
+    assert d["pixel_model"].startswith("undistorted")
+    g = np.array([[x, y] for x in (0.0, 20.0, 40.0) for y in (-5.0, 0.0, 5.0)])
+    uv = sc.camera.project(g)
+    assert np.allclose(cal.image_to_world(uv, warn=False), lc.image_to_world(uv), atol=1e-4)
+    assert np.allclose(cal.world_to_image(lc.image_to_world(uv)), uv, atol=1e-3)
+    assert str(src) in json.dumps(d["provenance"])
+
+
+def test_polyline_cells_are_checked():
+    rows = scene(camera())
+    rows[0]["points"] = "10 20; 30"
+    with pytest.raises(CalibrationError, match=r"id lane0: field points: item 2 '30' is not 'u v'"):
+        validate_segments(rows, image_size=SIZE)
+    rows[0]["points"] = "10 20; 5000 30"
+    with pytest.raises(CalibrationError, match=r"id lane0: field points: point 2 .* outside the image"):
+        validate_segments(rows, image_size=SIZE)
+    rows[0]["points"] = ""
+    k = next(i for i, r in enumerate(rows) if r["kind"] == "length")
+    rows[k]["points"] = "10 20"
+    with pytest.raises(CalibrationError, match=r"only along / across lines can be polylines"):
+        validate_segments(rows, image_size=SIZE)
+    with pytest.raises(CalibrationError, match="distortion must be one of none, k1, k1k2"):
+        fit_lines(scene(camera()), SIZE, distortion="k3")

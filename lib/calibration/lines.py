@@ -87,9 +87,27 @@ length and no point: the scale), a segment outside the image, bad cells. A resid
 ``max_residual`` sigmas is a :class:`CalibrationWarning` (or, with ``contradiction="raise"``,
 an error) naming the constraint id.
 
-Not yet modelled: lens distortion (a radial ``k1``; the segments must be undistorted pixels),
-the road's slope or crown (a single plane), the pan of a survey frame not aligned with the
-road.
+Lens distortion (``distortion="k1"`` or ``"k1k2"``; plumb-line)
+-----------------------------------------------------------------
+The radial model of :class:`lib.camera.PinholeCamera` (OpenCV's ``k1, k2`` with ``p1 = p2 =
+k3 = 0``) on normalised coordinates ``x = (u - cx) / f``::
+
+    x_d = x (1 + k1 r^2 + k2 r^4),   r^2 = |x|^2                                        (11)
+
+Every raw pixel is undistorted (eq. 11 inverted, :func:`undistort`) with the current
+``f, cx, cy, k1, k2`` before the residuals (4)-(7) are taken, so ``k1, k2`` are fitted with the
+rest. What determines them is straightness: a road line imaged through a distorting lens is
+curved, so a line should be given as a ``points`` polyline (several clicks along it); its
+residual is each point's distance to the line through its centroid and the vanishing point::
+
+    d_i = (l . p_i) / sqrt(l_1^2 + l_2^2),  l = m x v,  r_i = d_i / sigma_px             (12)
+
+(``m`` the centroid of the undistorted points; one degree of freedom per polyline goes to it).
+Without distortion a polyline is just a better-determined line. ``H_image_to_world`` then
+maps undistorted pixels; :meth:`LineCalibration.image_to_world` undistorts first.
+
+Not yet modelled: tangential distortion, the road's slope or crown (a single plane), the pan
+of a survey frame not aligned with the road.
 
 Input file (CSV, ``#`` comments; one row per constraint)
 --------------------------------------------------------
@@ -100,7 +118,10 @@ y_m``:
   ``length`` (``length_m`` > 0 and ``sigma_m`` > 0 m required), ``point`` (``u1, v1`` the
   pixel, ``x_m, y_m`` its world position, ``sigma_m`` > 0; ``u2, v2`` empty);
 - ``direction`` (``length`` only): ``along`` | ``across`` | ``none`` (empty = none);
-- ``sigma_px``: click sigma per endpoint (px), default the ``sigma_px`` argument (1 px).
+- ``sigma_px``: click sigma per endpoint (px), default the ``sigma_px`` argument (1 px);
+- ``points`` (optional; ``along`` / ``across`` only): more clicks along the same line between
+  ``(u1, v1)`` and ``(u2, v2)``, as ``u v; u v; ...`` (px), making the row a polyline
+  (eq. 12) -- what a distorted (curved) line needs.
 """
 from __future__ import annotations
 
@@ -116,17 +137,19 @@ from scipy.optimize import least_squares
 
 from .errors import CalibrationError, CalibrationWarning
 
-__all__ = ["KINDS", "DIRECTIONS", "SEGMENT_COLUMNS", "LineCalibration", "camera_rotation",
-           "fit_lines", "homography_from_params", "read_segments", "validate_segments",
+__all__ = ["KINDS", "DIRECTIONS", "DISTORTION", "SEGMENT_COLUMNS", "LineCalibration",
+           "camera_rotation", "distort", "fit_lines", "undistort", "homography_from_params", "read_segments", "validate_segments",
            "vanishing_point"]
 
 KINDS = ("along", "across", "length", "point")
 DIRECTIONS = ("along", "across", "none")
 SEGMENT_COLUMNS = ("id", "kind", "u1", "v1", "u2", "v2", "length_m", "sigma_m", "direction")
-OPTIONAL_COLUMNS = ("sigma_px", "x_m", "y_m")
+OPTIONAL_COLUMNS = ("sigma_px", "x_m", "y_m", "points")
 #: Relative smallest singular value of the column-normalised Jacobian below which a
 #: parameter counts as undetermined.
 RANK_TOL = 1e-6
+#: Lens models of ``fit_lines(distortion=...)``: the fitted radial coefficients.
+DISTORTION = {"none": (), "k1": ("k1",), "k1k2": ("k1", "k2")}
 #: Focal-length guesses (image widths) when no across direction gives the focal length.
 FOCAL_GUESSES = (0.5, 0.8, 1.2, 2.0, 3.0, 4.0)
 _NUM = ("u1", "v1", "u2", "v2", "length_m", "sigma_m", "sigma_px", "x_m", "y_m")
@@ -163,7 +186,8 @@ def read_segments(path: str | os.PathLike, image_size: Sequence[int] | None = No
     if not p.is_file():
         raise CalibrationError(f"{path}: segments file not found")
     try:
-        df = pd.read_csv(p, dtype={"id": str, "kind": str, "direction": str}, comment="#",
+        df = pd.read_csv(p, dtype={"id": str, "kind": str, "direction": str, "points": str},
+                         comment="#",
                          skipinitialspace=True, encoding="utf-8-sig")
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
         raise CalibrationError(f"{path}: not a readable CSV table: {exc}") from exc
@@ -221,6 +245,7 @@ def validate_segments(df: pd.DataFrame | Sequence[Mapping], source: str = "<segm
                 raise CalibrationError(f"{source}: id {i}: field {c}: {x!r} is not a number") from None
         df[c] = np.asarray(vals, float)
     df["sigma_px"] = df["sigma_px"].fillna(float(sigma_px))
+    df["points"] = [_polyline(x, i, source) for i, x in zip(df["id"], df["points"])]
     w, h = (image_size if image_size is not None else (np.inf, np.inf))
     for r in df.itertuples(index=False):
         where = f"{source}: id {r.id}"
@@ -241,6 +266,16 @@ def validate_segments(df: pd.DataFrame | Sequence[Mapping], source: str = "<segm
             if x < 0 or x > lim:
                 raise CalibrationError(f"{where}: field {c} = {x:g} px is outside the image "
                                        f"(0..{lim:g} px)")
+        if len(r.points):
+            if r.kind not in ("along", "across"):
+                raise CalibrationError(f"{where}: field points: only along / across lines can be "
+                                       f"polylines, not a {r.kind}")
+            q = np.asarray(r.points, float)
+            bad = (q[:, 0] < 0) | (q[:, 0] > w) | (q[:, 1] < 0) | (q[:, 1] > h)
+            if bad.any():
+                raise CalibrationError(f"{where}: field points: point {int(np.argmax(bad)) + 1} "
+                                       f"({q[bad][0, 0]:g}, {q[bad][0, 1]:g}) px is outside the "
+                                       f"image (0..{w:g} x 0..{h:g} px)")
         if r.kind != "point" and np.hypot(r.u2 - r.u1, r.v2 - r.v1) < 1.0:
             raise CalibrationError(f"{where}: the segment is shorter than 1 px (endpoints coincide)")
         if r.kind == "length":
@@ -261,6 +296,29 @@ def validate_segments(df: pd.DataFrame | Sequence[Mapping], source: str = "<segm
             if r.direction not in ("none", r.kind):
                 raise CalibrationError(f"{where}: field direction {r.direction!r} contradicts kind {r.kind!r}")
     return df.reset_index(drop=True)
+
+
+def _polyline(x, rid, source: str) -> list:
+    """The ``points`` cell ``u v; u v; ...`` as a list of ``[u, v]`` (empty when blank)."""
+    if x is None or (isinstance(x, float) and np.isnan(x)):
+        return []
+    if isinstance(x, (list, tuple, np.ndarray)):
+        q = np.asarray(x, float).reshape(-1, 2)
+        return q.tolist()
+    text = str(x).strip()
+    if not text:
+        return []
+    out = []
+    for k, part in enumerate(text.split(";"), 1):
+        if not part.strip():
+            continue
+        try:
+            u, v = (float(t) for t in part.replace(",", " ").split())
+        except ValueError:
+            raise CalibrationError(f"{source}: id {rid}: field points: item {k} {part.strip()!r} "
+                                   "is not 'u v' (expected 'u v; u v; ...' in px)") from None
+        out.append([u, v])
+    return out
 
 
 # ----------------------------------------------------------------------------------------
@@ -296,6 +354,42 @@ def homography_from_params(f: float, tilt: float, roll: float, pan: float, h: fl
     G = K @ np.column_stack([R[:, 0], R[:, 1], -R @ C])
     H = np.linalg.inv(G)
     return G, H / H[2, 2]
+
+
+def distort(uv: np.ndarray, f: float, cx: float, cy: float, k1: float = 0.0,
+            k2: float = 0.0) -> np.ndarray:
+    """Ideal (undistorted) pixels (N, 2) -> raw pixels by the radial model of eq. (11)."""
+    uv = np.asarray(uv, float).reshape(-1, 2)
+    x = (uv - [cx, cy]) / f
+    r2 = np.sum(x * x, axis=1, keepdims=True)
+    return x * (1.0 + k1 * r2 + k2 * r2 * r2) * f + [cx, cy]
+
+
+def undistort(uv: np.ndarray, f: float, cx: float, cy: float, k1: float = 0.0,
+              k2: float = 0.0, iterations: int = 12) -> np.ndarray:
+    """Raw pixels (N, 2) -> ideal pixels: eq. (11) inverted by Newton's method on the
+    radius, ``r_u (1 + k1 r_u^2 + k2 r_u^4) = r_d`` (normalised units), from ``r_u = r_d``,
+    kept on the model's monotonic branch (``r_u`` below the fold radius, where
+    ``d r_d / d r_u = 1 + 3 k1 r_u^2 + 5 k2 r_u^4`` reaches 0: a raw radius beyond the fold's
+    image maps to the fold)."""
+    uv = np.asarray(uv, float).reshape(-1, 2)
+    if not (k1 or k2) or not len(uv):
+        return uv.copy()
+    xd = (uv - [cx, cy]) / f
+    rd = np.hypot(xd[:, 0], xd[:, 1])
+    # fold radius: the smallest positive root of 1 + 3 k1 s + 5 k2 s^2 = 0 (s = r_u^2)
+    roots = np.roots([5.0 * k2, 3.0 * k1, 1.0]) if k2 else np.array([-1.0 / (3.0 * k1)])
+    roots = np.real(roots[np.isreal(roots)])
+    roots = roots[roots > 0]
+    r_max = 0.999 * np.sqrt(roots.min()) if len(roots) else np.inf
+    ru = np.minimum(rd, r_max)
+    for _ in range(iterations):
+        r2 = ru * ru
+        g = ru * (1.0 + k1 * r2 + k2 * r2 * r2) - rd
+        dg = 1.0 + 3.0 * k1 * r2 + 5.0 * k2 * r2 * r2
+        ru = np.clip(ru - g / np.where(np.abs(dg) > 1e-9, dg, 1e-9), 0.0, r_max)
+    scale = np.where(rd > 0, ru / np.where(rd > 0, rd, 1.0), 1.0)
+    return xd * scale[:, None] * f + [cx, cy]
 
 
 def _to_world(H: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -391,9 +485,45 @@ class LineCalibration:
             cols.append((fun(x + e) - fun(x - e)) / (2 * e[j]))
         return np.column_stack(cols)
 
+    def _world(self, x: np.ndarray, uv: np.ndarray) -> np.ndarray:
+        """Road positions (N, 2) m of raw pixels ``uv`` under the parameters ``x`` (the lens
+        of eq. 11 undone first)."""
+        d = self._full(x)
+        und = undistort(uv, d["f"], d["cx"], d["cy"], d.get("k1", 0.0), d.get("k2", 0.0))
+        return _to_world(self._H(x), und)
+
+    @property
+    def distorted(self) -> bool:
+        """Whether the fitted camera has radial distortion (eq. 11)."""
+        d = self._full(self.x)
+        return bool(d.get("k1", 0.0) or d.get("k2", 0.0))
+
+    def undistort(self, uv) -> np.ndarray:
+        """Raw pixels (N, 2) -> the ideal pixels ``H_image_to_world`` maps (eq. 11)."""
+        d = self._full(self.x)
+        return undistort(np.asarray(uv, float).reshape(-1, 2), d["f"], d["cx"], d["cy"],
+                         d.get("k1", 0.0), d.get("k2", 0.0))
+
+    def lens(self) -> dict | None:
+        """The lens block of :class:`lib.calibration.Calibration` (``{"K", "dist"}``, OpenCV
+        coefficients ``k1, k2, 0, 0, 0``) or None without distortion."""
+        if not self.distorted:
+            return None
+        d = self._full(self.x)
+        K = [[d["f"], 0.0, d["cx"]], [0.0, d["f"], d["cy"]], [0.0, 0.0, 1.0]]
+        return {"K": K, "dist": [float(d.get("k1", 0.0)), float(d.get("k2", 0.0)), 0.0, 0.0, 0.0]}
+
     def jacobian(self, uv) -> np.ndarray:
-        """``d(x, y)/d(u, v)`` (N, 2, 2), metres per pixel, at pixels ``uv``."""
-        return _world_jac(self.H_image_to_world, np.asarray(uv, float).reshape(-1, 2))
+        """``d(x, y)/d(u, v)`` (N, 2, 2), metres per pixel, at (raw) pixels ``uv``."""
+        uv = np.asarray(uv, float).reshape(-1, 2)
+        if not self.distorted:
+            return _world_jac(self.H_image_to_world, uv)
+        J = np.empty((len(uv), 2, 2))
+        for k in range(2):
+            e = np.zeros(2)
+            e[k] = 0.5
+            J[:, :, k] = (self._world(self.x, uv + e) - self._world(self.x, uv - e)) / 1.0
+        return J
 
     def covariance(self, uv, point_sigma_px: float = 0.0, apriori: bool = False) -> np.ndarray:
         """Covariance (N, 2, 2) m^2 of the road positions of pixels ``uv`` from the parameter
@@ -403,7 +533,7 @@ class LineCalibration:
         position the positions are relative to the camera's foot (the world origin), so a
         distance's sigma is best taken from :meth:`distance`."""
         uv = np.asarray(uv, float).reshape(-1, 2)
-        Jp = self._pjac(lambda x: _to_world(self._H(x), uv).ravel(), self.x)
+        Jp = self._pjac(lambda x: self._world(x, uv).ravel(), self.x)
         C = self.cov_apriori if apriori else self.cov
         P = (Jp @ C @ Jp.T).reshape(len(uv), 2, len(uv), 2)
         out = np.stack([P[i, :, i, :] for i in range(len(uv))])
@@ -437,22 +567,25 @@ class LineCalibration:
                                       d["cy"], d["x0"], d["y0"])[1]
 
     def image_to_world(self, uv) -> np.ndarray:
-        """Road-plane metres (N, 2) of pixels ``uv`` (N, 2)."""
-        return _to_world(self.H_image_to_world, np.asarray(uv, float).reshape(-1, 2))
+        """Road-plane metres (N, 2) of (raw) pixels ``uv`` (N, 2)."""
+        return _to_world(self.H_image_to_world, self.undistort(uv))
 
     def world_to_image(self, xy) -> np.ndarray:
-        """Pixels (N, 2) of road-plane points ``xy`` (N, 2) m."""
-        return _to_world(self.H_world_to_image, np.asarray(xy, float).reshape(-1, 2))
+        """Raw pixels (N, 2) of road-plane points ``xy`` (N, 2) m."""
+        uv = _to_world(self.H_world_to_image, np.asarray(xy, float).reshape(-1, 2))
+        d = self._full(self.x)
+        return distort(uv, d["f"], d["cx"], d["cy"], d.get("k1", 0.0), d.get("k2", 0.0)) \
+            if self.distorted else uv
 
     def camera(self):
-        """The fitted :class:`lib.camera.PinholeCamera` (no distortion)."""
+        """The fitted :class:`lib.camera.PinholeCamera` (its ``k1``; that class has no ``k2``)."""
         from ..camera import PinholeCamera
 
         d = self._full(self.x)
         R = camera_rotation(d["tilt"], d["roll"], d["pan"])
         K = np.array([[d["f"], 0, d["cx"]], [0, d["f"], d["cy"]], [0, 0, 1.0]])
         C = np.array([d["x0"], d["y0"], d["h"]])
-        return PinholeCamera(K, R, -R @ C, 0.0, tuple(self.image_size))
+        return PinholeCamera(K, R, -R @ C, float(d.get("k1", 0.0)), tuple(self.image_size))
 
     def distance(self, uv1, uv2, apriori: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Road-plane distance (m) between pixels ``uv1[i]`` and ``uv2[i]`` and its standard
@@ -462,8 +595,7 @@ class LineCalibration:
         b = np.asarray(uv2, float).reshape(-1, 2)
 
         def dist(x):
-            H = self._H(x)
-            return np.linalg.norm(_to_world(H, b) - _to_world(H, a), axis=1)
+            return np.linalg.norm(self._world(x, b) - self._world(x, a), axis=1)
 
         d0 = dist(self.x)
         Jd = self._pjac(dist, self.x)
@@ -475,9 +607,10 @@ class LineCalibration:
         sig = np.sqrt(np.diag(self.cov))
         sig_a = np.sqrt(np.diag(self.cov_apriori))
         unit = {"f": 1.0, "tilt": 180 / np.pi, "roll": 180 / np.pi, "pan": 180 / np.pi,
-                "h": 1.0, "cx": 1.0, "cy": 1.0, "x0": 1.0, "y0": 1.0}
+                "h": 1.0, "cx": 1.0, "cy": 1.0, "x0": 1.0, "y0": 1.0, "k1": 1.0, "k2": 1.0}
         names = {"f": "focal_px", "tilt": "tilt_deg", "roll": "roll_deg", "pan": "pan_deg",
-                 "h": "height_m", "cx": "cx_px", "cy": "cy_px", "x0": "x0_m", "y0": "y0_m"}
+                 "h": "height_m", "cx": "cx_px", "cy": "cy_px", "x0": "x0_m", "y0": "y0_m",
+                 "k1": "k1", "k2": "k2"}
         return {
             "method": "lines",
             "H_image_to_world": self.H_image_to_world.tolist(),
@@ -505,8 +638,18 @@ class _Problem:
     def __init__(self, seg: pd.DataFrame, names: list, fixed: dict):
         self.names, self.fixed = names, fixed
         self.seg = seg
-        dir_ = seg[(seg.kind.isin(["along", "across"])) |
-                   ((seg.kind == "length") & (seg.direction != "none"))]
+        poly = seg["points"].map(len) > 0
+        Q = seg[poly]
+        self.q_id = Q.id.tolist()
+        self.q_kind = Q.kind.to_numpy()
+        self.q_sig = Q.sigma_px.to_numpy(float)
+        pts = [np.vstack([[r.u1, r.v1], np.asarray(r.points, float).reshape(-1, 2), [r.u2, r.v2]])
+               for r in Q.itertuples(index=False)]
+        self.q_idx = np.concatenate([np.full(len(p), j) for j, p in enumerate(pts)]).astype(int) \
+            if pts else np.zeros(0, int)
+        self.q_pts = np.vstack(pts) if pts else np.zeros((0, 2))
+        dir_ = seg[~poly & ((seg.kind.isin(["along", "across"])) |
+                            ((seg.kind == "length") & (seg.direction != "none")))]
         self.d_id = dir_.id.tolist()
         self.d_kind = np.where(dir_.kind == "length", dir_.direction, dir_.kind)
         self.d_p1 = dir_[["u1", "v1"]].to_numpy(float)
@@ -527,6 +670,37 @@ class _Problem:
         self.p_sm = P.sigma_m.to_numpy(float)
         self.p_spx = P.sigma_px.to_numpy(float)
         self.p_W = np.tile(np.eye(2), (len(P), 1, 1)) / self.p_sm[:, None, None]
+        self._raw = {k: getattr(self, k).copy() for k in self.PIXELS}
+        self._lens = (0.0, 0.0, None)
+
+    #: The pixel arrays (raw in ``_raw``; undistorted in the attributes, eq. 11).
+    PIXELS = ("d_p1", "d_p2", "l_p1", "l_p2", "p_uv", "q_pts")
+
+    def lens(self, x) -> None:
+        """Set the pixel arrays to the raw pixels undistorted by the lens of ``x`` (eq. 11;
+        a no-op without distortion)."""
+        d = self.full(x)
+        k1, k2 = float(d.get("k1", 0.0)), float(d.get("k2", 0.0))
+        key = (k1, k2, (d["f"], d["cx"], d["cy"]) if (k1 or k2) else None)
+        if key == self._lens:
+            return
+        self._lens = key
+        for k in self.PIXELS:
+            setattr(self, k, undistort(self._raw[k], d["f"], d["cx"], d["cy"], k1, k2)
+                    if (k1 or k2) else self._raw[k])
+
+    def polyline_d(self, G) -> np.ndarray:
+        """Eq. (12), px: each polyline point's distance to the line through its polyline's
+        centroid and the vanishing point."""
+        if not len(self.q_id):
+            return np.zeros(0)
+        V = np.where((self.q_kind == "along")[:, None], G[:, 0][None, :], G[:, 1][None, :])
+        n = np.bincount(self.q_idx)
+        m = np.column_stack([np.bincount(self.q_idx, self.q_pts[:, 0]) / n,
+                             np.bincount(self.q_idx, self.q_pts[:, 1]) / n, np.ones(len(n))])
+        l = np.cross(m, V)[self.q_idx]
+        p = np.column_stack([self.q_pts, np.ones(len(self.q_pts))])
+        return np.sum(l * p, axis=1) / np.hypot(l[:, 0], l[:, 1])
 
     def full(self, x) -> dict:
         d = dict(self.fixed)
@@ -553,6 +727,7 @@ class _Problem:
         do not tell a camera from its mirror image through the centre, which sees the road
         behind it. (Direction segments are left out: only their image line counts, and a
         line clipped to the frame may run past the horizon.)"""
+        self.lens(x)
         d = self.full(x)
         G, H = self.GH(x)
         R = camera_rotation(d["tilt"], d["roll"], d["pan"])
@@ -569,6 +744,7 @@ class _Problem:
 
     def refresh_sigmas(self, x) -> None:
         """Eq. (6) and the points' whitening at the parameters ``x``."""
+        self.lens(x)
         _, H = self.GH(x)
         if len(self.l_id):
             a, b = _to_world(H, self.l_p1), _to_world(H, self.l_p2)
@@ -584,8 +760,10 @@ class _Problem:
             self.p_W = np.linalg.inv(np.linalg.cholesky(C))
 
     def __call__(self, x) -> np.ndarray:
+        self.lens(x)
         G, H = self.GH(x)
-        r = [np.sqrt(2.0) * self.direction_d(G) / self.d_sig]
+        r = [np.sqrt(2.0) * self.direction_d(G) / self.d_sig,
+             self.polyline_d(G) / self.q_sig[self.q_idx]]
         if len(self.l_id):
             r.append((self.lengths(H) - self.l_len) / self.l_sig)
         if len(self.p_id):
@@ -594,12 +772,18 @@ class _Problem:
         return np.concatenate(r)
 
     def table(self, x) -> pd.DataFrame:
+        self.lens(x)
         G, H = self.GH(x)
         rows = []
         d = self.direction_d(G)
         for i, k, v, s in zip(self.d_id, self.d_kind, d, self.d_sig):
             rows.append({"id": i, "kind": k, "term": "direction", "value": float(v),
                          "sigma": float(s / np.sqrt(2)), "norm": float(np.sqrt(2) * v / s)})
+        q = self.polyline_d(G)
+        for j, v in zip(self.q_idx, q):
+            s = self.q_sig[j]
+            rows.append({"id": self.q_id[j], "kind": self.q_kind[j], "term": "straightness",
+                         "value": float(v), "sigma": float(s), "norm": float(v / s)})
         if len(self.l_id):
             Lh = self.lengths(H)
             for i, a, b, s in zip(self.l_id, Lh, self.l_len, self.l_sig):
@@ -639,13 +823,23 @@ def _rotation_from_vps(d1: np.ndarray, d2: np.ndarray | None, probe: np.ndarray)
 def _start(prob: _Problem, seg: pd.DataFrame, fixed: dict, names: list,
            image_size) -> list[np.ndarray]:
     """Starting parameter vectors (module docstring)."""
+    for k in prob.PIXELS:                       # raw pixels (no distortion to start with)
+        setattr(prob, k, prob._raw[k])
+    prob._lens = (0.0, 0.0, None)
     w, hgt = image_size
     cx, cy = fixed.get("cx", w / 2), fixed.get("cy", hgt / 2)
     pp = np.array([cx, cy])
-    al = prob.d_kind == "along"
-    ac = prob.d_kind == "across"
-    v1 = vanishing_point(prob.d_p1[al], prob.d_p2[al], scale=w, centre=pp)
-    v2 = vanishing_point(prob.d_p1[ac], prob.d_p2[ac], scale=w, centre=pp) if ac.sum() >= 2 else None
+    # the direction segments and the polylines' first and last points
+    first = np.r_[np.flatnonzero(np.diff(prob.q_idx)) + 1, 0] if len(prob.q_idx) else np.zeros(0, int)
+    first = np.sort(first)
+    last = np.r_[first[1:] - 1, len(prob.q_idx) - 1] if len(first) else np.zeros(0, int)
+    kind = np.r_[prob.d_kind, prob.q_kind]
+    P1 = np.vstack([prob.d_p1, prob.q_pts[first]])
+    P2 = np.vstack([prob.d_p2, prob.q_pts[last]])
+    al = kind == "along"
+    ac = kind == "across"
+    v1 = vanishing_point(P1[al], P2[al], scale=w, centre=pp)
+    v2 = vanishing_point(P1[ac], P2[ac], scale=w, centre=pp) if ac.sum() >= 2 else None
     is_pt = (seg.kind == "point").to_numpy()
     a = seg[["u1", "v1"]].to_numpy(float)
     b = np.where(is_pt[:, None], a, seg[["u2", "v2"]].to_numpy(float))
@@ -677,7 +871,7 @@ def _start(prob: _Problem, seg: pd.DataFrame, fixed: dict, names: list,
         R = _rotation_from_vps(d1, d2, probe)     # world -> camera (columns: world axes)
         tilt, roll, pan = _angles(R)
         x = {"f": f, "tilt": tilt, "roll": roll, "pan": pan, "h": 1.0, "cx": cx, "cy": cy,
-             "x0": 0.0, "y0": 0.0}
+             "x0": 0.0, "y0": 0.0, "k1": 0.0, "k2": 0.0}
         _, H = homography_from_params(**{k: x[k] for k in ("f", "tilt", "roll", "pan", "h", "cx",
                                                             "cy", "x0", "y0")})
         if len(prob.l_id):
@@ -701,7 +895,8 @@ def _start(prob: _Problem, seg: pd.DataFrame, fixed: dict, names: list,
 
 
 _LABEL = {"f": "focal_px", "tilt": "tilt", "roll": "roll", "pan": "pan", "h": "height_m",
-          "cx": "cx (principal point)", "cy": "cy (principal point)", "x0": "x0_m", "y0": "y0_m"}
+          "cx": "cx (principal point)", "cy": "cy (principal point)", "x0": "x0_m", "y0": "y0_m",
+          "k1": "k1 (radial distortion)", "k2": "k2 (radial distortion)"}
 
 
 def _undetermined_hint(involved: list, seg: pd.DataFrame) -> str:
@@ -711,6 +906,10 @@ def _undetermined_hint(involved: list, seg: pd.DataFrame) -> str:
     undirected = seg.id[(seg.kind == "length") & (seg.direction == "none")].tolist()
     if "cx" in involved or "cy" in involved:
         return "the principal point is not determined by these constraints; keep it fixed (default)"
+    if "k1" in involved or "k2" in involved:
+        return ("the lens distortion is not determined: give the lines as polylines (column "
+                "points: several clicks along each line, out to the image's edges), or fit "
+                "without distortion (calibration.lines.distortion: none)")
     if "h" in involved and n_len == 0:
         return "no length and no point of known position: the scale is undetermined"
     if set(involved) & {"f", "tilt", "roll"} and n_ac == 0:
@@ -727,7 +926,8 @@ def fit_lines(segments: pd.DataFrame | Sequence[Mapping] | str | os.PathLike,
               image_size: Sequence[int], *, sigma_px: float = 1.0,
               principal_point: Sequence[float] | None = None,
               free_principal_point: bool = False, max_residual: float = 4.0,
-              contradiction: str = "warn", source: str | None = None) -> LineCalibration:
+              contradiction: str = "warn", source: str | None = None,
+              distortion: str = "none") -> LineCalibration:
     """Fit the camera of the module docstring to a segments table.
 
     Parameters
@@ -752,6 +952,9 @@ def fit_lines(segments: pd.DataFrame | Sequence[Mapping] | str | os.PathLike,
         :class:`CalibrationError`, naming the ids).
     source : str, optional
         Named in error messages (default the path, or ``<segments>``).
+    distortion : ``"none"`` | ``"k1"`` | ``"k1k2"``
+        Also fit the radial distortion of eq. (11) (start 0); needs lines given as
+        polylines (``points``) reaching out into the image.
 
     Returns
     -------
@@ -780,12 +983,15 @@ def fit_lines(segments: pd.DataFrame | Sequence[Mapping] | str | os.PathLike,
                                "of known world position (add a kind length row: tape, dash, lane width)")
     if contradiction not in ("warn", "raise"):
         raise CalibrationError(f"contradiction must be 'warn' or 'raise', got {contradiction!r}")
+    if distortion not in DISTORTION:
+        raise CalibrationError(f"distortion must be one of {', '.join(DISTORTION)}, got {distortion!r}")
     w, hgt = image_size
     cx, cy = (principal_point if principal_point is not None else (w / 2.0, hgt / 2.0))
     names = ["f", "tilt", "roll", "pan", "h"]
-    fixed = {"cx": float(cx), "cy": float(cy), "x0": 0.0, "y0": 0.0}
+    fixed = {"cx": float(cx), "cy": float(cy), "x0": 0.0, "y0": 0.0, "k1": 0.0, "k2": 0.0}
     if free_principal_point:
         names += ["cx", "cy"]
+    names += list(DISTORTION[distortion])
     if n_pts:
         names += ["x0", "y0"]
     for n in names:
@@ -795,6 +1001,8 @@ def fit_lines(segments: pd.DataFrame | Sequence[Mapping] | str | os.PathLike,
     hi = np.full(len(names), np.inf)
     lo[names.index("f")], lo[names.index("h")] = 1.0, 1e-3
     lo[names.index("tilt")], hi[names.index("tilt")] = -np.pi / 2, np.pi / 2
+    for k in DISTORTION[distortion]:                # beyond: the model folds inside the frame
+        lo[names.index(k)], hi[names.index(k)] = -1.0, 1.0
 
     def solve(x0):
         x0 = np.clip(x0, lo + 1e-9, hi - 1e-9)
@@ -817,6 +1025,9 @@ def fit_lines(segments: pd.DataFrame | Sequence[Mapping] | str | os.PathLike,
 
     best = None
     starts = _start(prob, seg, {**fixed, "cx": cx, "cy": cy}, names, image_size)
+    for x0 in starts:                               # no distortion to start with
+        for k in DISTORTION[distortion]:
+            x0[names.index(k)] = 0.0
     for k, x0 in enumerate(starts):
         res = solve(x0)
         if res is not None and (best is None or res.cost < best.cost - 1e-9):
@@ -853,7 +1064,7 @@ def fit_lines(segments: pd.DataFrame | Sequence[Mapping] | str | os.PathLike,
                                f"{_undetermined_hint(bad, seg)}")
     cov_a = np.linalg.inv(Jn.T @ Jn) / np.outer(cn, cn)            # eq. (8)
     chi2 = float(r @ r)
-    dof = len(r) - len(names)
+    dof = len(r) - len(names) - len(prob.q_id)      # a polyline's centroid takes one (eq. 12)
     s02 = chi2 / dof if dof > 0 else float("nan")                  # eq. (9)
     cov = cov_a * (max(1.0, s02) if np.isfinite(s02) else 1.0)     # eq. (10)
     d = prob.full(x)
@@ -866,6 +1077,7 @@ def fit_lines(segments: pd.DataFrame | Sequence[Mapping] | str | os.PathLike,
               "roll_deg": wrap(d["roll"]), "pan_deg": wrap(d["pan"]),
               "height_m": float(d["h"]), "cx_px": float(d["cx"]), "cy_px": float(d["cy"]),
               "x0_m": float(d["x0"]), "y0_m": float(d["y0"]),
+              "k1": float(d["k1"]), "k2": float(d["k2"]),
               "vp_along_px": (G[:2, 0] / G[2, 0]).tolist() if abs(G[2, 0]) > 1e-12 else None,
               "vp_across_px": (G[:2, 1] / G[2, 1]).tolist() if abs(G[2, 1]) > 1e-12 else None}
     cal = LineCalibration(H, params, list(names), x, cov_a, cov, s02, chi2, dof, table,

@@ -12,7 +12,9 @@ hull of the segments' endpoints (the measured region); ``residuals`` and ``loo``
 control points); ``rms_m`` is the RMS of the length (and point) residuals in metres, ``rms_px``
 that of the direction residuals (eq. 4) in pixels; ``lines`` holds the fitted camera and every
 constraint's residual; ``world_frame`` is ``local`` with ``origin_source`` saying how its axes
-are defined."""
+are defined; with ``calibration.lines.distortion`` the fitted lens is ``camera`` ``{K, dist}``
+(OpenCV ``k1, k2, 0, 0, 0``: every projection undistorts with it, as for the point methods'
+lens block; the H samples hold the lens at its fitted value)."""
 from __future__ import annotations
 
 import os
@@ -87,24 +89,29 @@ def fit_segments(src: str | os.PathLike, sec: Mapping) -> Calibration:
                                "frame size of the segments' pixels); set calibration.image_size "
                                "[width, height] or provide the preview clip's video")
     lo = sec["lines"]
+    if sec.get("camera_matrix") is not None or sec.get("dist_coeffs"):
+        raise CalibrationError(f"{src}: calibration.camera_matrix / dist_coeffs are not used by "
+                               "source lines; remove them and set calibration.lines.distortion "
+                               "(k1 or k1k2) to fit the lens from the lines")
     seg = read_segments(src, sec["image_size"], float(sec["click_sigma_px"]))
     lc = fit_lines(seg, sec["image_size"], sigma_px=float(sec["click_sigma_px"]),
                    free_principal_point=bool(lo["free_principal_point"]),
                    max_residual=float(lo["max_residual"]), contradiction=lo["contradiction"],
-                   source=str(src))
+                   source=str(src), distortion=lo["distortion"])
     is_pt = (seg.kind == "point").to_numpy()
     a = seg[["u1", "v1"]].to_numpy(float)
     b = seg[["u2", "v2"]].to_numpy(float)[~is_pt]
     ends = np.vstack([a, b])
-    H = orient(lc.H_image_to_world, ends)
+    ends_u = lc.undistort(ends)                    # H maps undistorted pixels (eq. 11)
+    H = orient(lc.H_image_to_world, ends_u)
     n = int(sec["n_monte_carlo"])
     samples = None
     if n > 0:
-        samples = np.stack([orient(h, ends) for h in
+        samples = np.stack([orient(h, ends_u) for h in
                             lc.homography_samples(n, np.random.default_rng(int(sec["seed"])))])
     res = lc.residuals
     metric = res[res.term.isin(["length", "x", "y"])]["value"].to_numpy(float)
-    direc = res[res.term == "direction"]["value"].to_numpy(float)
+    direc = res[res.term.isin(["direction", "straightness"])]["value"].to_numpy(float)
 
     def rms(v):
         return float(np.sqrt(np.mean(v ** 2))) if len(v) else float("nan")
@@ -122,7 +129,7 @@ def fit_segments(src: str | os.PathLike, sec: Mapping) -> Calibration:
     wf["world_columns"] = "x_m,y_m" if is_pt.any() else None
     return Calibration(
         H=H, method="lines", methods={"lines": summary}, residuals=[], rms_m=summary["rms_m"],
-        rms_px=summary["rms_px"], loo=[], loo_rms_m=None, world_frame=wf, camera=None,
+        rms_px=summary["rms_px"], loo=[], loo_rms_m=None, world_frame=wf, camera=lc.lens(),
         image_size=list(sec["image_size"]), hull_uv=_convex_hull(ends),
         uncertainty={"click_sigma_px": float(sec["click_sigma_px"]), "survey_sigma_m": None,
                      "n_monte_carlo": n, "n_samples": 0 if samples is None else int(len(samples)),

@@ -324,22 +324,39 @@ class Scene:
         :meth:`marking_segments` with their endpoints projected through the true camera
         (lens distortion included) plus the click noise of :meth:`points_table`
         (``noise.click_sigma_px`` per axis; generator ``default_rng([seed, 8])``), clipped to
-        the image; ``sigma_px`` = that click sigma."""
+        the image; ``sigma_px`` = that click sigma; segments shorter than
+        :data:`MIN_SEGMENT_PX` in the image are left out. With lens distortion (``camera.k1``) the
+        lines (``along`` / ``across``) bend in the image and are written as polylines: the
+        ``points`` column holds :data:`POLYLINE_POINTS` - 2 more clicks between the
+        endpoints, evenly spaced along the imaged line (``u v; u v; ...``)."""
         if rng is None:
             rng = np.random.default_rng([self.spec["seed"], 8])
         sig = float(self.spec["noise"]["click_sigma_px"])
-        w, h = self.camera.image_size
+        cam = self.camera
+        w, h = cam.image_size
         out = []
         for r in self.marking_segments():
-            uv = self.camera.project(np.array([r["p1"], r["p2"]], float))
-            uv = uv + rng.normal(0, sig, uv.shape)
-            uv = np.clip(uv, 0, [w, h])
+            a, b = np.asarray(r["p1"], float), np.asarray(r["p2"], float)
+            if cam.k1 and r["kind"] in ("along", "across"):
+                t = np.linspace(0.0, 1.0, 401)
+                q = cam.project(a + t[:, None] * (b - a))
+                arc = np.r_[0.0, np.cumsum(np.hypot(*np.diff(q, axis=0).T))]
+                tk = np.interp(np.linspace(0.0, arc[-1], POLYLINE_POINTS), arc, t)
+                uv = cam.project(a + tk[:, None] * (b - a))
+            else:
+                uv = cam.project(np.array([a, b]))
+            if np.hypot(*(uv[-1] - uv[0])) < MIN_SEGMENT_PX:      # too short to click
+                continue
+            uv = np.clip(uv + rng.normal(0, sig, uv.shape), 0, [w, h])
+            pts = "; ".join(f"{u:.3f} {v:.3f}" for u, v in uv[1:-1])
             out.append({"id": r["id"], "kind": r["kind"], "u1": uv[0, 0], "v1": uv[0, 1],
-                        "u2": uv[1, 0], "v2": uv[1, 1], "length_m": r["length_m"],
+                        "u2": uv[-1, 0], "v2": uv[-1, 1], "length_m": r["length_m"],
                         "sigma_m": r["sigma_m"], "direction": r["direction"],
-                        "sigma_px": sig if sig > 0 else None})
-        return pd.DataFrame(out, columns=["id", "kind", "u1", "v1", "u2", "v2", "length_m",
-                                          "sigma_m", "direction", "sigma_px"])
+                        "sigma_px": sig if sig > 0 else None, "points": pts})
+        cols = ["id", "kind", "u1", "v1", "u2", "v2", "length_m", "sigma_m", "direction",
+                "sigma_px"]
+        df = pd.DataFrame(out, columns=cols + ["points"])
+        return df if cam.k1 else df[cols]
 
     def start_utc(self) -> dt.datetime:
         s = self.spec["start_utc"].replace("Z", "+00:00")
@@ -418,6 +435,10 @@ ZEBRA_PERIOD_M = 1.0
 ZEBRA_LENGTH_M = 4.0
 #: 1-sigma (m) a user states for a known marking length (dash, gap, lane width).
 LENGTH_SIGMA_M = 0.05
+#: Shortest segment written (image px between its endpoints, before the click noise).
+MIN_SEGMENT_PX = 3.0
+#: Clicks per line (endpoints included) of a polyline when the lens distorts.
+POLYLINE_POINTS = 8
 #: Most dash / gap / width lengths written per line.
 MAX_LENGTHS_PER_LINE = 4
 
