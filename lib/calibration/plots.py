@@ -205,9 +205,9 @@ KIND_COLOURS = {"along": "yellow", "across": "cyan", "length": "magenta", "point
 
 
 def plot_segments(ax, frame: np.ndarray, cal, seg: pd.DataFrame, note: str = "") -> None:
-    """The segments of ``calibration.source: lines`` on the frame, coloured by kind, each
-    labelled with its id and its normalised residual (sigmas; the largest of its terms),
-    with the hull of the endpoints."""
+    """The segments of ``calibration.source: lines`` on the frame (polylines through their
+    clicks), coloured by kind, each labelled with its id and its normalised residual
+    (sigmas; the largest of its terms), with the hull of the endpoints."""
     res = pd.DataFrame((cal.lines or {}).get("residuals") or [])
     worst = (res.assign(a=res["norm"].abs()).groupby("id")["a"].max().to_dict()
              if len(res) else {})
@@ -222,7 +222,9 @@ def plot_segments(ax, frame: np.ndarray, cal, seg: pd.DataFrame, note: str = "")
         if r.kind == "point":
             ax.plot([r.u1], [r.v1], "o", mfc="none", mec=c, ms=9, label=lab)
         else:
-            ax.plot([r.u1, r.u2], [r.v1, r.v2], "-", color=c, lw=2, label=lab)
+            mid = list(getattr(r, "points", None) or [])           # a polyline's clicks
+            q = np.array([[r.u1, r.v1], *mid, [r.u2, r.v2]], float)
+            ax.plot(q[:, 0], q[:, 1], ".-" if mid else "-", color=c, lw=2, label=lab)
         ax.annotate(f"{r.id} ({worst.get(r.id, float('nan')):.1f}σ)", (r.u1, r.v1),
                     xytext=(5, -5), textcoords="offset points", color=c, fontsize=8)
     p = (cal.lines or {}).get("params") or {}
