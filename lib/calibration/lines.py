@@ -103,6 +103,7 @@ residual is each point's distance to the line through its centroid and the vanis
     d_i = (l . p_i) / sqrt(l_1^2 + l_2^2),  l = m x v,  r_i = d_i / sigma_px             (12)
 
 (``m`` the centroid of the undistorted points; one degree of freedom per polyline goes to it).
+The fit starts with ``k1 = k2 = 0``.
 Without distortion a polyline is just a better-determined line. ``H_image_to_world`` then
 maps undistorted pixels; :meth:`LineCalibration.image_to_world` undistorts first.
 
@@ -369,9 +370,9 @@ def undistort(uv: np.ndarray, f: float, cx: float, cy: float, k1: float = 0.0,
               k2: float = 0.0, iterations: int = 12) -> np.ndarray:
     """Raw pixels (N, 2) -> ideal pixels: eq. (11) inverted by Newton's method on the
     radius, ``r_u (1 + k1 r_u^2 + k2 r_u^4) = r_d`` (normalised units), from ``r_u = r_d``,
-    kept on the model's monotonic branch (``r_u`` below the fold radius, where
-    ``d r_d / d r_u = 1 + 3 k1 r_u^2 + 5 k2 r_u^4`` reaches 0: a raw radius beyond the fold's
-    image maps to the fold)."""
+    kept on the model's monotonic branch (``r_u`` below 0.999 of the fold radius, where
+    ``d r_d / d r_u = 1 + 3 k1 r_u^2 + 5 k2 r_u^4`` reaches 0; a raw radius beyond that
+    point's image is continued along the tangent there)."""
     uv = np.asarray(uv, float).reshape(-1, 2)
     if not (k1 or k2) or not len(uv):
         return uv.copy()
@@ -388,6 +389,14 @@ def undistort(uv: np.ndarray, f: float, cx: float, cy: float, k1: float = 0.0,
         g = ru * (1.0 + k1 * r2 + k2 * r2 * r2) - rd
         dg = 1.0 + 3.0 * k1 * r2 + 5.0 * k2 * r2 * r2
         ru = np.clip(ru - g / np.where(np.abs(dg) > 1e-9, dg, 1e-9), 0.0, r_max)
+    if np.isfinite(r_max):
+        # beyond the image of r_max: continued along the tangent there (steep, monotonic),
+        # so that a radius the model cannot reach keeps pulling the fit back instead of
+        # sitting on a flat plateau
+        m2 = r_max * r_max
+        rd_max = r_max * (1.0 + k1 * m2 + k2 * m2 * m2)
+        slope = max(1.0 + 3.0 * k1 * m2 + 5.0 * k2 * m2 * m2, 1e-3)
+        ru = np.where(rd > rd_max, r_max + (rd - rd_max) / slope, ru)
     scale = np.where(rd > 0, ru / np.where(rd > 0, rd, 1.0), 1.0)
     return xd * scale[:, None] * f + [cx, cy]
 
