@@ -56,9 +56,14 @@ Modules
 ``plausibility``  whether a homography can come from a pinhole camera above the road
 ``lens``          raw <-> undistorted pixels
 ``uncertainty``   Monte-Carlo homography samples, covariance of projected positions
+``lines``         calibration without a survey: a pinhole camera (focal length, tilt, roll,
+                  pan, height) fitted to line segments along / across the road and known
+                  lengths (:func:`fit_lines`, ``segments.csv`` via :func:`read_segments`);
+                  the stage's ``calibration.source: lines``
 ``result``        the fitted :class:`Calibration` (projection, hull, covariance, JSON IO)
 ``fitting``       residuals, leave-one-out, method selection, :func:`fit`
-``stage``         the stage entry :func:`calibrate` (``points.csv`` -> ``calibration.json``)
+``stage``         the stage entry :func:`calibrate` (``points.csv`` or ``segments.csv`` ->
+                  ``calibration.json``)
 ``picking``       picking control points by hand and the clicking UI :class:`PointPicker`
                   (notebook 01)
 ``drawing``       world grid and bird's-eye view (notebook 10)
@@ -75,6 +80,7 @@ from .homography import (
     apply_h, dlt, fit_homography, hartley, jacobian, normalised_residuals, orient, refine,
     refine_ml)
 from .lens import distort_px, undistort_px
+from .lines import LineCalibration, fit_lines, read_segments, validate_segments
 from .params import METHODS, SELECT_BY, section
 from .picking import (
     POINT_COLUMNS, PointPicker, export_pick_sheet, picked_points_path, points_frame, save_points,
@@ -84,14 +90,16 @@ from .points import check_geometry, load_points, read_points_table, validate_poi
 from .result import Calibration
 from .vanishing import VanishingPointCalibration
 from .stage import (
-    STAGE, calibrate, points_path, preview_video, read_frame, run_stage, video_size)
+    STAGE, calibrate, fit_segments, points_path, preview_video, read_frame, run_stage,
+    segments_path, video_size)
 from .uncertainty import monte_carlo
 
 __all__ = ["METHODS", "POINT_COLUMNS", "SELECT_BY", "STAGE", "TIE_REL", "WORLD_GROUPS",
-           "Calibration", "CalibrationError", "PointPicker", "CalibrationWarning", "apply_h", "birdseye",
+           "Calibration", "CalibrationError", "LineCalibration", "fit_lines", "read_segments",
+           "validate_segments", "PointPicker", "CalibrationWarning", "apply_h", "birdseye",
            "calibrate", "check_geometry", "check_pinhole", "distort_px", "dlt",
            "export_pick_sheet", "fit", "fit_homography", "hartley", "jacobian", "load_points",
            "monte_carlo", "normalised_residuals", "orient", "picked_points_path", "pinhole_check",
            "points_frame", "points_path", "preview_video", "read_frame", "read_points_table",
            "refine", "refine_ml", "run_stage", "save_points", "section", "undistort_px", "validate_points",
-           "video_size", "world_grid_lines", "write_points_template"]
+           "video_size", "fit_segments", "segments_path", "world_grid_lines", "write_points_template"]
