@@ -77,16 +77,22 @@ def grid_points(sc, step_x: float = 1.0, step_y: float = 0.5) -> np.ndarray:
     return xy[visible(sc, xy)]
 
 
-def visible(sc, xy: np.ndarray) -> np.ndarray:
+def in_frame(sc, xy: np.ndarray) -> np.ndarray:
+    """Road points (N, 2) m that the true camera projects inside the image."""
     cam = sc.camera
-    X = np.column_stack([xy, np.zeros(len(xy))])
-    uv = cam.project(X)
+    uv = cam.project(np.column_stack([xy, np.zeros(len(xy))]))
     w, h = cam.image_size
     ok = np.isfinite(uv).all(1)
     with np.errstate(invalid="ignore"):
         ok &= (uv[:, 0] >= 0) & (uv[:, 0] <= w) & (uv[:, 1] >= 0) & (uv[:, 1] <= h)
-    ok &= cam.depth(X) < cam.K[0, 0] * LINE_WIDTH_M / 1.0
     return ok
+
+
+def visible(sc, xy: np.ndarray) -> np.ndarray:
+    """In the frame and no deeper than where a lane line is 1 px wide."""
+    cam = sc.camera
+    X = np.column_stack([xy, np.zeros(len(xy))])
+    return in_frame(sc, xy) & (cam.depth(X) < cam.K[0, 0] * LINE_WIDTH_M / 1.0)
 
 
 def path_points(sc, step_s: float = 0.2) -> np.ndarray:
@@ -95,14 +101,7 @@ def path_points(sc, step_s: float = 0.2) -> np.ndarray:
     xy = [np.column_stack([s["x"], s["y"]])[s["present"]]
           for s in (v.state(t) for v in sc.vehicles)]
     xy = np.concatenate(xy) if xy else np.zeros((0, 2))
-    cam = sc.camera
-    X = np.column_stack([xy, np.zeros(len(xy))])
-    uv = cam.project(X)
-    w, h = cam.image_size
-    ok = np.isfinite(uv).all(1)
-    with np.errstate(invalid="ignore"):
-        ok &= (uv[:, 0] >= 0) & (uv[:, 0] <= w) & (uv[:, 1] >= 0) & (uv[:, 1] <= h)
-    return xy[ok]
+    return xy[in_frame(sc, xy)]
 
 
 def kabsch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
