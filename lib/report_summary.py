@@ -16,6 +16,7 @@ import json
 import sys
 
 from . import paths
+from . import report as R
 from . import stats as S
 
 
@@ -43,9 +44,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"\n{q}: {nm.get('verdict', '')}")
             th = S.thresholds_frame(d.get("thresholds", []), q)
             if len(th):
-                print(th[["threshold", "m/s^2", "share above [%]", "share inside [%]",
-                          "t test p (mean = thr)"]].to_string(index=False,
-                                                             float_format=lambda v: f"{v:.3g}"))
+                print(R.readable(th[["threshold", "m/s^2", "share above [%]",
+                                     "share inside [%]", "t test p (mean = thr)"]], 1)
+                      .to_string(index=False))
     rep = paths.processed_file(args.crossing, "report.html")
     print(f"\nreport: {rep}" + ("" if rep.is_file() else "  (not rendered yet)"))
     return 0
