@@ -21,6 +21,7 @@ Usage::
     .venv/bin/python benchmarks/validation_matrix.py --boxes truth
     .venv/bin/python benchmarks/validation_matrix.py --boxes detect --jobs 2
     .venv/bin/python benchmarks/validation_matrix.py --boxes truth --scenes params/sim-brake4-30.yaml
+    .venv/bin/python benchmarks/validation_matrix.py --boxes truth --set calibration.source=lines
 """
 from __future__ import annotations
 
@@ -43,13 +44,17 @@ sys.path.insert(0, str(ROOT))
 
 
 def run_scene(params_file: str, boxes: str, noise_px: float, data_root: str, seed: int,
-              reuse: bool = False, ref_points=("center", "bottom_center", "footprint")) -> dict:
+              reuse: bool = False, sets: tuple = (),
+              ref_points=("center", "bottom_center", "footprint")) -> dict:
     os.environ["WORKBENCH_DATA"] = data_root
     from lib import calibration, paths, params as params_mod, trajectory, validation
     from lib.simulate import simulate
 
     t0 = time.perf_counter()
     P = params_mod.load(params_file)
+    if sets:
+        P = params_mod.validate(params_mod.apply_overrides(P, list(sets)),
+                                f"{params_file} with --set")
     name = P["crossing"]
     clip = P["clips"][0]
     timing = {}
@@ -141,6 +146,9 @@ def main(argv=None) -> int:
     ap.add_argument("--data-root", default=None, help="data root to render into (default: a temp dir; "
                     "reused when given, so scenes render once)")
     ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--set", dest="sets", action="append", default=[],
+                    help="override a param, e.g. calibration.source=lines (repeatable; YAML "
+                         "value)")
     ap.add_argument("--seed", type=int, default=5)
     ap.add_argument("--out", default=None, help="JSON results file")
     ap.add_argument("--reuse", action="store_true",
@@ -159,7 +167,7 @@ def main(argv=None) -> int:
 
     res = []
     args = [scenes, [a.boxes] * len(scenes), [a.noise_px] * len(scenes), [root] * len(scenes),
-            [a.seed] * len(scenes), [a.reuse] * len(scenes)]
+            [a.seed] * len(scenes), [a.reuse] * len(scenes), [tuple(a.sets)] * len(scenes)]
     ex = ProcessPoolExecutor(a.jobs) if a.jobs > 1 else None
     it = ex.map(run_scene, *args) if ex else map(run_scene, *args)
     for r in it:                      # results are written after every scene (partial runs)
