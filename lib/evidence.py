@@ -208,7 +208,6 @@ def main(argv=None) -> int:
     except (EvidenceError, paths.InvalidName) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    rf = register_file(a.crossing)
     if problems:
         print(f"FAIL {a.crossing}: {problems[0]}", file=sys.stderr)
         if len(problems) > 1:
@@ -216,8 +215,10 @@ def main(argv=None) -> int:
                   + "; ".join(problems[1:6]) + (" ..." if len(problems) > 6 else "") + ")",
                   file=sys.stderr)
         return 1
-    n = len(json.loads(rf.read_text())["raw"]) + len(json.loads(rf.read_text())["outputs"])
-    print(f"OK {a.crossing}: params file and {n} registered files match {rf}")
+    rf = register_file(a.crossing)
+    reg = json.loads(rf.read_text())
+    print(f"OK {a.crossing}: params file and {len(reg['raw']) + len(reg['outputs'])} "
+          f"registered files match {rf}")
     return 0
 
 

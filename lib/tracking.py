@@ -1000,13 +1000,12 @@ class DeepSortTracker(Tracker):
                 # where and how fast the track was when last matched (envelope stage)
                 tr.last_box, tr.last_t = boxes[i].copy(), float(t)
                 tr.last_vel = tr.mean[4:6].copy()
-        if self.tmpl_cfg is not None:
-            self._keep_crops(image, float(t), boxes, split, edges, prior, feats)
-        for tr in self.ds.tracks:
-            if tr.time_since_update == 0 and tr.others is not None:
-                i = int(tr.others)
+                # the feature a later frame may reuse: an embedded detection's (not a reused
+                # one, not a template-found box appended after this frame's detections)
                 if i < len(self._borrowed) and not self._borrowed[i]:
                     self._feat[str(tr.track_id)] = (float(t), feats[i])
+        if self.tmpl_cfg is not None:
+            self._keep_crops(image, float(t), boxes, split, edges, prior, feats)
         for tr in self.ds.tracks:
             key = str(tr.track_id)
             buf = self._pending.setdefault(key, [])
