@@ -147,6 +147,28 @@ def check(crossing: str, quantity: str = "mean_decel_ms2", truth_boxes: bool = F
         "sd within 0.08": bool(abs(out.get("sd_diff", np.inf)) <= SD_TOL),
         "SW verdict agrees": vg is not None and vg == vr,
     }
+    from lib import validation
+
+    cover = {}
+    for clip in clips:
+        tf = paths.truth_file(crossing, clip)
+        if tf.is_file():
+            stops = validation.scene_stops(scene, pd.read_csv(tf))
+            mc = validation.match_stops(ev[ev["clip"] == clip], stops)
+            for q, c in validation.interval_coverage(mc).items():
+                d = cover.setdefault(q, {"n": 0, "covered": 0})
+                d["n"] += c["n"]
+                d["covered"] += c["covered"]
+    for q, d in cover.items():
+        half = (ev[f"{q}_hi"] - ev[f"{q}_lo"]).to_numpy(float) / 2
+        d["share"] = d["covered"] / d["n"] if d["n"] else float("nan")
+        d["median_half_width"] = float(np.nanmedian(half)) if len(half) else float("nan")
+    out["intervals"] = cover
+    cq = S.summarise(ev, P["stats"] if P else None)["quantities"].get(quantity, {})
+    cor = cq.get("corrected")
+    if isinstance(cor, dict) and out["generated_sd"] is not None:
+        out["corrected_sd"] = cor["sd"]
+        out["corrected_sd_diff"] = cor["sd"] - out["generated_sd"]
     out["_pairs"] = pairs_df
     out["_missed"] = missed_df
     return out

@@ -110,6 +110,7 @@ def run_scene(params_file: str, data_root: str, reuse: str, render_only: bool,
     m = validation.match_stops(ev, stops)
     rej = rj.copy()
     summary = validation.stop_summary(m)
+    summary["intervals"] = validation.interval_coverage(m)
     summary_px = validation.stop_summary(m, min_px)
     return {"scene": name, "description": P["description"], "summary": summary,
             f"summary_min_{min_px:g}px": summary_px, "stops": json.loads(m.to_json(orient="records")),
@@ -148,7 +149,20 @@ def report(results: list[dict], min_px: float) -> tuple[str, dict]:
                      f"{fmt(s['median_dt_stop_s']):>7s} {s['min_box_h_px']:6.0f}  "
                      f"{'ok ' if ok else 'OUT'} {rr}")
     e = np.asarray(errs, float)
-    pooled = {**tot, "found_share": tot["found"] / tot["observable"] if tot["observable"] else float("nan"),
+    cover = {}
+    for r in results:
+        for q, c in r["summary"].get("intervals", {}).items():
+            d = cover.setdefault(q, {"n": 0, "covered": 0, "half": []})
+            d["n"] += c["n"]
+            d["covered"] += c["covered"]
+            d["half"] += [x["ev_" + q + "_hi"] / 2 - x["ev_" + q + "_lo"] / 2 for x in r["stops"]
+                          if x.get("observable") and x.get("event_id") is not None
+                          and x.get("ev_" + q + "_lo") is not None]
+    cover = {q: {"n": d["n"], "covered": d["covered"],
+                 "share": d["covered"] / d["n"] if d["n"] else float("nan"),
+                 "median_half_width": float(np.median(d["half"])) if d["half"] else float("nan")}
+             for q, d in cover.items()}
+    pooled = {**tot, "intervals": cover, "found_share": tot["found"] / tot["observable"] if tot["observable"] else float("nan"),
               "mean_err_ms2": float(e.mean()) if e.size else float("nan"),
               "rmse_ms2": float(np.sqrt(np.mean(e ** 2))) if e.size else float("nan"),
               "all_scene_targets": bool(ok_all)}
@@ -156,6 +170,10 @@ def report(results: list[dict], min_px: float) -> tuple[str, dict]:
                  f"({100 * pooled['found_share']:.1f} %, target >= {100 * TARGETS['found_share']:.0f} %), "
                  f"{tot['false']} false events; mean error {fmt(pooled['mean_err_ms2'])} m/s^2, "
                  f"RMSE {fmt(pooled['rmse_ms2'])[1:]} m/s^2; every scene within its targets: {ok_all}")
+    for q, c in cover.items():
+        lines.append(f"95 % intervals of {q}: {c['covered']} of {c['n']} hold the truth "
+                     f"({100 * c['share']:.1f} %, target 90-98 %), median half-width "
+                     f"{c['median_half_width']:.3f}")
     return "\n".join(lines), pooled
 
 

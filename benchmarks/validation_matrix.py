@@ -87,8 +87,31 @@ def run_scene(params_file: str, boxes: str, noise_px: float, data_root: str, see
         ev["row"] = validation.table_row(ev["metrics"], case)
         ev["time_s"] = time.perf_counter() - t2
         out["ref"][ref] = ev
+        if ref == P["trajectory"]["ref_point"]:
+            out["events"] = scene_events(name, P, kin, truth)
     out["timing"] = timing
     return out
+
+
+def scene_events(name: str, P: dict, kin: pd.DataFrame, truth: pd.DataFrame) -> dict:
+    """The events stage on the scene's kinematics (the params' reference point), matched to
+    the simulator's exact stops: per stop the deceleration error and whether the 95 %
+    intervals of ``mean_decel_ms2`` and ``v0_ms`` hold the truth."""
+    import yaml
+
+    from lib import events, paths, validation
+
+    region, _ = events.resolve_region(P["events"], paths.calibration_file(name))
+    noise = events.noise_model(paths.calibration_file(name), P)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ev, rj = events.detect_events(kin, P["events"], region, clip=P["clips"][0],
+                                      noise=noise)
+    scene = yaml.safe_load(paths.scene_file(name).read_text())
+    m = validation.match_stops(ev, validation.scene_stops(scene, truth))
+    return {"summary": validation.stop_summary(m), "intervals": validation.interval_coverage(m),
+            "stops": json.loads(m.to_json(orient="records")),
+            "rejected": rj["reason"].value_counts().to_dict() if len(rj) else {}}
 
 
 def fmt(x, nd=2):
@@ -134,6 +157,18 @@ def report(results: list[dict], main_ref: str = "footprint") -> str:
                          f"{fmt(b['mean_decel_est_ms2']):>6s} {fmt(b['mean_decel_err_ms2'], 3):>6s} | "
                          f"{fmt(b['mean_decel_est_eval_ms2']):>9s} {fmt(b['mean_decel_err_eval_ms2'], 3):>9s} | "
                          f"{fmt(b['onset_lag_xcorr_s'], 3):>9s} {fmt(b['onset_lag_half_s'], 3):>8s} {b['phase_covered']}")
+    tot: dict = {}
+    for r in results:
+        for q, c in (r.get("events") or {}).get("intervals", {}).items():
+            d = tot.setdefault(q, [0, 0, []])
+            d[0] += c["n"]
+            d[1] += c["covered"]
+            d[2] += [(x[f"ev_{q}_hi"] - x[f"ev_{q}_lo"]) / 2 for x in r["events"]["stops"]
+                     if x.get(f"ev_{q}_lo") is not None]
+    for q, (n, k, half) in tot.items():
+        lines.append(f"events: 95 % intervals of {q} hold the truth for {k} of {n} found stops"
+                     f"{'' if not n else f' ({100 * k / n:.0f} %)'}, median half-width "
+                     f"{np.median(half) if half else float('nan'):.3f}")
     return "\n".join(lines)
 
 

@@ -113,6 +113,13 @@ EVENT_COLUMNS = [
     "phase_model", "build_up_s", "release_s", "release_ratio", "fit_rms_m",
     "mean_decel_sd_ms2", "t_onset_sd_s", "t_stop_sd_s",
 ]
+#: Quantities that carry a 95 % interval and an error budget (``events.intervals``).
+UNCERTAIN_QUANTITIES = ("v0_ms", "mean_decel_ms2", "mfdd_decel_ms2", "braking_distance_m",
+                        "duration_s")
+#: Error sources of the budget (:data:`lib.phase.PARTS`).
+ERROR_PARTS = ("calib", "track", "time")
+EVENT_COLUMNS += [f"{q}_{x}" for q in UNCERTAIN_QUANTITIES
+                  for x in ("lo", "hi", "sd_calib", "sd_track", "sd_time")]
 #: Columns of ``events.rejected.csv``.
 REJECTED_COLUMNS = ["clip", "track_id", "t_onset_s", "t_stop_s", "v_max_ms", "reason", "detail"]
 
@@ -470,7 +477,8 @@ def phase_problem(g, row, w0, prm, sigma, noise=None
         xy = np.column_stack([g["x_raw"], g["y_raw"]])[m]
         cov = phase.calibration_covariance(xy, g["heading"][m], noise["H"], noise["H_samples"])
     errors = {"cov": cov, "sys_share": float(ph["drift_share"]),
-              "sys_time_s": float(ph["drift_time_s"])}
+              "sys_time_s": float(ph["drift_time_s"]),
+              "time_sigma": g["sigma_t"][m] if "sigma_t" in g else None}
     return {"t": t[m], "s": sraw[m], "sigma": None if sigma is None else sigma[m],
             "init": {"v0": _interp(t_on0 - 0.3, t, v), "t_on": t_on0, "D": max(d0, 0.5)},
             "s_smooth": g["s"], "t_all": t, "errors": errors}, None
@@ -511,10 +519,12 @@ def _consistency_check(row: Mapping, q: Mapping, prm, decel: float) -> tuple[str
     return None
 
 
-def apply_phase(row: dict, prob: dict, q: Mapping, sd: Mapping, extra: Mapping) -> None:
+def apply_phase(row: dict, prob: dict, q: Mapping, sd: Mapping, extra: Mapping,
+                parts: Mapping | None = None, level: float = 0.95) -> None:
     """Write the phase model's quantities ``q`` (see :func:`lib.phase.PhaseFit.quantities`),
-    their standard deviations ``sd`` and descriptive ``extra`` columns into ``row``; the
-    MFDD distances are put on the track's (smoothed) path-length scale."""
+    their standard deviations ``sd`` (by error source in ``parts``, :func:`error_budget`)
+    and descriptive ``extra`` columns into ``row``; the MFDD distances are put on the
+    track's (smoothed) path-length scale."""
     t = prob["t_all"]
     s_on = _interp(q["t_onset_s"], t, prob["s_smooth"])
     row.update({k: float(q[k]) for k in ("t_onset_s", "t_stop_s", "duration_s", "v0_ms",
@@ -523,9 +533,69 @@ def apply_phase(row: dict, prob: dict, q: Mapping, sd: Mapping, extra: Mapping) 
     vb, ve = 0.8 * q["v0_ms"], 0.1 * q["v0_ms"]
     row.update({"v_stop_ms": 0.0, "mfdd_vb_ms": vb, "mfdd_ve_ms": ve,
                 "mfdd_sb_m": s_on + q["mfdd_sb_m"], "mfdd_se_m": s_on + q["mfdd_se_m"],
-                "mean_decel_sd_ms2": float(sd.get("mean_decel_ms2", np.nan)),
-                "t_onset_sd_s": float(sd.get("t_onset_s", np.nan)),
-                "t_stop_sd_s": float(sd.get("t_stop_s", np.nan)), **dict(extra)})
+                **dict(extra)})
+    timed = prob["errors"].get("time_sigma") is not None
+    row.update(error_budget(q, sd, parts, timed, level))
+
+
+def error_budget(q: Mapping, sd: Mapping, parts: Mapping | None, timed: bool,
+                 level: float = 0.95) -> dict:
+    """Interval and error budget columns of one event.
+
+    For each quantity ``x`` of :data:`UNCERTAIN_QUANTITIES` (and the onset and stop times)
+    the standard deviations by source (``parts[source][x]``, :func:`lib.phase.posterior_parts`
+    / :attr:`lib.phase.PhaseFit.sd_parts`, eq. 14 of :mod:`lib.phase`) combine as
+    independent errors::
+
+        sd_x = sqrt(sd_calib^2 + sd_track^2 + sd_time^2)                              (15)
+        x_lo, x_hi = x -/+ z sd_x,   z = Phi^-1((1 + level) / 2)  (1.96 for 0.95)     (16)
+
+    ``sd_time`` is NaN (and left out of eq. 15) when the clip has no frame-timing analysis
+    (``timed`` False). Without ``parts`` (an older fit) the total ``sd`` is used and the
+    parts are NaN.
+
+    Parameters
+    ----------
+    q : mapping
+        The event's quantities (SI units).
+    sd : mapping
+        Their total standard deviations from the fit.
+    parts : mapping or None
+        ``{"calib" | "track" | "time": {quantity: sd}}``.
+    timed : bool
+        Whether timestamp sigmas entered ``parts["time"]``.
+    level : float
+        Two-sided probability of the interval.
+
+    Returns
+    -------
+    dict
+        ``<x>_lo, <x>_hi, <x>_sd_calib, <x>_sd_track, <x>_sd_time`` plus
+        ``mean_decel_sd_ms2, t_onset_sd_s, t_stop_sd_s`` (eq. 15).
+    """
+    from scipy.stats import norm
+
+    z = float(norm.ppf(0.5 + float(level) / 2))
+    out = {}
+
+    def total(x):
+        if not parts:
+            return float(sd.get(x, np.nan)), {p: np.nan for p in ERROR_PARTS}
+        vals = {p: float(parts.get(p, {}).get(x, np.nan)) for p in ERROR_PARTS}
+        if not timed:
+            vals["time"] = np.nan
+        fin = [v for v in vals.values() if np.isfinite(v)]
+        return (float(np.sqrt(sum(v * v for v in fin))) if fin else np.nan), vals
+
+    for x in UNCERTAIN_QUANTITIES:
+        tot, vals = total(x)
+        val = float(q.get(x, np.nan))
+        out.update({f"{x}_lo": val - z * tot, f"{x}_hi": val + z * tot,
+                    **{f"{x}_sd_{p}": vals[p] for p in ERROR_PARTS}})
+    out["mean_decel_sd_ms2"] = total("mean_decel_ms2")[0]
+    out["t_onset_sd_s"] = total("t_onset_s")[0]
+    out["t_stop_sd_s"] = total("t_stop_s")[0]
+    return out
 
 
 def _fit_limits(g, row, w0, i_stop, prm, sigma, noise=None) -> tuple[str, str] | None:
@@ -551,7 +621,8 @@ def _fit_limits(g, row, w0, i_stop, prm, sigma, noise=None) -> tuple[str, str] |
     apply_phase(row, prob, q, f.sd, {
         "developed_decel_ms2": float(f.theta[4]), "phase_model": f.variant,
         "build_up_s": float(f.theta[3]), "release_s": float(f.theta[5]),
-        "release_ratio": float(f.theta[6]), "fit_rms_m": f.rms_m})
+        "release_ratio": float(f.theta[6]), "fit_rms_m": f.rms_m}, f.sd_parts,
+        float(prm["intervals"]["level"]))
     return None
 
 
@@ -586,7 +657,8 @@ def _pooled_limits(items: list, prm: Mapping) -> None:
             "phase_model": "pooled", "build_up_s": float(sum(p * g[0] for p, g in
                                                              zip(pk, pr.grid))),
             "release_s": float(sum(p * g[1] for p, g in zip(pk, pr.grid))),
-            "release_ratio": phase.RELEASE_RATIO, "fit_rms_m": float(np.sqrt(np.mean(res ** 2)))})
+            "release_ratio": phase.RELEASE_RATIO, "fit_rms_m": float(np.sqrt(np.mean(res ** 2)))},
+            phase.posterior_parts(pr, pk), float(prm["intervals"]["level"]))
 
 
 def _checks(g, row, fails, w0, prm, region) -> None:
@@ -700,8 +772,8 @@ def _check_kinematics(kin: pd.DataFrame, source: str) -> None:
 
 
 def detect_events(kin: pd.DataFrame, prm: Mapping | None = None, region: np.ndarray | None = None,
-                  clip: str = "cam1", source: str = "kinematics", noise: Mapping | None = None
-                  ) -> tuple[pd.DataFrame, pd.DataFrame]:
+                  clip: str = "cam1", source: str = "kinematics", noise: Mapping | None = None,
+                  timing: pd.Series | None = None) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Find braking-to-stop events in one clip's kinematics.
 
     Parameters
@@ -723,6 +795,10 @@ def detect_events(kin: pd.DataFrame, prm: Mapping | None = None, region: np.ndar
         ``meas_sigma_m`` (a floor, m), all four required (:func:`noise_model` builds it from
         the params); see :func:`lib.trajectory.along_track_sigma`. Without it the raw
         positions are weighted equally.
+    timing : Series, optional
+        Timestamp standard deviation (s) of each frame, indexed by frame number (the clip's
+        frame-timing analysis, :func:`lib.timing.frame_sigma`); it enters the events' error
+        budget (``*_sd_time``, :func:`error_budget`). Without it those columns are NaN.
 
     Returns
     -------
@@ -753,6 +829,8 @@ def detect_events(kin: pd.DataFrame, prm: Mapping | None = None, region: np.ndar
             g[c] = g[c].astype(float) if c in g else g[c[0]]
         if len(g["t"]) < 3:
             continue
+        if timing is not None:
+            g["sigma_t"] = frame_time_sigma(g.get("frame"), timing, len(g["t"]))
         sigma = _raw_sigma(g, noise)
         w0 = 0
         for i_high, i_stop in find_candidates(g["v"], float(p["v_min_ms"]), float(p["v_stop_ms"])):
@@ -817,6 +895,18 @@ def _finish(it: dict, prm: Mapping, region) -> None:
     it["fails"].sort(key=lambda f: order.get(f[0], 99))
 
 
+def frame_time_sigma(frames: np.ndarray | None, timing: pd.Series, n: int) -> np.ndarray:
+    """Timestamp sigma (s) of ``n`` samples from the per-frame series ``timing`` (index =
+    frame number); samples without a frame number, or frames the series lacks (a Kalman
+    sample between frames), take the series' median."""
+    ser = pd.Series(timing, dtype=float)
+    med = float(np.nanmedian(ser.to_numpy())) if len(ser) else 0.0
+    if frames is None:
+        return np.full(n, med)
+    out = ser.reindex(np.asarray(frames, dtype=np.int64)).to_numpy(float)
+    return np.where(np.isfinite(out), out, med)
+
+
 def _raw_sigma(g: Mapping[str, np.ndarray], noise: Mapping | None) -> np.ndarray | None:
     """Along-track standard deviation (m) of each raw position of one track, or None."""
     if not noise or noise.get("H") is None:
@@ -862,7 +952,8 @@ def run_stage(inputs: Mapping[str, Any], params: Mapping, trajectory: Mapping | 
     inputs : mapping
         ``kinematics``: one ``<clip>.kinematics.parquet`` per clip (in the order of ``clips``);
         ``calibration``: ``calibration.json`` (the measurement region's default and the noise
-        model; optional).
+        model; optional); ``timing`` (optional): one ``<clip>.timing.csv`` per clip, the
+        per-frame timestamp sigmas of the error budget (:func:`lib.timing.frame_sigma`).
     params : mapping
         The ``events`` section.
     trajectory : mapping or None
@@ -883,14 +974,24 @@ def run_stage(inputs: Mapping[str, Any], params: Mapping, trajectory: Mapping | 
     if len(kfiles) != len(clips):
         raise EventsError(f"{len(kfiles)} kinematics files for {len(clips)} clips {clips}")
     noise = noise_model(cal, {"trajectory": trajectory or {}, "events": params})
+    tfiles = [Path(f) for f in (inputs.get("timing") or [])]
+    if tfiles and len(tfiles) != len(clips):
+        raise EventsError(f"{len(tfiles)} timing files for {len(clips)} clips {clips}")
     evs, rjs, used = [], [], []
-    for clip, f in zip(clips, kfiles):
+    for i, (clip, f) in enumerate(zip(clips, kfiles)):
         if not f.is_file():
             raise EventsError(f"{f}: kinematics file not found (run the trajectories stage for "
                               f"clip {clip!r} first)")
         kin = pd.read_parquet(f)
+        timing = None
+        if tfiles:
+            from .timing import frame_sigma
+
+            timing = frame_sigma(tfiles[i])
+            used.append(tfiles[i])
         try:
-            e, r = detect_events(kin, prm, region, clip=clip, source=str(f), noise=noise)
+            e, r = detect_events(kin, prm, region, clip=clip, source=str(f), noise=noise,
+                                 timing=timing)
         except EventsError as exc:
             if prm["region"] is None and "none of the" in str(exc):
                 raise EventsError(f"{exc} (region taken from the {region_note})") from exc
@@ -947,6 +1048,29 @@ def write_events(outputs: Mapping[str, Any], events: pd.DataFrame, rejected: pd.
         provenance.normalize_zip(tmp)  # no save timestamps: reruns are byte-identical
     provenance.write_json(out["provenance"], dict(prov))
     return out
+
+
+def interval_table(events: pd.DataFrame, digits: int = 2) -> pd.DataFrame:
+    """Readable per-event intervals and error budget: for each quantity of
+    :data:`UNCERTAIN_QUANTITIES` the value with its interval (``"2.91 (2.83–2.99)"``) and
+    the share of each error source in its variance (``calib / track / time`` in %); a dash
+    where a figure is missing."""
+    rows = []
+    for _, e in events.iterrows():
+        r = {"event_id": e["event_id"]}
+        for q in UNCERTAIN_QUANTITIES:
+            val, lo, hi = (float(e.get(c, np.nan)) for c in (q, f"{q}_lo", f"{q}_hi"))
+            r[q] = ("–" if not np.isfinite(val) else f"{val:.{digits}f}" if not
+                    (np.isfinite(lo) and np.isfinite(hi)) else
+                    f"{val:.{digits}f} ({lo:.{digits}f}–{hi:.{digits}f})")
+        parts = np.array([float(e.get(f"mean_decel_ms2_sd_{p}", np.nan)) for p in ERROR_PARTS])
+        var = np.where(np.isfinite(parts), parts ** 2, 0.0)
+        tot = var.sum()
+        r["mean decel. variance calib / track / time [%]"] = (
+            " / ".join("–" if not np.isfinite(x) else f"{100 * v / tot:.0f}"
+                       for x, v in zip(parts, var)) if tot > 0 else "–")
+        rows.append(r)
+    return pd.DataFrame(rows)
 
 
 def _unit(col: str) -> str:

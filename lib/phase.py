@@ -60,9 +60,9 @@ from typing import Mapping
 
 import numpy as np
 
-__all__ = ["PARAMS", "VARIANTS", "pieces", "evaluate", "PhaseFit", "fit_phase", "Whitener",
-           "white_scale", "error_whitener", "calibration_covariance", "profile", "population",
-           "posterior"]
+__all__ = ["PARAMS", "VARIANTS", "PARTS", "pieces", "evaluate", "PhaseFit", "fit_phase",
+           "Whitener", "covariance_parts", "white_scale", "error_whitener",
+           "calibration_covariance", "profile", "population", "posterior", "posterior_parts"]
 
 #: Parameter names, in the order of ``theta``.
 PARAMS = ("s_eq", "v0", "t_eq", "tau_r", "D", "tau_e", "r")
@@ -152,6 +152,8 @@ class PhaseFit:
     message: str = ""
     sd: dict = field(default_factory=dict)
     averaged: dict = field(default_factory=dict)
+    #: standard deviations of the quantities by error source (:data:`PARTS`, eq. 14)
+    sd_parts: dict = field(default_factory=dict)
 
     @property
     def t_onset(self) -> float:
@@ -226,11 +228,20 @@ class Whitener:
     cancel there). Without ``cov`` this is the plain weighting ``r / sigma``.
     """
 
-    def __init__(self, sigma, cov=None, k: float = 1.0):
+    def __init__(self, sigma, cov=None, k: float = 1.0, calib=None, tau=None):
         self.sigma = np.asarray(sigma, float)
+        self.k = float(k)
         self.L = None
+        n = len(self.sigma)
+        #: the calibration's share of ``cov`` (m^2), the rest is the boxes' (track) error
+        self.calib = np.zeros((n, n)) if calib is None else np.asarray(calib, float)
+        #: the timing error's variance of each position, ``(v_i sigma_t,i)^2`` (m^2, eq. 14)
+        self.tau = np.zeros(n) if tau is None else np.asarray(tau, float)
+        if cov is None and tau is not None:
+            cov = np.zeros((n, n))
+        self.shared = None if cov is None else np.asarray(cov, float)
         if cov is not None:
-            C = np.asarray(cov, float) + np.diag((float(k) * self.sigma) ** 2)
+            C = np.asarray(cov, float) + np.diag((float(k) * self.sigma) ** 2 + self.tau)
             try:
                 self.L = np.linalg.cholesky(C)
             except np.linalg.LinAlgError:      # numerically singular: a relative jitter
@@ -245,21 +256,139 @@ class Whitener:
 
         return solve_triangular(self.L, r, lower=True, check_finite=False)
 
+    def track_cov(self) -> np.ndarray:
+        """Covariance (m^2, relative to the fit's scale) of the boxes' errors: the
+        independent ``k^2 diag(sigma_i^2)`` plus the drifting box error, i.e. eq. 10's ``C``
+        without the calibration's part."""
+        C = np.diag((self.k * self.sigma) ** 2)
+        if self.shared is not None:
+            C = C + self.shared - self.calib
+        return C
 
-def white_scale(t, s, sigma, theta) -> float:
-    """Factor ``k`` on ``sigma`` of the independent error: ``1.4826 MAD(diff(z)) / sqrt(2)``
-    of the whitened residuals ``z = (s_model - s) / sigma`` of ``theta`` (first differences
-    remove an error shared by neighbouring samples)."""
-    z = (evaluate(t, theta)[0] - np.asarray(s, float)) / np.asarray(sigma, float)
-    d = np.diff(z)
-    if d.size < 3:
+    def time_cov(self) -> np.ndarray:
+        """Covariance (m^2) of the timing errors: ``diag((v_i sigma_t,i)^2)`` (eq. 14)."""
+        return np.diag(self.tau)
+
+    def gain(self, jac, scale: float) -> np.ndarray:
+        """Linearised generalised-least-squares gain ``B`` (p, n) of the fitted parameters on
+        the positions: ``theta_hat - theta = B e`` for a position error ``e`` (m).
+
+        With ``jac`` the Jacobian (n, p) of the residuals ``W (s_model - s) / scale``
+        (``W = L^-1``, the whitener) the model's own Jacobian is ``J = L jac scale`` and
+        (eq. 13)::
+
+            B = (J^T C^-1 J)^-1 J^T C^-1 = (jac^T jac)^-1 jac^T W / scale
+
+        so that ``B (scale^2 C) B^T = (jac^T jac)^-1``, the fit's covariance.
+        """
+        jac = np.asarray(jac, float)
+        G = np.linalg.pinv(jac.T @ jac) @ jac.T                      # (p, n)
+        if self.L is None:
+            return G / (self.sigma[None, :] * float(scale))
+        from scipy.linalg import solve_triangular
+
+        # G W = (W^T G^T)^T = (L^-T G^T)^T
+        return solve_triangular(self.L, G.T, lower=True, trans="T", check_finite=False).T \
+            / float(scale)
+
+
+#: The parts of a stop's error budget (:func:`covariance_parts`).
+PARTS = ("calib", "track", "time")
+
+
+def covariance_parts(w: "Whitener", jac, scale: float, idx, temper: float = 1.0) -> dict:
+    """The parameter covariance (7, 7) of one fit split by the error's source (eq. 14).
+
+    With the fit's gain ``B`` (:meth:`Whitener.gain`, eq. 13) on the positions, a position
+    error of covariance ``C_x`` moves the parameters by covariance ``B C_x B^T``. The
+    positions' error is the sum of three independent parts (the whitener's ``C``)::
+
+        C_track = scale^2 (k^2 diag(sigma_i^2) + C_sys) / temper     boxes (eq. 10, 11)
+        C_time  = scale^2 diag(tau_i),  tau_i = (v_i sigma_t,i)^2     a frame time off by
+                                         dt_i puts the sample v_i dt_i off the track
+        C_calib = C_cal                  the calibration's, shared by all samples       (14)
+
+    ``scale`` is the fit's residual scale (1 when the whitener's noise model is right; the
+    calibration's error is smooth and cannot show in the residuals, so it keeps its own
+    size), ``temper`` the residual-autocorrelation factor of :class:`Profile`. With
+    ``temper = 1`` the three covariances add up to the fit's ``(jac^T jac)^-1``.
+
+    Parameters
+    ----------
+    w : Whitener
+        The fit's whitener (its parts ``w.calib``, ``w.tau``).
+    jac : (n, len(idx)) array
+        Jacobian of the whitened, scaled residuals at the solution.
+    scale : float
+        The residual scale the fit divided by.
+    idx : sequence of int
+        Indices of the free parameters in ``theta``.
+    temper : float
+        Factor (<= 1) by which correlated residuals shrink the box noise's information.
+
+    Returns
+    -------
+    dict
+        ``{"calib", "track", "time"}`` -> covariance (7, 7); NaN when the gain fails.
+    """
+    idx = list(idx)
+    out = {p: np.zeros((7, 7)) for p in PARTS}
+    try:
+        B = w.gain(jac, scale)
+    except (np.linalg.LinAlgError, ValueError):
+        for p in PARTS:
+            out[p][:] = np.nan
+        return out
+    sc2 = float(scale) ** 2
+    out["track"][np.ix_(idx, idx)] = B @ (sc2 / max(float(temper), 1e-9) * w.track_cov()) @ B.T
+    out["calib"][np.ix_(idx, idx)] = B @ w.calib @ B.T
+    out["time"][np.ix_(idx, idx)] = (B * (sc2 * w.tau)) @ B.T
+    return out
+
+
+def white_scale(t, s, sigma, theta, tau=None) -> float:
+    """Factor ``k`` on ``sigma`` of the independent box error from the first differences
+    ``d_i`` of the residuals of ``theta`` (they remove an error shared by neighbouring
+    samples). Without timing errors ``k = 1.4826 MAD(d / sigma) / sqrt(2)``. With the timing
+    variances ``tau_i`` (m^2) of the positions, ``k`` solves (bisection)::
+
+        1.4826 MAD(d_i / sqrt(k^2 (sigma_i^2 + sigma_(i-1)^2) + tau_i + tau_(i-1))) = 1
+
+    so that the box noise is not credited with the scatter the timestamps cause (a floor of
+    ``1e-3`` when the timing explains all of it)."""
+    r = evaluate(t, theta)[0] - np.asarray(s, float)
+    sig = np.asarray(sigma, float)
+    if r.size < 4:
         return 1.0
-    return max(1.4826 * float(np.median(np.abs(d - np.median(d)))) / math.sqrt(2.0), 1e-9)
+    if tau is None or not np.any(np.asarray(tau, float) > 0):
+        d = np.diff(r / sig)
+        return max(1.4826 * float(np.median(np.abs(d - np.median(d)))) / math.sqrt(2.0), 1e-9)
+    tau = np.asarray(tau, float)
+    d = np.diff(r)
+    s2 = sig[1:] ** 2 + sig[:-1] ** 2
+    t2 = tau[1:] + tau[:-1]
+
+    def spread(k):
+        z = d / np.sqrt(k * k * s2 + t2)
+        return 1.4826 * float(np.median(np.abs(z - np.median(z))))
+
+    lo, hi = 1e-3, max(1.4826 * float(np.median(np.abs(np.diff(r / sig)))) / math.sqrt(2.0),
+                       2e-3) * 2
+    if spread(lo) <= 1.0:
+        return lo
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        if spread(mid) > 1.0:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
 
 
 def error_whitener(t, s, sigma, init=None, cov=None, sys_share: float = 0.0,
-                   sys_time_s: float = 1.0) -> "Whitener":
-    """The :class:`Whitener` of one stop's positions (eq. 10 with eq. 11).
+                   sys_time_s: float = 1.0, time_sigma=None) -> "Whitener":
+    """The :class:`Whitener` of one stop's positions (eq. 10 with eq. 11 and the timing
+    part of eq. 14).
 
     Besides the calibration's ``cov``, box positions carry an error that drifts slowly while
     the vehicle's image grows and turns (the fitted cuboid is not the vehicle, a mask edge
@@ -269,20 +398,29 @@ def error_whitener(t, s, sigma, init=None, cov=None, sys_share: float = 0.0,
 
         C_sys,ij = (a k sigma_i)(a k sigma_j) exp(-|t_i - t_j| / T)
 
-    ``k`` is :func:`white_scale` of a first fit with build-up and release. Without ``cov`` and
-    with ``sys_share = 0`` this is the plain ``1 / sigma`` weighting.
+    A timestamp off by ``dt_i`` (standard deviation ``time_sigma``, s) puts the sample
+    ``v_i dt_i`` off the track: variance ``tau_i = (v_i sigma_t,i)^2`` on the diagonal, with
+    ``v_i`` the speed of a first fit. ``k`` is :func:`white_scale` of that first fit (with
+    build-up and release). Without ``cov``, ``sys_share = 0`` and ``time_sigma`` this is the
+    plain ``1 / sigma`` weighting.
     """
     sig = np.asarray(sigma, float)
-    if cov is None and not sys_share > 0:
+    if cov is None and not sys_share > 0 and time_sigma is None:
         return Whitener(sig)
     flex = fit_phase(t, s, sig, init, variants=("build_up_release",))
-    k = white_scale(t, s, sig, flex.theta) if flex.ok else 1.0
+    tau = None
+    if time_sigma is not None:
+        v = evaluate(t, flex.theta)[1] if flex.ok else np.gradient(np.asarray(s, float), t)
+        ts = np.broadcast_to(np.asarray(time_sigma, float), sig.shape)
+        tau = np.where(np.isfinite(ts), (v * ts) ** 2, 0.0)
+    k = white_scale(t, s, sig, flex.theta, tau) if flex.ok else 1.0
     C = np.zeros((len(sig), len(sig))) if cov is None else np.asarray(cov, float)
+    calib = C.copy()
     if sys_share > 0:
         a = float(sys_share) * k * sig
         tt = np.asarray(t, float)
         C = C + np.outer(a, a) * np.exp(-np.abs(tt[:, None] - tt[None, :]) / float(sys_time_s))
-    return Whitener(sig, C, k)
+    return Whitener(sig, C, k, calib=calib, tau=tau)
 
 
 def calibration_covariance(xy, heading, H, H_samples) -> np.ndarray:
@@ -333,7 +471,7 @@ _BOUNDS = {"s_eq": (-np.inf, np.inf), "v0": (0.2, 80.0), "t_eq": (-np.inf, np.in
 def fit_phase(t, s, sigma=None, init: Mapping | None = None, variants=tuple(VARIANTS),
               penalty: float = 2.0, loss: str = "soft_l1", f_scale: float = 2.0,
               cov=None, sys_share: float = 0.0, sys_time_s: float = 1.0,
-              whitener: "Whitener | None" = None) -> PhaseFit:
+              whitener: "Whitener | None" = None, time_sigma=None) -> PhaseFit:
     """Fit the stop model to along-track positions.
 
     Parameters
@@ -371,6 +509,10 @@ def fit_phase(t, s, sigma=None, init: Mapping | None = None, variants=tuple(VARI
         A whitener already built for these (finite) samples by :func:`error_whitener`; it
         replaces ``cov``, ``sys_share`` and ``sys_time_s`` (a caller fitting the same stop
         again need not build it twice).
+    time_sigma : (n,) array or float, optional
+        Standard deviation of each sample's time stamp, s (:mod:`lib.timing`): the position
+        error it causes is part of the whitener's noise (:func:`error_whitener`) and of the
+        error budget ``sd_parts["time"]`` (eq. 14); ignored with ``whitener``.
 
     Returns
     -------
@@ -386,6 +528,8 @@ def fit_phase(t, s, sigma=None, init: Mapping | None = None, variants=tuple(VARI
     sig = np.broadcast_to(np.asarray(1.0 if sigma is None else sigma, float), t.shape)
     good &= np.isfinite(sig) & (sig > 0)
     cv = None if cov is None else np.asarray(cov, float)[np.ix_(good, good)]
+    tsig = None if time_sigma is None else np.broadcast_to(
+        np.asarray(time_sigma, float), good.shape)[good]
     t, s, sig = t[good], s[good], sig[good]
     n = len(t)
     if n < 8:
@@ -398,7 +542,7 @@ def fit_phase(t, s, sigma=None, init: Mapping | None = None, variants=tuple(VARI
     s0 = float(np.interp(t_on, t, s))
     base0 = np.array([s0, max(v0, 0.5), t_on, ini.get("tau_r", 0.3), D,
                       ini.get("tau_e", 0.3), ini.get("r", 0.6)], float)
-    w = whitener or error_whitener(t, s, sig, init, cv, sys_share, sys_time_s)
+    w = whitener or error_whitener(t, s, sig, init, cv, sys_share, sys_time_s, tsig)
     fits = []
     for name in variants:
         free = ("s_eq", "v0", "t_eq", "D") + VARIANTS[name]
@@ -460,12 +604,14 @@ def fit_phase(t, s, sigma=None, init: Mapping | None = None, variants=tuple(VARI
         cov[np.ix_(idx, idx)] = np.nan
     out = PhaseFit(theta, name, cov, float(sc), float(np.sqrt(np.mean(resid ** 2))), n)
     out.sd = _delta_sd(theta, cov, idx)
+    parts = covariance_parts(w, res.jac, sc, idx)
+    out.sd_parts = _delta_parts(theta, parts, idx)
     out.averaged = averaged
     return out
 
 
-def _delta_sd(theta, cov, idx, eps: float = 1e-5) -> dict:
-    """Standard deviations of the derived quantities (delta method, numerical gradient)."""
+def _delta_gradient(theta, idx, eps: float = 1e-5) -> tuple[list, np.ndarray]:
+    """Numerical gradient (quantities x 7) of the derived quantities at ``theta``."""
     q0 = _quantities(theta)
     keys = ["t_onset_s", "t_stop_s", "duration_s", "v0_ms", "mean_decel_ms2",
             "braking_distance_m", "mfdd_decel_ms2"]
@@ -476,8 +622,23 @@ def _delta_sd(theta, cov, idx, eps: float = 1e-5) -> dict:
         th[i] += h
         q1 = _quantities(th)
         G[:, i] = [(q1[k] - q0[k]) / h for k in keys]
+    return keys, G
+
+
+def _sd_of(keys, G, cov) -> dict:
     var = np.einsum("ij,jk,ik->i", G, cov, G)
     return {k: float(np.sqrt(v)) if v >= 0 else float("nan") for k, v in zip(keys, var)}
+
+
+def _delta_sd(theta, cov, idx, eps: float = 1e-5) -> dict:
+    """Standard deviations of the derived quantities (delta method, numerical gradient)."""
+    return _sd_of(*_delta_gradient(theta, idx, eps), cov)
+
+
+def _delta_parts(theta, covs: Mapping, idx) -> dict:
+    """:func:`_delta_sd` of each covariance of ``covs`` (one gradient for all)."""
+    keys, G = _delta_gradient(theta, idx)
+    return {k: _sd_of(keys, G, c) for k, c in covs.items()}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -513,11 +674,14 @@ class Profile:
     ok: bool = True
     message: str = ""
     sd: list = field(default_factory=list)
+    #: per grid point, the quantities' standard deviations by error source (eq. 14)
+    parts: list = field(default_factory=list)
 
 
 def profile(t, s, sigma=None, init: Mapping | None = None, tau_r_grid=TAU_R_GRID,
             tau_e_grid=TAU_E_GRID, loss: str = "soft_l1", f_scale: float = 2.0,
-            cov=None, sys_share: float = 0.0, sys_time_s: float = 1.0) -> Profile:
+            cov=None, sys_share: float = 0.0, sys_time_s: float = 1.0,
+            time_sigma=None) -> Profile:
     """Fit the stop model at every grid point of build-up ``tau_r`` and release ``tau_e``
     durations and return the profile of the robust negative log-likelihood
     ``sum rho(r_i / scale) / 2``.
@@ -529,7 +693,8 @@ def profile(t, s, sigma=None, init: Mapping | None = None, tau_r_grid=TAU_R_GRID
     ``r = 0`` release over ``(1 - r) tau`` does, and its shape differs only at second order;
     with ``r`` free the grid would be degenerate (``r -> 1`` is no release at any ``tau_e``).
     ``cov, sys_share, sys_time_s``: the shared errors of the positions, as in
-    :func:`fit_phase`.
+    :func:`fit_phase`; ``time_sigma`` (s): the samples' timestamp uncertainty (the
+    whitener's timing part and the error budget ``Profile.parts``, :func:`covariance_parts`).
     """
     from scipy.optimize import least_squares
 
@@ -538,19 +703,21 @@ def profile(t, s, sigma=None, init: Mapping | None = None, tau_r_grid=TAU_R_GRID
     sig = np.broadcast_to(np.asarray(1.0 if sigma is None else sigma, float), t.shape)
     ok = np.isfinite(t) & np.isfinite(s) & np.isfinite(sig) & (sig > 0)
     cv = None if cov is None else np.asarray(cov, float)[np.ix_(ok, ok)]
+    tsig = None if time_sigma is None else np.broadcast_to(
+        np.asarray(time_sigma, float), ok.shape)[ok]
     t, s, sig = t[ok], s[ok], sig[ok]
     n = len(t)
     if n < 8:
         return Profile([], np.zeros(0), np.zeros((0, 7)), [], n, np.nan, 1.0, False,
                        f"{n} samples (need 8)")
-    w = error_whitener(t, s, sig, init, cv, sys_share, sys_time_s)
+    w = error_whitener(t, s, sig, init, cv, sys_share, sys_time_s, tsig)
     first = fit_phase(t, s, sig, init, variants=("step",), whitener=w)
     if not first.ok:
         return Profile([], np.zeros(0), np.zeros((0, 7)), [], n, np.nan, 1.0, False,
                        first.message)
     r0 = w(evaluate(t, first.theta)[0] - s)
     sc = max(1.4826 * float(np.median(np.abs(r0))), 1e-9)
-    grid, nll, thetas, qs, covs = [], [], [], [], []
+    grid, nll, thetas, qs, covs, jacs = [], [], [], [], [], []
     free = ("s_eq", "v0", "t_eq", "D")                 # fitted at each grid point
     free_idx = [PARAMS.index(p) for p in free]
     lo = np.array([_BOUNDS[p][0] for p in free])
@@ -581,6 +748,7 @@ def profile(t, s, sigma=None, init: Mapping | None = None, tau_r_grid=TAU_R_GRID
             except np.linalg.LinAlgError:
                 cv[:] = np.nan
             covs.append(cv)
+            jacs.append(res.jac)
             x_row = x
             if te == tau_e_grid[0]:
                 start = x
@@ -593,7 +761,12 @@ def profile(t, s, sigma=None, init: Mapping | None = None, tau_r_grid=TAU_R_GRID
     rho1 = float(np.corrcoef(rb[:-1], rb[1:])[0, 1]) if n > 3 and np.std(rb) > 0 else 0.0
     temper = float(np.clip((1 - rho1) / (1 + rho1), 0.1, 1.0))
     sd = [_delta_sd(th, cv / temper, free_idx) for th, cv in zip(thetas, covs)]
-    return Profile(grid, nll * temper, np.asarray(thetas), qs, n, sc, temper, sd=sd)
+    parts = []
+    for th, jac in zip(thetas, jacs):
+        cp = covariance_parts(w, jac, sc, free_idx, temper)
+        parts.append(_delta_parts(th, cp, free_idx))
+    return Profile(grid, nll * temper, np.asarray(thetas), qs, n, sc, temper, sd=sd,
+                   parts=parts)
 
 
 def population(profiles: list, alpha: float = 1.0, iterations: int = 300,
@@ -653,3 +826,28 @@ def posterior(prof: Profile, weights: np.ndarray | None = None) -> tuple[dict, d
             + sum(pi * (q[k] - mean[k]) ** 2 for pi, q in zip(p, prof.q))
         sd[k] = float(np.sqrt(max(var, 0.0)))
     return mean, sd, p
+
+
+def posterior_parts(prof: Profile, p: np.ndarray) -> dict:
+    """The posterior standard deviations of :func:`posterior` split by error source (eq. 12
+    per part of eq. 14)::
+
+        Var_part q = sum_k p_k sd_part,k^2   (+ sum_k p_k (q_k - E q)^2 for ``track``)
+
+    The spread over the grid (the build-up and release themselves) is the boxes' noise
+    failing to pin them down, so it is counted as ``track``. Returns ``{part: {quantity:
+    sd}}``; empty without :attr:`Profile.parts`."""
+    if len(prof.parts) != len(prof.grid) or not len(prof.grid):
+        return {}
+    keys = list(prof.q[0])
+    out = {}
+    for part in PARTS:
+        out[part] = {}
+        for k in keys:
+            var = sum(pi * (d[part].get(k, 0.0) ** 2 if np.isfinite(d[part].get(k, 0.0))
+                            else 0.0) for pi, d in zip(p, prof.parts))
+            if part == "track":
+                m = sum(pi * q[k] for pi, q in zip(p, prof.q))
+                var += sum(pi * (q[k] - m) ** 2 for pi, q in zip(p, prof.q))
+            out[part][k] = float(np.sqrt(max(var, 0.0)))
+    return out

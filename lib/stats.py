@@ -23,6 +23,25 @@ normal tolerance interval
     ``method="exact"`` solves the exact two-sided condition (Odeh 1978) by numerical
     integration and is slightly larger (n = 30: 2.555).
 
+Measurement noise (:func:`deconvolve`)
+--------------------------------------
+Each event's figure is the driver's true value plus a measurement error whose standard
+deviation the events stage states (``<q>_sd_track``, ``<q>_sd_time``: independent per event;
+``<q>_sd_calib``: the calibration's, shared by every event of a crossing). The observed
+variance is the drivers' spread plus the mean error variance, so the drivers' own is (eq. 1)::
+
+    sd_c^2 = sd_obs^2 - mean_i(sd_track,i^2 + sd_time,i^2)                            (1)
+
+(0 when the noise explains the whole spread), with a percentile bootstrap CI (events
+resampled with their error sds). Percentiles, the tolerance interval and the threshold shares
+are recomputed on the values shrunk towards the mean by ``sd_c / sd_obs`` (eq. 2), which have
+the corrected spread and the sample's shape::
+
+    x_i' = mean + (x_i - mean) sd_c / sd_obs                                           (2)
+
+The calibration's error does not widen the spread (it moves all events alike) but it moves
+the mean: the mean's CI with it is ``mean +/- z sqrt(se^2 + mean_i(sd_calib,i)^2)`` (eq. 3).
+
 Normality
 ---------
 Shapiro-Wilk (``scipy.stats.shapiro``), Anderson-Darling (``statsmodels...normal_ad``, mean and
@@ -356,6 +375,157 @@ def thresholds_frame(rows: Sequence[Mapping], quantity: str = ""):
 
 
 # --------------------------------------------------------------------------------------------
+# measurement noise
+# --------------------------------------------------------------------------------------------
+
+def percentiles(x: Sequence[float], levels: Sequence[float] = (0.15, 0.5, 0.85)) -> dict:
+    """Empirical percentiles (linear, type 7) as ``{"p15": ..., "p50": ..., "p85": ...}``
+    (None without values)."""
+    a = _clean(x)
+    return {f"p{round(100 * q)}": (float(np.quantile(a, q)) if len(a) else None)
+            for q in levels}
+
+
+def deconvolve(x: Sequence[float], noise_sd: Sequence[float], shared_sd: Sequence[float] | None = None,
+               thresholds: Sequence[Mapping] | None = None, z: float = 1.96,
+               coverage: float = 0.95, confidence: float = 0.95,
+               tolerance_method: str = "howe", n_bootstrap: int = 9999, seed: int = 12345
+               ) -> dict | str:
+    """The sample's spread with the measurement noise taken out (module docstring, eq. 1-3).
+
+    Parameters
+    ----------
+    x : (n,) sequence
+        The events' values, m/s^2.
+    noise_sd : (n,) sequence
+        Each event's independent measurement error sd (track and timing parts combined in
+        quadrature), m/s^2.
+    shared_sd : (n,) sequence, optional
+        Each event's calibration error sd (shared by all events), m/s^2.
+    thresholds : sequence of mapping, optional
+        As for :func:`thresholds_table` (default: the schema's).
+    z, coverage, confidence, tolerance_method, n_bootstrap, seed
+        As for :func:`describe`.
+
+    Returns
+    -------
+    dict or str
+        ``sd`` (sd_c, eq. 1), ``sd_ci {low, high, confidence}``, ``sd_observed``,
+        ``noise_sd`` (root mean noise variance), ``noise_share`` (of the observed variance),
+        ``percentiles`` (p15/p50/p85 of eq. 2), ``central_interval``, ``tolerance_interval``
+        (mean +/- k sd_c), ``mean_ci_with_calibration`` (eq. 3), ``calibration_sd`` and
+        ``thresholds`` (shares of eq. 2's values); a ``"not computed (...)"`` string when
+        fewer than 3 events have a finite value and noise sd.
+    """
+    from scipy.stats import norm
+
+    xa = np.asarray(x, float)
+    na = np.asarray(noise_sd, float)
+    ok = np.isfinite(xa) & np.isfinite(na)
+    if ok.sum() < 3:
+        return "not computed (n < 3 events with a measurement sd)"
+    xa, na = xa[ok], na[ok]
+    n = len(xa)
+    mean = float(xa.mean())
+    var_obs = float(xa.var(ddof=1))
+    noise_var = float(np.mean(na ** 2))
+    sd_c = float(np.sqrt(max(var_obs - noise_var, 0.0)))
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, n, size=(int(n_bootstrap), n))
+    vb = xa[idx].var(axis=1, ddof=1) - np.mean(na[idx] ** 2, axis=1)
+    sdb = np.sqrt(np.maximum(vb, 0.0))
+    lo, hi = np.quantile(sdb, [(1 - confidence) / 2, (1 + confidence) / 2])
+    sd_obs = float(np.sqrt(var_obs))
+    shrink = sd_c / sd_obs if sd_obs > 0 else 0.0
+    xs = mean + (xa - mean) * shrink
+    k = tolerance_factor(n, coverage, confidence, tolerance_method)
+    out: dict[str, Any] = {
+        "n": n, "mean": mean, "sd": sd_c, "sd_observed": sd_obs,
+        "sd_ci": {"low": float(lo), "high": float(hi), "confidence": confidence,
+                  "method": "percentile bootstrap", "n_resamples": int(n_bootstrap),
+                  "seed": seed},
+        "noise_sd": float(np.sqrt(noise_var)),
+        "noise_share": float(noise_var / var_obs) if var_obs > 0 else None,
+        "percentiles": percentiles(xs),
+        "central_interval": {"low": mean - z * sd_c, "high": mean + z * sd_c, "z": z},
+        "tolerance_interval": {"low": mean - k * sd_c, "high": mean + k * sd_c, "k": k,
+                               "coverage": coverage, "confidence": confidence,
+                               "method": tolerance_method},
+        "method": "sd_c^2 = sd_obs^2 - mean(noise_sd^2); values shrunk towards the mean by "
+                  "sd_c / sd_obs (lib.stats.deconvolve)",
+    }
+    if shared_sd is not None:
+        sa = np.asarray(shared_sd, float)[ok]
+        cal = float(np.nanmean(sa)) if np.isfinite(sa).any() else 0.0
+        se = sd_obs / np.sqrt(n)
+        zc = float(norm.ppf(0.5 + confidence / 2))
+        half = zc * float(np.sqrt(se ** 2 + cal ** 2))
+        out["calibration_sd"] = cal
+        out["mean_ci_with_calibration"] = {"low": mean - half, "high": mean + half,
+                                           "confidence": confidence,
+                                           "method": "normal, se and the mean calibration sd "
+                                                     "in quadrature"}
+    th = thresholds if thresholds is not None else defaults("stats", "thresholds")
+    out["thresholds"] = [_shares(xs, t) for t in th]
+    return out
+
+
+def _shares(a: np.ndarray, th: Mapping) -> dict:
+    """Share of the values above a threshold (or below / inside / above a band)."""
+    n = len(a)
+    if "value" in th:
+        v = float(th["value"])
+        return {"name": th["name"], "kind": "value", "value": v,
+                "above": float(np.mean(a > v)) if n else None}
+    lo, hi = float(th["low"]), float(th["high"])
+    return {"name": th["name"], "kind": "band", "low": lo, "high": hi,
+            "below": float(np.mean(a < lo)) if n else None,
+            "inside": float(np.mean((a >= lo) & (a <= hi))) if n else None,
+            "above": float(np.mean(a > hi)) if n else None}
+
+
+def verdicts(summary: Mapping, quantity: str | None = None) -> list[str]:
+    """One sentence per threshold, in words, for the first screen of the report.
+
+    Each says whether the sample's mean lies below, within or above the threshold (from the
+    mean's 95 % interval, with the calibration's shared error when the events state it,
+    eq. 3) and which share of the drivers brake harder (from the noise-corrected values
+    when available, eq. 2; else the observed ones)."""
+    q = quantity or next(iter(summary["quantities"]))
+    d = summary["quantities"][q]
+    if not isinstance(d.get("mean"), (int, float)) or d.get("n", 0) < 2:
+        return [f"Too few events ({d.get('n', 0)}) for a verdict."]
+    cor = d.get("corrected") if isinstance(d.get("corrected"), Mapping) else None
+    ci = (cor or {}).get("mean_ci_with_calibration") or d.get("bootstrap_ci_mean")
+    lo, hi = (ci["low"], ci["high"]) if isinstance(ci, Mapping) else (d["mean"], d["mean"])
+    shares = {t["name"]: t for t in (cor or {}).get("thresholds", [])}
+    raw = {t["name"]: t for t in d.get("thresholds", [])}
+    which = "noise-corrected" if cor else "observed"
+    out = []
+    for name, r in raw.items():
+        if r["kind"] == "value":
+            v = r["value"]
+            pos = ("below" if hi < v else "above" if lo > v else "not distinguishable from")
+            sh = shares.get(name, {}).get("above")
+            if sh is None and isinstance(r.get("above"), Mapping):
+                sh = r["above"].get("share")
+            out.append(f"{v:.1f} m/s² ({name}): the mean {d['mean']:.2f} m/s² "
+                       f"(95 % CI {lo:.2f}–{hi:.2f}) is {pos} it; "
+                       f"{100 * sh:.0f} % of drivers ({which}) braked harder.")
+        else:
+            a, b = r["low"], r["high"]
+            pos = ("below" if hi < a else "above" if lo > b else
+                   "inside" if lo >= a and hi <= b else "overlapping")
+            sh = shares.get(name, {})
+            ins = sh.get("inside")
+            if ins is None and isinstance(r.get("inside"), Mapping):
+                ins = r["inside"].get("share")
+            out.append(f"{a:.1f}–{b:.1f} m/s² ({name}): the mean is {pos} the band; "
+                       f"{100 * ins:.0f} % of drivers ({which}) braked within it.")
+    return out
+
+
+# --------------------------------------------------------------------------------------------
 # the stage
 # --------------------------------------------------------------------------------------------
 
@@ -386,9 +556,28 @@ def summarise(events, prm: Mapping | None = None) -> dict:
                      seed=prm["seed"], alpha=prm["alpha"])
         d["label"] = QUANTITIES.get(q, q)
         d["n_missing"] = int(np.sum(~np.isfinite(x)))
+        d["percentiles"] = percentiles(x)
         d["thresholds"] = thresholds_table(x, th, prm["alpha"])
+        d["corrected"] = _corrected(events, q, x, th, prm)
         out["quantities"][q] = d
     return out
+
+
+def _corrected(events, q: str, x: np.ndarray, th, prm: Mapping) -> dict | str:
+    """:func:`deconvolve` of one quantity from its events' error columns (``<q>_sd_track``,
+    ``<q>_sd_time`` independent, ``<q>_sd_calib`` shared)."""
+    cols = [f"{q}_sd_track", f"{q}_sd_time"]
+    if f"{q}_sd_track" not in events.columns:
+        return "not computed (events.csv has no error budget columns)"
+    parts = np.column_stack([events[c].to_numpy(float) if c in events.columns
+                             else np.full(len(events), np.nan) for c in cols])
+    noise = np.sqrt(np.nansum(parts ** 2, axis=1))
+    noise[~np.isfinite(parts[:, 0])] = np.nan
+    shared = (events[f"{q}_sd_calib"].to_numpy(float) if f"{q}_sd_calib" in events.columns
+              else None)
+    return deconvolve(x, noise, shared, th, z=prm["z"], coverage=prm["coverage"],
+                      confidence=prm["confidence"], tolerance_method=prm["tolerance_method"],
+                      n_bootstrap=prm["n_bootstrap"], seed=prm["seed"])
 
 
 def table6(summary: Mapping, quantity: str = "mean_decel_ms2"):
@@ -443,6 +632,51 @@ def summary_frame(summary: Mapping):
                              else str(sw)),
         })
     return pd.DataFrame(rows)
+
+
+def corrected_frame(summary: Mapping, quantity: str | None = None):
+    """Observed beside noise-corrected figures of one quantity (:func:`deconvolve`): sd,
+    percentiles, central and tolerance intervals, the mean's CI and the threshold shares,
+    as text (m/s^2, shares in %); one column ``observed``, one ``noise-corrected``."""
+    import pandas as pd
+
+    q = quantity or next(iter(summary["quantities"]))
+    d = summary["quantities"][q]
+    c = d.get("corrected") if isinstance(d.get("corrected"), Mapping) else {}
+
+    def f(x):
+        return "–" if not isinstance(x, (int, float)) or x != x else f"{x:.2f}"
+
+    def iv(x):
+        return f"{f(x['low'])} – {f(x['high'])}" if isinstance(x, Mapping) else "–"
+
+    def pct(x):
+        return "–" if x is None else f"{100 * x:.0f} %"
+
+    po, pc = d.get("percentiles") or {}, c.get("percentiles") or {}
+    rows = [("sd [m/s²]", f(d.get("sd")), f(c.get("sd"))),
+            ("sd 95 % CI [m/s²]", "–", iv(c.get("sd_ci"))),
+            ("measurement noise sd [m/s²]", "–", f(c.get("noise_sd"))),
+            ("15th / 50th / 85th percentile [m/s²]",
+             " / ".join(f(po.get(k)) for k in ("p15", "p50", "p85")),
+             " / ".join(f(pc.get(k)) for k in ("p15", "p50", "p85")) if pc else "–"),
+            ("mean ± z sd [m/s²]", iv(d.get("central_interval")), iv(c.get("central_interval"))),
+            ("95/95 tolerance interval [m/s²]", iv(d.get("tolerance_interval")),
+             iv(c.get("tolerance_interval"))),
+            ("mean 95 % CI [m/s²]", iv(d.get("bootstrap_ci_mean")) + " (bootstrap)",
+             iv(c.get("mean_ci_with_calibration")) + " (with calibration error)"
+             if c.get("mean_ci_with_calibration") else "–")]
+    cs = {t["name"]: t for t in c.get("thresholds", [])}
+    for t in d.get("thresholds", []):
+        tc = cs.get(t["name"], {})
+        if t["kind"] == "value":
+            obs = t["above"]["share"] if isinstance(t.get("above"), Mapping) else None
+            rows.append((f"share above {t['value']:.1f} m/s²", pct(obs), pct(tc.get("above"))))
+        else:
+            obs = t["inside"]["share"] if isinstance(t.get("inside"), Mapping) else None
+            rows.append((f"share within {t['low']:.1f}–{t['high']:.1f} m/s²", pct(obs),
+                         pct(tc.get("inside"))))
+    return pd.DataFrame(rows, columns=["figure", "observed", "noise-corrected"])
 
 
 # --------------------------------------------------------------------------------------------

@@ -755,6 +755,38 @@ def scene_stops(scene: Mapping, truth: pd.DataFrame, pre_s: float = 1.5,
     return pd.DataFrame(rows, columns=STOP_COLUMNS)
 
 
+#: Event quantity -> the true stop's column its interval is checked against
+#: (:func:`interval_coverage`).
+INTERVAL_TRUTH = {"mean_decel_ms2": "true_decel_ms2", "v0_ms": "v0_ms"}
+
+
+def interval_coverage(matched: pd.DataFrame, min_px: float = 0.0) -> dict:
+    """How often the events' intervals hold the truth (issue target: 90-98 % at 95 %).
+
+    Over the observable true stops found by an event (:func:`match_stops` rows with
+    ``ev_<q>_lo`` / ``ev_<q>_hi``, car at least ``min_px`` tall), per quantity of
+    :data:`INTERVAL_TRUTH`: ``n``, ``covered`` (``lo <= truth <= hi``), ``share`` and the
+    median half-width ``(hi - lo) / 2`` (the quantity's unit). Quantities without interval
+    columns are left out."""
+    true = matched[matched["vehicle_id"].notna()]
+    f = true[true["observable"].astype(bool) & true["event_id"].notna()]
+    if "box_h_px" in f.columns:
+        f = f[f["box_h_px"] >= min_px]
+    out = {}
+    for q, tcol in INTERVAL_TRUTH.items():
+        if f"ev_{q}_lo" not in f.columns:
+            continue
+        lo, hi = f[f"ev_{q}_lo"].to_numpy(float), f[f"ev_{q}_hi"].to_numpy(float)
+        truth = f[tcol].to_numpy(float)
+        ok = np.isfinite(lo) & np.isfinite(hi) & np.isfinite(truth)
+        cov = (lo <= truth) & (truth <= hi) & ok
+        out[q] = {"n": int(ok.sum()), "covered": int(cov.sum()),
+                  "share": float(cov.sum() / ok.sum()) if ok.sum() else float("nan"),
+                  "median_half_width": float(np.median((hi - lo)[ok] / 2)) if ok.sum()
+                  else float("nan")}
+    return out
+
+
 def match_stops(events: pd.DataFrame, stops: pd.DataFrame, max_dt_s: float = 1.5,
                 max_dist_m: float = 6.0) -> pd.DataFrame:
     """One-to-one matching of detected events to true stops (Hungarian on stop-time
@@ -799,6 +831,10 @@ def match_stops(events: pd.DataFrame, stops: pd.DataFrame, max_dt_s: float = 1.5
             out.loc[j, "dt_onset_s"] = float(e["t_onset_s"]) - out.loc[j, "t_onset_s"]
             out.loc[j, "dt_stop_s"] = float(e["t_stop_s"]) - out.loc[j, "t_stop_s"]
             out.loc[j, "err_v0_ms"] = float(e["v0_ms"]) - out.loc[j, "v0_ms"]
+            for q in INTERVAL_TRUTH:
+                for b in ("lo", "hi"):
+                    if f"{q}_{b}" in ev.columns:
+                        out.loc[j, f"ev_{q}_{b}"] = float(e[f"{q}_{b}"])
     false = ev.drop(index=list(used))
     if len(false):
         fr = pd.DataFrame({"event_id": false["event_id"].to_numpy(object),

@@ -578,3 +578,31 @@ def test_vanishing_point_calibration_on_the_tape_measured_brnocompspeed_segments
            / m["distance"] - 1 for m in gt["distanceMeasurement"]]
     # the data set's optimal calibration reproduces its tape-measured distances to ~2 %
     assert len(rel) >= 10 and abs(np.mean(rel)) < 0.01 and np.std(rel) < 0.03
+
+
+def test_variance_factor_scales_sigmas_only_when_the_residuals_reject_them():
+    """Clicks at the stated 0.5 px: not scaled. Clicks at 4 px while 0.5 px is stated
+    (eq. 1-3 of lib.calibration.uncertainty): the chi-square test rejects, the draws use
+    sigmas near 8 x larger, and projected positions spread accordingly."""
+    from lib.calibration.uncertainty import variance_factor
+
+    ok = variance_factor(np.full(10, 1.0))               # chi2 = 10 on 12 dof
+    assert ok["dof"] == 12 and not ok["scaled"] and ok["scale"] == 1.0
+    bad = variance_factor(np.full(10, 5.0))
+    assert bad["scaled"] and bad["variance_factor"] == pytest.approx(250 / 12)
+    assert variance_factor(np.full(4, 3.0))["dof"] == 0          # 4 points: no test
+    df_ok, _ = _synthetic(0.5, seed=5)
+    df_bad, _ = _synthetic(4.0, seed=5)
+    prm = {**FAST, "survey_sigma_m": 0.0, "methods": ["dlt"]}
+    c_ok = C.fit(df_ok, prm, loo=False)
+    c_bad = C.fit(df_bad, prm, loo=False)
+    c_raw = C.fit(df_bad, {**prm, "sigma_scaling": "never"}, loo=False)
+    assert not c_ok.uncertainty["variance_test"]["scaled"]
+    vt = c_bad.uncertainty["variance_test"]
+    assert vt["scaled"] and vt["p_value"] < 0.05
+    assert c_bad.uncertainty["click_sigma_px"] == pytest.approx(0.5 * vt["scale"])
+    assert 4 < vt["scale"] < 14
+    uv = df_bad[["u", "v"]].to_numpy(float).mean(axis=0, keepdims=True)
+    sd_bad = np.sqrt(np.trace(c_bad.covariance(uv)[0]))
+    sd_raw = np.sqrt(np.trace(c_raw.covariance(uv)[0]))
+    assert sd_bad == pytest.approx(vt["scale"] * sd_raw, rel=0.35)

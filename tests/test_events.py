@@ -76,7 +76,7 @@ def test_finds_every_stop_and_no_false_events():
         assert e.peak_decel_ms2 == pytest.approx(d, rel=0.02)
         assert e.onset_jerk_ms3 > 0
         assert e.heading_change_deg < 2
-    assert (ev.filter(like="_decel_ms2") > 0).all().all()
+    assert (ev.filter(regex="_decel_ms2$") > 0).all().all()
 
 
 def test_mfdd_analytic_constant_deceleration():
@@ -249,3 +249,51 @@ def test_a_speed_spike_elsewhere_in_the_track_does_not_reject_a_clean_stop():
     t_stop = 5.0 + 0.3 + (12.0 - 0.5 * 3.0 * 0.3) / 3.0
     assert abs(float(ev.t_stop_s.iloc[0]) - t_stop) < 0.05
     assert abs(float(ev.developed_decel_ms2.iloc[0]) - 3.0) < 0.1
+
+
+def test_events_carry_intervals_and_an_error_budget():
+    """Every uncertain quantity gets lo < value < hi from its parts (eq. 15-16); the timing
+    part is NaN without a timing analysis and positive with one; intervals hold the truth."""
+    rng = np.random.default_rng(11)
+    tracks = []
+    for i, (d, v0) in enumerate([(2.8, 12.0), (3.4, 14.0)]):
+        tr = make_track(i + 1, 0.0, 14.0, v0=v0, decel=d, t_brake=3.0, rng=rng)
+        tr["x_raw"] = tr["x"] + rng.normal(0, 0.05, len(tr))
+        tracks.append(tr)
+    kin = pd.concat(tracks, ignore_index=True)
+    noise = {"H": np.eye(3), "pixel_sigma_px": 0.05, "split_sigma_px": 0.05,
+             "meas_sigma_m": 0.0, "H_samples": None}
+    ev, _ = E.detect_events(kin, PRM, clip="cam1", noise=noise)
+    assert len(ev) == 2
+    timing = pd.Series(0.002, index=np.arange(0, 400))
+    ev_t, _ = E.detect_events(kin, PRM, clip="cam1", noise=noise, timing=timing)
+    for q in E.UNCERTAIN_QUANTITIES:
+        assert (ev[f"{q}_lo"] < ev[q]).all() and (ev[q] < ev[f"{q}_hi"]).all(), q
+        assert ev[f"{q}_sd_time"].isna().all()
+        assert (ev_t[f"{q}_sd_time"] > 0).all(), q
+        assert (ev[f"{q}_sd_calib"] == 0).all()
+        half = (ev[f"{q}_hi"] - ev[f"{q}_lo"]) / 2
+        np.testing.assert_allclose(half, 1.959964 * ev[f"{q}_sd_track"], rtol=1e-5)
+    np.testing.assert_allclose(ev.mean_decel_sd_ms2, ev.mean_decel_ms2_sd_track, rtol=1e-9)
+    for (_, e), v0 in zip(ev.iterrows(), (12.0, 14.0)):
+        assert e.v0_ms_lo < v0 < e.v0_ms_hi
+
+
+def test_frame_time_sigma_maps_frames_and_fills_gaps():
+    ser = pd.Series([0.001, 0.002, 0.004], index=[0, 1, 3])
+    out = E.frame_time_sigma(np.array([0, 1, 2, 3]), ser, 4)
+    np.testing.assert_allclose(out, [0.001, 0.002, 0.002, 0.004])
+    np.testing.assert_allclose(E.frame_time_sigma(None, ser, 2), [0.002, 0.002])
+
+
+def test_interval_table_is_readable_with_and_without_intervals():
+    ev = pd.DataFrame({"event_id": ["a", "b"], "v0_ms": [12.0, 13.0],
+                       "mean_decel_ms2": [2.9, np.nan], "mean_decel_ms2_lo": [2.8, np.nan],
+                       "mean_decel_ms2_hi": [3.0, np.nan], "mean_decel_ms2_sd_calib": [0.03, np.nan],
+                       "mean_decel_ms2_sd_track": [0.04, np.nan],
+                       "mean_decel_ms2_sd_time": [np.nan, np.nan]})
+    t = E.interval_table(ev)
+    assert t.loc[0, "mean_decel_ms2"] == "2.90 (2.80–3.00)"
+    assert t.loc[0, "v0_ms"] == "12.00" and t.loc[1, "mean_decel_ms2"] == "–"
+    assert t.iloc[0, -1] == "36 / 64 / –"
+    assert "nan" not in t.to_string().lower()

@@ -192,3 +192,71 @@ def test_drift_aware_fit_resists_spurious_build_ups():
     err_plain, err_gls = np.abs(err_plain), np.abs(err_gls)
     assert np.max(err_plain) > 0.3, err_plain         # the drift does fake build-ups
     assert np.max(err_gls) < 0.15, err_gls
+
+
+def test_error_budget_track_part_is_the_fits_covariance_without_other_errors():
+    """No calibration and no timing error: the track part of eq. 14 is the fit's own sd and
+    the other parts are zero."""
+    rng = np.random.default_rng(21)
+    t, s, t_on, t_st, dm, v0, D = _stops(rng, 1, lambda r: {}, 0.05)[0]
+    f = phase.fit_phase(t, s, 0.05, init={"v0": v0 + 0.3, "t_on": t_on + 0.15, "D": D},
+                        variants=("step",))
+    for k in ("v0_ms", "mean_decel_ms2", "duration_s", "braking_distance_m"):
+        assert f.sd_parts["track"][k] == pytest.approx(f.sd[k], rel=1e-6)
+        assert f.sd_parts["calib"][k] == 0.0
+        assert f.sd_parts["time"][k] == 0.0
+
+
+def test_time_part_matches_the_scatter_of_jittered_timestamps():
+    """Timestamps off by N(0, 8 ms) while the positions are nearly exact: the stated time
+    part (eq. 14) matches the scatter of v0 and the mean deceleration over 60 draws."""
+    rng = np.random.default_rng(5)
+    m, t_on, t_st = _motion(13.0, 3.0)
+    t = np.arange(t_on - 2.0, t_st + 1.5, 1 / 25)
+    sig_t = 0.008
+    est, stated = [], []
+    for _ in range(60):
+        s = m.evaluate(t + rng.normal(0, sig_t, len(t)))[0] + rng.normal(0, 0.002, len(t))
+        f = phase.fit_phase(t, s, 0.002, init={"v0": 13.3, "t_on": t_on + 0.15, "D": 3.0},
+                            variants=("step",), time_sigma=sig_t)
+        q = f.quantities()
+        est.append((q["v0_ms"], q["mean_decel_ms2"]))
+        stated.append((f.sd_parts["time"]["v0_ms"], f.sd_parts["time"]["mean_decel_ms2"]))
+    scatter = np.std(np.array(est), axis=0, ddof=1)
+    pred = np.sqrt(np.mean(np.array(stated) ** 2, axis=0))
+    np.testing.assert_array_less(0.7 * pred, scatter)
+    np.testing.assert_array_less(scatter, 1.4 * pred)
+
+
+def test_calibration_part_is_the_shared_errors_effect():
+    """A shared smooth position error (a scale error of the calibration, sd 1 %): its part
+    of the budget matches the scatter of v0 that the scale error causes."""
+    rng = np.random.default_rng(8)
+    m, t_on, t_st = _motion(12.0, 3.0)
+    t = np.arange(t_on - 2.0, t_st + 1.5, 1 / 25)
+    s_true = m.evaluate(t)[0]
+    x = s_true - s_true.mean()
+    cov = 0.01 ** 2 * np.outer(x, x)               # s_obs = s_true (1 + e), e ~ N(0, 0.01)
+    est, stated = [], []
+    for _ in range(40):
+        s = s_true + x * rng.normal(0, 0.01) + rng.normal(0, 0.01, len(t))
+        f = phase.fit_phase(t, s, 0.01, init={"v0": 12.3, "t_on": t_on + 0.15, "D": 3.0},
+                            variants=("step",), cov=cov)
+        est.append(f.quantities()["v0_ms"])
+        stated.append(np.hypot(f.sd_parts["calib"]["v0_ms"], f.sd_parts["track"]["v0_ms"]))
+        assert f.sd_parts["calib"]["v0_ms"] > f.sd_parts["track"]["v0_ms"]
+    scatter, pred = np.std(est, ddof=1), np.sqrt(np.mean(np.square(stated)))
+    assert 0.6 * pred < scatter < 1.5 * pred
+
+
+def test_posterior_parts_add_up_to_the_posterior_sd():
+    rng = np.random.default_rng(3)
+    t, s, t_on, t_st, dm, v0, D = _stops(rng, 1, lambda r: {"J": 5.0}, 0.05)[0]
+    prof = phase.profile(t, s, 0.05, init={"v0": v0 + 0.3, "t_on": t_on + 0.15, "D": D},
+                         time_sigma=0.001)
+    q, sd, p = phase.posterior(prof)
+    parts = phase.posterior_parts(prof, p)
+    for k in ("v0_ms", "mean_decel_ms2", "t_onset_s"):
+        tot = np.sqrt(sum(parts[x][k] ** 2 for x in phase.PARTS))
+        assert tot == pytest.approx(sd[k], rel=0.05)
+        assert parts["time"][k] > 0

@@ -96,3 +96,73 @@ def test_thresholds_table_shares_and_tests():
 def test_missing_quantity_column_is_a_clear_error():
     with pytest.raises(S.StatsError, match="mfdd_decel_ms2"):
         S.summarise(pd.DataFrame({"mean_decel_ms2": [1.0, 2.0, 3.0]}))
+
+
+def test_deconvolve_recovers_the_drivers_spread():
+    """True spread 0.30, per-event noise 0.20 m/s^2: the observed sd (0.36) is corrected
+    back to 0.30 (eq. 1), its CI holds it, the percentiles narrow towards the mean."""
+    rng = np.random.default_rng(4)
+    n = 400
+    true = rng.normal(3.0, 0.30, n)
+    noise = rng.uniform(0.1, 0.26, n)
+    x = true + rng.normal(0, noise)
+    d = S.deconvolve(x, noise, np.full(n, 0.05), n_bootstrap=2000)
+    assert d["sd_observed"] == pytest.approx(np.std(x, ddof=1))
+    assert d["sd"] == pytest.approx(0.30, abs=0.03)
+    assert d["sd_ci"]["low"] < 0.30 < d["sd_ci"]["high"]
+    raw = S.percentiles(x)
+    assert raw["p15"] < d["percentiles"]["p15"] < d["percentiles"]["p50"] \
+        < d["percentiles"]["p85"] < raw["p85"]
+    # the calibration's shared error widens the mean's CI, not the spread
+    ci = d["mean_ci_with_calibration"]
+    assert ci["high"] - ci["low"] == pytest.approx(2 * 1.96 * np.hypot(
+        d["sd_observed"] / np.sqrt(n), 0.05), rel=1e-3)
+    assert [t["name"] for t in d["thresholds"]] == [t["name"] for t in
+                                                     S.defaults("stats", "thresholds")]
+
+
+def test_deconvolve_noise_larger_than_spread_gives_zero_and_short_samples_say_so():
+    x = np.array([3.0, 3.1, 2.9, 3.05, 2.95])
+    d = S.deconvolve(x, np.full(5, 0.5), n_bootstrap=500)
+    assert d["sd"] == 0.0 and d["percentiles"]["p15"] == pytest.approx(np.mean(x))
+    assert S.deconvolve([3.0, 3.1], [0.1, 0.1]).startswith("not computed")
+
+
+def test_summary_has_corrected_figures_and_verdicts_in_words():
+    rng = np.random.default_rng(2)
+    n = 30
+    ev = pd.DataFrame({"mean_decel_ms2": rng.normal(2.9, 0.25, n),
+                       "mfdd_decel_ms2": rng.normal(3.2, 0.3, n)})
+    for q in ("mean_decel_ms2", "mfdd_decel_ms2"):
+        ev[f"{q}_sd_track"], ev[f"{q}_sd_time"], ev[f"{q}_sd_calib"] = 0.1, np.nan, 0.03
+    s = S.summarise(ev, {"n_bootstrap": 500})
+    d = s["quantities"]["mean_decel_ms2"]
+    assert set(d["percentiles"]) == {"p15", "p50", "p85"}
+    assert 0 < d["corrected"]["sd"] < d["sd"]
+    lines = S.verdicts(s)
+    assert len(lines) == 3 and all("nan" not in x.lower() for x in lines)
+    assert "noise-corrected" in lines[0]
+    # without budget columns: a clear string, and verdicts from the observed values
+    s2 = S.summarise(ev[["mean_decel_ms2", "mfdd_decel_ms2"]], {"n_bootstrap": 500})
+    assert s2["quantities"]["mean_decel_ms2"]["corrected"].startswith("not computed")
+    assert "observed" in S.verdicts(s2)[0]
+
+
+def test_headline_states_n_mean_ci_corrected_sd_percentiles_and_verdicts():
+    from lib import headline
+
+    rng = np.random.default_rng(9)
+    ev = pd.DataFrame({"mean_decel_ms2": rng.normal(2.9, 0.25, 30),
+                       "mfdd_decel_ms2": rng.normal(3.2, 0.3, 30)})
+    for q in ("mean_decel_ms2", "mfdd_decel_ms2"):
+        ev[f"{q}_sd_track"], ev[f"{q}_sd_time"], ev[f"{q}_sd_calib"] = 0.1, 0.01, 0.03
+    md = headline.headline_markdown(S.summarise(ev, {"n_bootstrap": 500}))
+    for text in ("30 stops", "95 % CI", "after removing the measurement noise",
+                 "15th / 50th / 85th", "tolerance interval", "2.9 m/s²", "3.8–4.8 m/s²"):
+        assert text in md, text
+    assert "nan" not in md.lower()
+    md2 = headline.headline_markdown(S.summarise(ev[["mean_decel_ms2", "mfdd_decel_ms2"]],
+                                                 {"n_bootstrap": 500}))
+    assert "measurement noise not removed" in md2 and "nan" not in md2.lower()
+    one = S.summarise(ev.iloc[:1], {"n_bootstrap": 500})
+    assert "too few" in headline.headline_markdown(one)

@@ -17,7 +17,7 @@ from .params import METHODS, SELECT_BY, _camera, section
 from .plausibility import check_pinhole
 from .points import _ids, check_geometry
 from .result import Calibration
-from .uncertainty import monte_carlo
+from .uncertainty import monte_carlo, variance_factor
 
 
 #: Relative tie tolerance on the selection figure when choosing the method (plus 1e-9).
@@ -118,7 +118,11 @@ def fit(points: pd.DataFrame, params: Mapping | None = None, loo: bool = True
     ``rms_m``, ``rms_px``, ``rms_norm``, ``max_m`` and the leave-one-out RMS are recorded per
     method in ``methods``; the lowest ``params.select_by`` figure wins (``rms_norm`` by
     default, dimensionless; ties within 0.1 % to the simpler method). Then the leave-one-
-    out table of the chosen method and the Monte-Carlo samples are computed.
+    out table of the chosen method and the Monte-Carlo samples are computed; when the chosen
+    fit's residuals reject the stated click and survey sigmas (chi-square test,
+    ``params.sigma_scaling``) the draws use them scaled by the a-posteriori factor
+    (:func:`lib.calibration.uncertainty.variance_factor`), recorded in
+    ``uncertainty.variance_test``.
 
     Parameters
     ----------
@@ -181,7 +185,13 @@ def fit(points: pd.DataFrame, params: Mapping | None = None, loo: bool = True
     loo_rms = _rms(r["err_m"] for r in loo_rows) if loo_rows else None
     if loo_rms is not None and not np.isfinite(loo_rms):
         loo_rms = None
-    samples = monte_carlo(pts, chosen, H, sec, camera)
+    vf = variance_factor((r["err_norm"] for r in methods[chosen]["residuals"]),
+                         float(sec["sigma_scaling_alpha"]))
+    if sec["sigma_scaling"] == "never":
+        vf.update(scale=1.0, scaled=False)
+    mc_sec = dict(sec, click_sigma_px=float(sec["click_sigma_px"]) * vf["scale"],
+                  survey_sigma_m=float(sec["survey_sigma_m"]) * vf["scale"])
+    samples = monte_carlo(pts, chosen, H, mc_sec, camera)
     hull = _convex_hull(pts[["u", "v"]].to_numpy(float))
     return Calibration(
         H=H, method=chosen, methods=methods, residuals=methods[chosen]["residuals"],
@@ -189,8 +199,12 @@ def fit(points: pd.DataFrame, params: Mapping | None = None, loo: bool = True
         loo_rms_m=loo_rms, world_frame=wf, camera=camera,
         image_size=list(sec["image_size"]) if sec.get("image_size") else None,
         hull_uv=hull,
-        uncertainty={"click_sigma_px": float(sec["click_sigma_px"]),
-                     "survey_sigma_m": float(sec["survey_sigma_m"]),
+        uncertainty={"click_sigma_px": float(mc_sec["click_sigma_px"]),
+                     "survey_sigma_m": float(mc_sec["survey_sigma_m"]),
+                     "stated_click_sigma_px": float(sec["click_sigma_px"]),
+                     "stated_survey_sigma_m": float(sec["survey_sigma_m"]),
+                     "variance_test": {**vf, "alpha": float(sec["sigma_scaling_alpha"]),
+                                       "rule": sec["sigma_scaling"]},
                      "n_monte_carlo": int(sec["n_monte_carlo"]),
                      "n_samples": 0 if samples is None else int(len(samples)),
                      "seed": int(sec["seed"]), "method": chosen},

@@ -16,6 +16,55 @@ from .params import section
 
 #: Samples x points per block in :func:`projected_covariance` (bounds memory, ~30 MB).
 COV_CHUNK = 1_000_000
+#: Free parameters of a plane-to-plane homography.
+HOMOGRAPHY_DOF = 8
+
+
+def variance_factor(err_norm, alpha: float = 0.05, n_params: int = HOMOGRAPHY_DOF) -> dict:
+    """A-posteriori variance factor of a control-point fit and its chi-square test.
+
+    With ``r_i`` the noise-normalised residual of point ``i`` (2-vector, its norm
+    ``err_norm_i``; :func:`lib.calibration.homography.normalised_residuals`) and ``N``
+    points, under the stated click and survey sigmas (eq. 1-3)::
+
+        chi2 = sum_i |r_i|^2 ~ chi-square(dof),   dof = 2 N - n_params               (1)
+        s0^2 = chi2 / dof                          (variance factor, 1 if the sigmas are right) (2)
+        p    = P(chi-square(dof) >= chi2)                                              (3)
+
+    The sigmas are too optimistic when ``p < alpha``; every sigma is then multiplied by
+    ``s0`` (Koch, *Parameter Estimation and Hypothesis Testing in Linear Models*, sec. 4.2:
+    the estimated variance of unit weight). A factor below 1 is never applied (few points
+    say little about a small noise).
+
+    Parameters
+    ----------
+    err_norm : (N,) array
+        Norms of the normalised residuals (1).
+    alpha : float
+        Significance level of the test.
+    n_params : int
+        Parameters the fit estimated (8 for a homography).
+
+    Returns
+    -------
+    dict
+        ``chi2, dof, variance_factor (s0^2), p_value, scale (s0 or 1), scaled (bool)``;
+        without degrees of freedom (4 points) ``dof = 0``, ``p_value`` None, not scaled.
+    """
+    from scipy.stats import chi2 as chi2_dist
+
+    r = np.asarray([x for x in err_norm if x is not None], float)
+    r = r[np.isfinite(r)]
+    x2 = float(np.sum(r ** 2))
+    dof = int(2 * len(r) - n_params)
+    if dof <= 0:
+        return {"chi2": x2, "dof": max(dof, 0), "variance_factor": None, "p_value": None,
+                "scale": 1.0, "scaled": False}
+    f = x2 / dof
+    p = float(chi2_dist.sf(x2, dof))
+    scaled = bool(p < float(alpha) and f > 1.0)
+    return {"chi2": x2, "dof": dof, "variance_factor": f, "p_value": p,
+            "scale": float(np.sqrt(f)) if scaled else 1.0, "scaled": scaled}
 
 
 def monte_carlo(pts: pd.DataFrame, method: str, H: np.ndarray, params: Mapping,
