@@ -24,6 +24,7 @@ Usage::
     .venv/bin/python benchmarks/stop_sweep.py --scenes sweep-03,sweep-07 --reuse tracks
     .venv/bin/python benchmarks/stop_sweep.py --render-only --jobs 2
 
+Each finished scene is also written to ``OUT/results/<scene>.json`` at once.
 ``--reuse tracks`` keeps existing detections and tracks (re-runs trajectories and events only),
 ``--reuse detections`` re-runs tracking too, ``--reuse none`` (default) re-runs detection as well.
 Evaluation only: the pipeline stages never read truth or scene.yaml.
@@ -112,11 +113,17 @@ def run_scene(params_file: str, data_root: str, reuse: str, render_only: bool,
     summary = validation.stop_summary(m)
     summary["intervals"] = validation.interval_coverage(m)
     summary_px = validation.stop_summary(m, min_px)
-    return {"scene": name, "description": P["description"], "summary": summary,
-            f"summary_min_{min_px:g}px": summary_px, "stops": json.loads(m.to_json(orient="records")),
-            "rejected": json.loads(rej.to_json(orient="records")),
-            "rejected_reasons": rej["reason"].value_counts().to_dict() if len(rej) else {},
-            "timing": timing}
+    res = {"scene": name, "description": P["description"], "summary": summary,
+           f"summary_min_{min_px:g}px": summary_px, "stops": json.loads(m.to_json(orient="records")),
+           "rejected": json.loads(rej.to_json(orient="records")),
+           "rejected_reasons": rej["reason"].value_counts().to_dict() if len(rej) else {},
+           "timing": timing}
+    # each scene's result as soon as it is done (OUT/results/<scene>.json): a long sweep's
+    # finished scenes can be read while the rest still runs
+    from lib import provenance
+
+    provenance.write_json(Path(data_root).parent / "results" / f"{name}.json", res)
+    return res
 
 
 def fmt(x, nd=3):
