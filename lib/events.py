@@ -476,9 +476,15 @@ def phase_problem(g, row, w0, prm, sigma, noise=None
             and ph["calibration_errors"]:
         xy = np.column_stack([g["x_raw"], g["y_raw"]])[m]
         cov = phase.calibration_covariance(xy, g["heading"][m], noise["H"], noise["H_samples"])
+    bias = None
+    if noise and noise.get("H") is not None and sigma is not None:
+        xy = np.column_stack([g["x_raw"], g["y_raw"]])[m]
+        bias = box_bias_covariance(noise["H"], xy, g["heading"][m],
+                                   float(prm["intervals"]["box_bias_px"]))
     errors = {"cov": cov, "sys_share": float(ph["drift_share"]),
               "sys_time_s": float(ph["drift_time_s"]),
-              "time_sigma": g["sigma_t"][m] if "sigma_t" in g else None}
+              "time_sigma": g["sigma_t"][m] if "sigma_t" in g else None,
+              "budget_cov": bias}
     return {"t": t[m], "s": sraw[m], "sigma": None if sigma is None else sigma[m],
             "init": {"v0": _interp(t_on0 - 0.3, t, v), "t_on": t_on0, "D": max(d0, 0.5)},
             "s_smooth": g["s"], "t_all": t, "errors": errors}, None
@@ -893,6 +899,28 @@ def _finish(it: dict, prm: Mapping, region) -> None:
     _checks(it["g"], it["row"], it["fails"], it["w0"], prm, region)
     order = {r: i for i, r in enumerate(REASONS)}
     it["fails"].sort(key=lambda f: order.get(f[0], 99))
+
+
+def box_bias_covariance(H, xy: np.ndarray, heading: np.ndarray, bias_px: float) -> np.ndarray:
+    """Covariance (m^2, ``(n, n)``) of the along-track error that a box bias shared by all
+    samples of one track causes (eq. 17).
+
+    A detector places a vehicle's box a little off in the same way all along its track (a
+    shadow, a mask edge, a cuboid that is not the vehicle): an image bias ``beta`` of the
+    measured point, isotropic with sd ``b = bias_px`` per axis. With ``g_i`` the along-track
+    metres per pixel at sample ``i`` (:func:`lib.trajectory.along_track_gradient`)::
+
+        C_bias,ij = b^2 g_i . g_j                                                      (17)
+
+    Where the metres per pixel change along the track (a vehicle approaching or receding)
+    this is a smooth distortion of the positions that reads as a speed and deceleration
+    error; the fit cannot see it in its residuals. It enters the events' track error
+    (:func:`lib.phase.covariance_parts`), not the fit's weights.
+    """
+    from .trajectory import along_track_gradient
+
+    G = along_track_gradient(np.asarray(H, float), xy, heading)
+    return float(bias_px) ** 2 * (G @ G.T)
 
 
 def frame_time_sigma(frames: np.ndarray | None, timing: pd.Series, n: int) -> np.ndarray:

@@ -237,6 +237,8 @@ class Whitener:
         self.calib = np.zeros((n, n)) if calib is None else np.asarray(calib, float)
         #: the timing error's variance of each position, ``(v_i sigma_t,i)^2`` (m^2, eq. 14)
         self.tau = np.zeros(n) if tau is None else np.asarray(tau, float)
+        #: errors that enter only the error budget's track part, not the fit's weights (m^2)
+        self.budget = None
         if cov is None and tau is not None:
             cov = np.zeros((n, n))
         self.shared = None if cov is None else np.asarray(cov, float)
@@ -304,13 +306,15 @@ def covariance_parts(w: "Whitener", jac, scale: float, idx, temper: float = 1.0)
     positions' error is the sum of three independent parts (the whitener's ``C``)::
 
         C_track = scale^2 (k^2 diag(sigma_i^2) + C_sys) / temper     boxes (eq. 10, 11)
+                  + C_bias                       a box bias the track's samples share
         C_time  = scale^2 diag(tau_i),  tau_i = (v_i sigma_t,i)^2     a frame time off by
                                          dt_i puts the sample v_i dt_i off the track
         C_calib = C_cal                  the calibration's, shared by all samples       (14)
 
     ``scale`` is the fit's residual scale (1 when the whitener's noise model is right; the
-    calibration's error is smooth and cannot show in the residuals, so it keeps its own
-    size), ``temper`` the residual-autocorrelation factor of :class:`Profile`. With
+    calibration's error and the box bias ``C_bias`` (:attr:`Whitener.budget`) are smooth and
+    cannot show in the residuals, so they keep their own size), ``temper`` the
+    residual-autocorrelation factor of :class:`Profile`. With
     ``temper = 1`` the three covariances add up to the fit's ``(jac^T jac)^-1``.
 
     Parameters
@@ -340,7 +344,10 @@ def covariance_parts(w: "Whitener", jac, scale: float, idx, temper: float = 1.0)
             out[p][:] = np.nan
         return out
     sc2 = float(scale) ** 2
-    out["track"][np.ix_(idx, idx)] = B @ (sc2 / max(float(temper), 1e-9) * w.track_cov()) @ B.T
+    Ct = sc2 / max(float(temper), 1e-9) * w.track_cov()
+    if w.budget is not None:
+        Ct = Ct + w.budget
+    out["track"][np.ix_(idx, idx)] = B @ Ct @ B.T
     out["calib"][np.ix_(idx, idx)] = B @ w.calib @ B.T
     out["time"][np.ix_(idx, idx)] = (B * (sc2 * w.tau)) @ B.T
     return out
@@ -471,7 +478,8 @@ _BOUNDS = {"s_eq": (-np.inf, np.inf), "v0": (0.2, 80.0), "t_eq": (-np.inf, np.in
 def fit_phase(t, s, sigma=None, init: Mapping | None = None, variants=tuple(VARIANTS),
               penalty: float = 2.0, loss: str = "soft_l1", f_scale: float = 2.0,
               cov=None, sys_share: float = 0.0, sys_time_s: float = 1.0,
-              whitener: "Whitener | None" = None, time_sigma=None) -> PhaseFit:
+              whitener: "Whitener | None" = None, time_sigma=None,
+              budget_cov=None) -> PhaseFit:
     """Fit the stop model to along-track positions.
 
     Parameters
@@ -513,6 +521,10 @@ def fit_phase(t, s, sigma=None, init: Mapping | None = None, variants=tuple(VARI
         Standard deviation of each sample's time stamp, s (:mod:`lib.timing`): the position
         error it causes is part of the whitener's noise (:func:`error_whitener`) and of the
         error budget ``sd_parts["time"]`` (eq. 14); ignored with ``whitener``.
+    budget_cov : (n, n) array, optional
+        Covariance (m^2) of a position error that enters only the error budget's track part
+        (e.g. a box bias all samples share, :func:`lib.events.box_bias_covariance`), not the
+        fit's weights.
 
     Returns
     -------
@@ -530,6 +542,7 @@ def fit_phase(t, s, sigma=None, init: Mapping | None = None, variants=tuple(VARI
     cv = None if cov is None else np.asarray(cov, float)[np.ix_(good, good)]
     tsig = None if time_sigma is None else np.broadcast_to(
         np.asarray(time_sigma, float), good.shape)[good]
+    bcov = None if budget_cov is None else np.asarray(budget_cov, float)[np.ix_(good, good)]
     t, s, sig = t[good], s[good], sig[good]
     n = len(t)
     if n < 8:
@@ -543,6 +556,8 @@ def fit_phase(t, s, sigma=None, init: Mapping | None = None, variants=tuple(VARI
     base0 = np.array([s0, max(v0, 0.5), t_on, ini.get("tau_r", 0.3), D,
                       ini.get("tau_e", 0.3), ini.get("r", 0.6)], float)
     w = whitener or error_whitener(t, s, sig, init, cv, sys_share, sys_time_s, tsig)
+    if bcov is not None:
+        w.budget = bcov
     fits = []
     for name in variants:
         free = ("s_eq", "v0", "t_eq", "D") + VARIANTS[name]
@@ -681,7 +696,7 @@ class Profile:
 def profile(t, s, sigma=None, init: Mapping | None = None, tau_r_grid=TAU_R_GRID,
             tau_e_grid=TAU_E_GRID, loss: str = "soft_l1", f_scale: float = 2.0,
             cov=None, sys_share: float = 0.0, sys_time_s: float = 1.0,
-            time_sigma=None) -> Profile:
+            time_sigma=None, budget_cov=None) -> Profile:
     """Fit the stop model at every grid point of build-up ``tau_r`` and release ``tau_e``
     durations and return the profile of the robust negative log-likelihood
     ``sum rho(r_i / scale) / 2``.
@@ -694,7 +709,8 @@ def profile(t, s, sigma=None, init: Mapping | None = None, tau_r_grid=TAU_R_GRID
     with ``r`` free the grid would be degenerate (``r -> 1`` is no release at any ``tau_e``).
     ``cov, sys_share, sys_time_s``: the shared errors of the positions, as in
     :func:`fit_phase`; ``time_sigma`` (s): the samples' timestamp uncertainty (the
-    whitener's timing part and the error budget ``Profile.parts``, :func:`covariance_parts`).
+    whitener's timing part and the error budget ``Profile.parts``, :func:`covariance_parts`);
+    ``budget_cov`` (m^2): an error only for the budget's track part, as in :func:`fit_phase`.
     """
     from scipy.optimize import least_squares
 
@@ -705,12 +721,14 @@ def profile(t, s, sigma=None, init: Mapping | None = None, tau_r_grid=TAU_R_GRID
     cv = None if cov is None else np.asarray(cov, float)[np.ix_(ok, ok)]
     tsig = None if time_sigma is None else np.broadcast_to(
         np.asarray(time_sigma, float), ok.shape)[ok]
+    bcov = None if budget_cov is None else np.asarray(budget_cov, float)[np.ix_(ok, ok)]
     t, s, sig = t[ok], s[ok], sig[ok]
     n = len(t)
     if n < 8:
         return Profile([], np.zeros(0), np.zeros((0, 7)), [], n, np.nan, 1.0, False,
                        f"{n} samples (need 8)")
     w = error_whitener(t, s, sig, init, cv, sys_share, sys_time_s, tsig)
+    w.budget = bcov
     first = fit_phase(t, s, sig, init, variants=("step",), whitener=w)
     if not first.ok:
         return Profile([], np.zeros(0), np.zeros((0, 7)), [], n, np.nan, 1.0, False,

@@ -582,6 +582,20 @@ def along_track_sigma(H_image_to_world: np.ndarray, xy: np.ndarray, heading: np.
     pixel_sigma_px : float or (N,) array
         Image noise per axis, px.
     """
+    g = along_track_gradient(H_image_to_world, xy, heading)
+    return np.asarray(pixel_sigma_px, float) * np.hypot(g[:, 0], g[:, 1])
+
+
+def along_track_gradient(H_image_to_world: np.ndarray, xy: np.ndarray, heading: np.ndarray
+                         ) -> np.ndarray:
+    """Along-track metres per pixel of image motion: ``g = J^T h`` (N, 2), m/px.
+
+    ``J = d(xy)/d(uv)`` is the homography's Jacobian at each position's pixel and ``h`` the
+    unit heading; an image shift ``du`` (px) of the measured point moves the position along
+    the track by ``g . du``. An image bias ``beta`` that all samples of a track share
+    (isotropic, sd ``b`` px per axis) thus gives along-track errors of covariance
+    ``b^2 G G^T`` (:func:`lib.events.box_bias_covariance`).
+    """
     H = np.asarray(H_image_to_world, float)
     xy = np.asarray(xy, float).reshape(-1, 2)
     p = np.column_stack([xy, np.ones(len(xy))]) @ np.linalg.inv(H).T
@@ -590,8 +604,7 @@ def along_track_sigma(H_image_to_world: np.ndarray, xy: np.ndarray, heading: np.
     w = q[:, 2:3]
     J = (H[None, :2, :2] - (q[:, :2] / w)[:, :, None] * H[None, 2:3, :2]) / w[:, :, None]
     h = np.column_stack([np.cos(heading), np.sin(heading)])
-    g = np.einsum("nij,ni->nj", J, h)                     # J^T h
-    return np.asarray(pixel_sigma_px, float) * np.hypot(g[:, 0], g[:, 1])
+    return np.einsum("nij,ni->nj", J, h)                  # J^T h
 
 
 def _accepts_warn(cal) -> bool:
