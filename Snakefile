@@ -156,6 +156,21 @@ rule calibrate_camera:
         stage_cmd("10-calibrate-camera")
 
 
+# ---- 15 frame-timing (per clip): declared vs measured rate, drops, repeats, timestamp sigma --
+rule frame_timing:
+    input:
+        unpack(stage_in("15-frame-timing")),
+    output:
+        **stage_out("15-frame-timing"),
+    log:
+        logf("15-frame-timing", CLIP),
+    params:
+        sections=sections("15-frame-timing"),
+        io=io_json,
+    shell:
+        stage_cmd("15-frame-timing")
+
+
 # ---- 20 detect-vehicles (per clip) -----------------------------------------------------------
 rule detect_vehicles:
     input:

@@ -7,6 +7,7 @@ Layout (``<c>`` = crossing or scene name, ``<clip>`` = video clip stem)::
 
     data/raw/<c>/{videos,calibration,gnss,truth}/     immutable inputs
     data/interim/<c>/calibration.json
+    data/interim/<c>/<clip>.timing.json, <clip>.timing.csv
     data/interim/<c>/<clip>.detections.parquet
     data/interim/<c>/<clip>.tracks.parquet
     data/processed/<c>/<clip>.kinematics.parquet
@@ -142,6 +143,12 @@ def truth_file(crossing: str, clip: str) -> Path:
     return raw_dir(crossing) / "truth" / f"{check_name(clip, 'clip')}.csv"
 
 
+def timing_truth_file(crossing: str, clip: str) -> Path:
+    """``data/raw/<c>/truth/<clip>.timing.csv``: the simulator's frame-timing truth (synthetic
+    scenes only; evaluation, not a stage input)."""
+    return raw_dir(crossing) / "truth" / f"{check_name(clip, 'clip')}.timing.csv"
+
+
 def scene_file(crossing: str) -> Path:
     """``data/raw/<c>/scene.yaml``: simulator spec + true camera (evaluation only)."""
     return raw_dir(crossing) / "scene.yaml"
@@ -152,6 +159,17 @@ def scene_file(crossing: str) -> Path:
 def calibration_file(crossing: str) -> Path:
     """``data/interim/<c>/calibration.json``."""
     return interim_dir(crossing) / "calibration.json"
+
+
+def timing_summary_file(crossing: str, clip: str) -> Path:
+    """``data/interim/<c>/<clip>.timing.json``: the clip's frame-timing summary (stage 15)."""
+    return interim_dir(crossing) / f"{check_name(clip, 'clip')}.timing.json"
+
+
+def timing_file(crossing: str, clip: str) -> Path:
+    """``data/interim/<c>/<clip>.timing.csv``: the clip's per-frame timing table, with each
+    frame's timestamp sigma (stage 15)."""
+    return interim_dir(crossing) / f"{check_name(clip, 'clip')}.timing.csv"
 
 
 def detections_file(crossing: str, clip: str) -> Path:

@@ -12,6 +12,14 @@ crossing name and the stage's own validated sections, as the notebook's papermil
     >>> f.relative_to(paths.data_dir()).as_posix()
     'interim/demo/cam1.tracks.parquet'
 
+The stages, in DAG order: ``05-simulate-scene`` (synthetic crossings), ``10-calibrate-camera``,
+per clip ``15-frame-timing`` (the clip's frame-timing evidence and per-frame timestamp sigma,
+:mod:`lib.timing`), ``20-detect-vehicles``, ``30-track-vehicles``, ``40-trajectories``, then
+per crossing ``45-smoothing-sweep`` and ``60-validate-simulation`` (with truth),
+``50-align-gnss`` (with GNSS logs), ``70-braking-events`` (every clip's kinematics, the
+calibration and every clip's frame-timing table ``timing``: lists in the order of the clips),
+``80-braking-statistics`` and ``90-report``.
+
 Inputs depend on the crossing (its clips, whether it is synthetic, has truth or GNSS logs), so
 they take the validated params ``P``; outputs depend only on the crossing and clip, so that the
 Snakefile can call them with the wildcards ``{c}`` and ``{clip}`` as names.
@@ -149,8 +157,10 @@ def _raw_inputs(c: str, clip: str | None, P: Mapping) -> Files:
 
 
 def _per_clip(kind: str, c: str, P: Mapping) -> list[Path]:
+    """One file of ``kind`` per clip, in the order of ``P["clips"]``."""
     fn = {"tracks": paths.tracks_file, "kinematics": paths.kinematics_file,
-          "truth": paths.truth_file}[kind]
+          "truth": paths.truth_file, "timing": paths.timing_file,
+          "timing_summary": paths.timing_summary_file}[kind]
     return [fn(c, clip) for clip in P["clips"]]
 
 
@@ -166,6 +176,7 @@ def _report_inputs(c: str, clip: str | None, P: Mapping) -> Files:
         "events": paths.processed_file(c, "events.csv"),
         "summary": paths.processed_file(c, "summary.json"),
         "stages": [paths.stage_notebook(c, "10-calibrate-camera")],
+        "timing_summary": _per_clip("timing_summary", c, P),
     }
     if synthetic(P):
         out["simulate"] = paths.stage_notebook(c, "05-simulate-scene")
@@ -184,6 +195,10 @@ STAGES: dict[str, Stage] = {s.name: s for s in [
           lambda c, clip, P: {_calibration_input(P): raw_files(c, P)[_calibration_input(P)],
                               "video": paths.video_file(c, preview_clip(P))},
           lambda c, clip: {"calibration": paths.calibration_file(c)}),
+    Stage("15-frame-timing", ("timing",), True,
+          lambda c, clip, P: _clip_video(c, clip, P),
+          lambda c, clip: {"timing_summary": paths.timing_summary_file(c, clip),
+                           "timing": paths.timing_file(c, clip)}),
     Stage("20-detect-vehicles", ("detection",), True,
           lambda c, clip, P: _clip_video(c, clip, P),
           lambda c, clip: {"detections": paths.detections_file(c, clip)}),
@@ -207,7 +222,8 @@ STAGES: dict[str, Stage] = {s.name: s for s in [
           lambda c, clip: {"validation": paths.processed_file(c, "validation.json")}),
     Stage("70-braking-events", ("events", "trajectory"), False,
           lambda c, clip, P: {"kinematics": _per_clip("kinematics", c, P),
-                              "calibration": paths.calibration_file(c)},
+                              "calibration": paths.calibration_file(c),
+                              "timing": _per_clip("timing", c, P)},
           lambda c, clip: {"events": paths.processed_file(c, "events.csv"),
                            "xlsx": paths.processed_file(c, "events.xlsx"),
                            "rejected": paths.processed_file(c, "events.rejected.csv"),

@@ -47,11 +47,29 @@ seconds, ``tb`` the stream time base in seconds):
                             a repeat cannot be told from a still scene); repeat
                             ``d_k < ratio D_k`` and ``b_k < ratio B_k`` and not ``static_k``
 
+What the times mean for a speed (used by the stage notebook and the verdict):
+
+(11) speed from two frames  ``v = (s_b - s_a) / (t_b - t_a)`` over the baseline
+                            ``dt = t_b - t_a`` has the relative error from the times alone
+                            ``sigma_v / v = sqrt(sigma_t,a^2 + sigma_t,b^2) / dt``
+                            (``sqrt(2) sigma_t / dt`` between ordinary frames)
+(12) repeat lag             a repeated image ``m`` frames into its run shows a vehicle at
+                            speed ``v`` a distance ``v m T`` behind where it is at its time
+
 Every threshold is a key of the ``timing`` params section (``lib/schemas/timing.json``, its
 defaults are the only ones). The thresholds of the image test are relative to the clip's own
 frame-difference level (its noise and motion), not constants of one file.
 
-Bad input raises :class:`lib.video.VideoError` naming the file. Command line:
+Stage ``15-frame-timing`` (:func:`run_stage`, one run per clip) writes the summary as
+``data/interim/<c>/<clip>.timing.json`` (:func:`lib.paths.timing_summary_file`: the
+:class:`TimingSummary` keys, ``crossing``, ``clip``, ``verdict``, ``frames_file``,
+``frames_sha256``, ``provenance``) and the per-frame table as ``<clip>.timing.csv``
+(:func:`lib.paths.timing_file`, :data:`FRAME_COLUMNS`). Readers: :func:`frame_sigma` (each
+frame's ``sigma_t_s``, for the kinematics and events), :func:`read_summary` and
+:func:`report_table` (one row per clip, for the report).
+
+Bad input raises :class:`lib.video.VideoError` naming the file; an unreadable stage file
+:class:`TimingError` naming the file and the column or key. Command line:
 ``python -m lib.timing VIDEO ... [--pts] [--no-images] [--json F] [--frames-dir D]``.
 """
 from __future__ import annotations
@@ -61,7 +79,7 @@ import os
 from dataclasses import asdict, dataclass
 from fractions import Fraction
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -70,14 +88,34 @@ from . import params as _params
 from . import video
 from .video import VideoError
 
-__all__ = ["TimingSummary", "FRAME_COLUMNS", "section", "analyse", "container_facts",
-           "interval_analysis", "image_differences", "duplicate_flags", "timestamp_sigma",
-           "main"]
+__all__ = ["TimingSummary", "TimingError", "FRAME_COLUMNS", "REPORT_COLUMNS", "STAGE",
+           "section", "analyse", "container_facts", "interval_analysis", "image_differences",
+           "duplicate_flags", "timestamp_sigma", "declared_rate", "verdict", "write_frames",
+           "run_stage", "run_clip", "frame_sigma", "read_summary", "report_table", "main"]
 
-#: Columns of the per-frame findings of :func:`analyse`.
+#: Columns of the per-frame findings of :func:`analyse` (and of ``<clip>.timing.csv``).
 FRAME_COLUMNS = ["frame", "t", "dt_s", "slots", "residual_s", "missing_before",
                  "pts_duplicate", "diff", "diff_ref", "block_diff", "static", "image_duplicate",
                  "repeat_run", "sigma_t_s"]
+
+#: Columns of :func:`report_table`, one row per clip.
+REPORT_COLUMNS = ["clip", "time source", "declared fps", "measured fps", "frames",
+                  "dropped frames", "repeated images", "VFR", "jitter (ms)", "sigma_t (ms)",
+                  "sigma_t max (ms)", "verdict"]
+
+#: The stage notebook (``notebooks/15-frame-timing.ipynb``) recorded in the provenance.
+STAGE = "15-frame-timing"
+
+#: Keys of ``<clip>.timing.json`` that :func:`report_table` reads.
+_REPORT_KEYS = ("clip", "time_source", "declared_guessed_fps", "declared_base_fps",
+                "declared_average_fps", "measured_fps", "n_frames",
+                "n_missing", "n_image_duplicates", "vfr", "jitter_sd_s", "sigma_t_s",
+                "sigma_t_max_s", "verdict")
+
+
+class TimingError(ValueError):
+    """A stage-15 file (``<clip>.timing.csv`` / ``.json``) that cannot be read: the message
+    names the file and the column or key."""
 
 
 def section(sec: Mapping[str, Any] | None) -> dict:
@@ -428,6 +466,280 @@ def analyse(path: str | os.PathLike, P: Mapping[str, Any] | None = None,
     return summary, frames
 
 
+def declared_rate(summary: Mapping[str, Any]) -> tuple[float | None, str | None]:
+    """The frame rate the header states, as a player or a ``frame / fps`` calculation takes it.
+
+    Returns
+    -------
+    fps : float or None
+        frames/s: ``declared_guessed_fps`` (FFmpeg's guess from the stream's nominal rate,
+        ``r_frame_rate``), else ``declared_base_fps``, else ``declared_average_fps`` (frames
+        over the stream duration, which ends with the last frame's display time: good to one
+        frame in ``N`` only, and lowered by drops); ``None`` when the header has none.
+    source : str or None
+        ``guessed_rate``, ``base_rate``, ``average_rate`` or ``None``.
+    """
+    for key, name in (("declared_guessed_fps", "guessed_rate"), ("declared_base_fps", "base_rate"),
+                      ("declared_average_fps", "average_rate")):
+        if summary.get(key):
+            return float(summary[key]), name
+    return None, None
+
+
+def verdict(summary: Mapping[str, Any], P: Mapping[str, Any] | None = None) -> str:
+    """The timing findings of one clip in words, for a reader of the report.
+
+    Parameters
+    ----------
+    summary : mapping
+        :meth:`TimingSummary.to_dict` (or the stage's ``<clip>.timing.json``).
+    P : mapping, optional
+        The ``timing`` section; ``rate_tolerance`` (fraction) decides when the declared rate
+        is called wrong (defaults filled here).
+
+    Returns
+    -------
+    str
+        ``"clean: ..."`` when the rate is constant and no frame is dropped or repeated,
+        else the findings separated by ``;`` -- dropped frames (eq. 3), repeated images
+        (eq. 10) and timestamps (eq. 4), variable frame rate and jitter (eq. 7), a declared
+        rate (:func:`declared_rate`) off the measured one by more than ``rate_tolerance``,
+        frames in still stretches (not tested for repeats) -- ending with ``sigma_t`` (eq. 8)
+        in ms.
+    """
+    P = section(P)
+    s = summary
+    ms = lambda x: f"{1000 * x:.3g} ms"                                      # noqa: E731
+    plural = lambda n, word: f"{n} {word}{'' if n == 1 else 's'}"             # noqa: E731
+    found = []
+    if s["n_missing"]:
+        found.append(f"{plural(s['n_missing'], 'dropped frame')} in "
+                     f"{plural(s['n_drop_gaps'], 'gap')}")
+    if s["n_image_duplicates"]:
+        found.append(f"{plural(s['n_image_duplicates'], 'repeated image')} (shown after "
+                     "their capture)")
+    if s["n_pts_duplicates"]:
+        found.append(plural(s["n_pts_duplicates"], "repeated timestamp"))
+    if s["vfr"]:
+        found.append(f"variable frame rate (timestamp jitter {ms(s['jitter_sd_s'])})")
+    fps, _ = declared_rate(s)
+    mm = fps * s["nominal_interval_s"] - 1 if fps else None
+    if mm is not None and abs(mm) > P["rate_tolerance"]:
+        found.append(f"declared {fps:.4g} fps is {abs(100 * mm):.2g} % "
+                     f"{'below' if mm < 0 else 'above'} the measured {s['measured_fps']:.4g} fps "
+                     "(frame / fps would be wrong)")
+    if s["n_static"]:
+        found.append(f"{plural(s['n_static'], 'frame')} in still stretches not tested for "
+                     "repeats")
+    sig = f"sigma_t {ms(s['sigma_t_s'])}"
+    if s["sigma_t_max_s"] > s["sigma_t_s"] * (1 + 1e-9):
+        sig += f", up to {ms(s['sigma_t_max_s'])}"
+    if not any(f for f in found if "still stretches" not in f):
+        rate = f"{s['measured_fps']:.4g} fps"
+        return "; ".join([f"clean: constant {rate}, no dropped or repeated frames", *found, sig])
+    return "; ".join([*found, sig])
+
+
+def write_frames(path: str | os.PathLike, frames: pd.DataFrame) -> Path:
+    """Write the per-frame table (:data:`FRAME_COLUMNS`) as CSV atomically; times to 10
+    significant digits (0.1 us at 1000 s)."""
+    from .provenance import write_csv
+
+    if list(frames.columns) != FRAME_COLUMNS:
+        raise ValueError(f"frame-timing table must have columns {FRAME_COLUMNS}")
+    return write_csv(path, frames, float_format="%.10g")
+
+
+def _as_list(v) -> list:
+    return list(v) if isinstance(v, (list, tuple)) else [v]
+
+
+def run_stage(inputs: Mapping[str, Any], outputs: Mapping[str, Any],
+              params: Mapping[str, Any] | None = None, crossing: str | None = None,
+              clip: str | None = None) -> tuple[TimingSummary, pd.DataFrame]:
+    """Stage 15 on named files: analyse ``inputs["video"]`` (eq. 1-10) and write
+    ``outputs["timing"]`` (the per-frame table, :data:`FRAME_COLUMNS`) and
+    ``outputs["timing_summary"]`` (the summary JSON) atomically.
+
+    Parameters
+    ----------
+    inputs : mapping
+        ``video``: the clip's video, or ``[video, <clip>.timestamps.csv]``. The frame times
+        are those :mod:`lib.video` reads for the detection stage (the timestamps file beside
+        the video when present, else the PTS); a declared timestamps file that is not that
+        one is an error.
+    outputs : mapping
+        ``timing`` (``<clip>.timing.csv``) and ``timing_summary`` (``<clip>.timing.json``).
+    params : mapping, optional
+        The ``timing`` section (schema defaults fill missing keys).
+    crossing, clip : str, optional
+        Written into the summary (``clip`` defaults to the video's stem).
+
+    Returns
+    -------
+    summary : TimingSummary
+    frames : DataFrame
+        As :func:`analyse`.
+
+    Raises
+    ------
+    VideoError
+        As :func:`analyse`; nothing is written then.
+    """
+    from . import provenance
+
+    P = section(params)
+    files = [Path(p) for p in _as_list(inputs["video"])]
+    vid = files[0]
+    used = video._ts_file(vid, True)
+    for ts in files[1:]:
+        if used is None or used.resolve() != ts.resolve():
+            raise VideoError(f"{ts}: declared as the frame times of {vid}, but lib.video reads "
+                             f"{used if used is not None else 'the container PTS'} for it; "
+                             "the timestamps file must lie beside the video as "
+                             f"{video.timestamps_path(vid).name}")
+    summary, frames = analyse(vid, P, timestamps=True, images=True)
+    clip = clip or vid.stem
+    write_frames(outputs["timing"], frames)
+    doc = {"crossing": crossing, "clip": clip, **summary.to_dict(),
+           "verdict": verdict(summary.to_dict(), P),
+           "frames_file": Path(outputs["timing"]).name,
+           "frames_sha256": provenance.sha256(outputs["timing"]),
+           "provenance": provenance.record(STAGE, {"crossing": crossing, "clip": clip,
+                                                   "timing": P}, files)}
+    provenance.write_json(outputs["timing_summary"], doc)
+    return summary, frames
+
+
+def run_clip(crossing: str, clip: str, params: Mapping[str, Any] | None = None
+             ) -> tuple[TimingSummary, pd.DataFrame]:
+    """:func:`run_stage` on the clip's files as the DAG names them (:mod:`lib.stages`):
+    ``data/raw/<crossing>/videos/<clip>.mp4`` -> ``data/interim/<crossing>/<clip>.timing.{csv,json}``;
+    ``params``: the ``timing`` section."""
+    from . import stages
+
+    ins, outs = stages.files(STAGE, crossing, clip)
+    return run_stage(ins, outs, params, crossing, clip)
+
+
+def frame_sigma(path: str | os.PathLike) -> pd.Series:
+    """Each frame's timestamp sigma from a clip's stage-15 table (eq. 8).
+
+    Parameters
+    ----------
+    path : path
+        ``data/interim/<c>/<clip>.timing.csv`` (:func:`lib.paths.timing_file`; the stage-70
+        input ``timing``), with at least the columns ``frame`` and ``sigma_t_s``.
+
+    Returns
+    -------
+    Series
+        Index ``frame`` (int64: the 0-based decoded frame number, the ``frame`` of the
+        detections, tracks and kinematics), values ``sigma_t_s`` (float64, s): the standard
+        deviation of that frame's time as a time of its image (a repeated image's includes
+        its lag, eq. 8). Sorted by frame; named ``sigma_t_s``.
+
+    Raises
+    ------
+    TimingError
+        The file is missing, empty or not CSV, lacks a column, has a frame number that is not
+        a whole number >= 0 or repeats one, or a sigma that is not a finite number >= 0 (the
+        message names the file, the column and the first bad line).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise TimingError(f"{path}: frame-timing table not found (run stage {STAGE} for "
+                          "this clip first)")
+    try:
+        df = pd.read_csv(path, dtype=str, keep_default_na=False)   # the text, for messages
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+        raise TimingError(f"{path}: not a frame-timing table ({exc})") from None
+    for col in ("frame", "sigma_t_s"):
+        if col not in df.columns:
+            raise TimingError(f"{path}: no column {col!r} (columns: {', '.join(map(str, df.columns))})")
+    if not len(df):
+        raise TimingError(f"{path}: frame-timing table has no rows")
+
+    def bad(col: str, mask: np.ndarray, what: str):
+        k = int(np.flatnonzero(mask)[0])
+        raise TimingError(f"{path}: column {col!r}, line {k + 2}: {df[col].iloc[k]!r} is not "
+                          f"{what}")
+
+    frame = pd.to_numeric(df["frame"], errors="coerce").to_numpy(dtype=float)
+    ok = np.isfinite(frame) & (frame >= 0) & (frame == np.round(frame))
+    if not ok.all():
+        bad("frame", ~ok, "a frame number (a whole number >= 0)")
+    dup = pd.Series(frame).duplicated().to_numpy()
+    if dup.any():
+        bad("frame", dup, "a new frame number (it repeats an earlier row's)")
+    sig = pd.to_numeric(df["sigma_t_s"], errors="coerce").to_numpy(dtype=float)
+    ok = np.isfinite(sig) & (sig >= 0)
+    if not ok.all():
+        bad("sigma_t_s", ~ok, "a timestamp sigma (a finite number of seconds >= 0)")
+    out = pd.Series(sig, index=pd.Index(frame.astype(np.int64), name="frame"), name="sigma_t_s")
+    return out.sort_index()
+
+
+def read_summary(path: str | os.PathLike) -> dict:
+    """A clip's stage-15 summary (``<clip>.timing.json``, :func:`lib.paths.timing_summary_file`)
+    as a dict; :class:`TimingError` naming the file when it is missing, not JSON, or lacks a
+    key :func:`report_table` reads (naming the key)."""
+    import json
+
+    path = Path(path)
+    if not path.is_file():
+        raise TimingError(f"{path}: frame-timing summary not found (run stage {STAGE} for "
+                          "this clip first)")
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise TimingError(f"{path}: not a frame-timing summary ({exc})") from None
+    if not isinstance(doc, dict):
+        raise TimingError(f"{path}: not a frame-timing summary (a JSON object expected)")
+    for k in _REPORT_KEYS:
+        if k not in doc:
+            raise TimingError(f"{path}: no key {k!r} (not written by stage {STAGE}?)")
+    return doc
+
+
+def report_table(json_paths: Sequence[str | os.PathLike]) -> pd.DataFrame:
+    """The frame timing of a crossing's clips as a report-ready table, one row per clip.
+
+    Parameters
+    ----------
+    json_paths : sequence of path
+        The clips' ``<clip>.timing.json`` (stage 15; the report's input ``timing_summary``),
+        in the order of the rows.
+
+    Returns
+    -------
+    DataFrame
+        :data:`REPORT_COLUMNS`: ``clip``; ``time source`` (``timestamps.csv`` or ``pts``);
+        ``declared fps`` (the header's rate, :func:`declared_rate`; NaN when it has none) and
+        ``measured fps`` (eq. 2), frames/s to 4 decimals; ``frames`` (decoded);
+        ``dropped frames`` (missing frames, eq. 3); ``repeated images`` (eq. 10); ``VFR``
+        (``yes`` / ``no``, eq. 7); ``jitter (ms)`` (sigma_j, eq. 7), ``sigma_t (ms)`` (an
+        ordinary frame's timestamp sigma) and ``sigma_t max (ms)`` (the largest, eq. 8), ms
+        to 4 decimals; ``verdict`` (the findings in words, :func:`verdict`).
+
+    Raises
+    ------
+    TimingError
+        A file that is missing or lacks a key (:func:`read_summary`).
+    """
+    rows = []
+    for p in json_paths:
+        d = read_summary(p)
+        fps, _ = declared_rate(d)
+        rows.append([
+            d["clip"], d["time_source"], round(fps, 4) if fps else np.nan,
+            round(d["measured_fps"], 4), int(d["n_frames"]), int(d["n_missing"]),
+            int(d["n_image_duplicates"]), "yes" if d["vfr"] else "no",
+            round(1000 * d["jitter_sd_s"], 4), round(1000 * d["sigma_t_s"], 4),
+            round(1000 * d["sigma_t_max_s"], 4), d["verdict"]])
+    return pd.DataFrame(rows, columns=REPORT_COLUMNS)
+
+
 def main(argv=None) -> int:
     """``python -m lib.timing VIDEO [VIDEO ...] [--pts] [--no-images] [--json F]
     [--frames-dir D]``: print each clip's timing summary; ``--json`` writes the summaries,
@@ -462,10 +774,8 @@ def main(argv=None) -> int:
               f"{1000 * s.timestamp_resolution_s:.4f} ms, sigma_t {1000 * s.sigma_t_s:.3f} ms "
               f"(max {1000 * s.sigma_t_max_s:.3f} ms)")
         if a.frames_dir is not None:
-            from .provenance import write_csv
-
             a.frames_dir.mkdir(parents=True, exist_ok=True)
-            write_csv(a.frames_dir / f"{v.stem}.timing.csv", fr)
+            write_frames(a.frames_dir / f"{v.stem}.timing.csv", fr)
     if a.json is not None:
         from .provenance import write_text
 

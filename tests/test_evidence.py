@@ -87,3 +87,20 @@ def test_no_register_or_no_outputs_is_a_clear_error(data_root, capsys):
     assert evidence.main(["verify", C]) == 2
     assert "no evidence register" in capsys.readouterr().err
     assert evidence.main(["verify", "no/such"]) == 2
+
+
+def test_register_lists_the_frame_timing_outputs(data_root):
+    """Stage 15's two files are registered with their stage and clip, the JSON's code commit
+    taken from its own provenance."""
+    from lib import timing
+
+    _crossing(data_root)
+    ins, outs = stages.files("15-frame-timing", C, "cam1")
+    timing.run_stage(ins, outs, {}, C, "cam1")
+    reg = evidence.build(C)
+    got = {e["path"]: e for e in reg["outputs"] if e["stage"] == "15-frame-timing"}
+    assert set(got) == {"interim/smoke/cam1.timing.json", "interim/smoke/cam1.timing.csv"}
+    assert all(e["clip"] == "cam1" for e in got.values())
+    doc = json.loads(outs["timing_summary"].read_text())
+    assert got["interim/smoke/cam1.timing.json"]["code"] == doc["provenance"]["git"]
+    assert got["interim/smoke/cam1.timing.csv"]["sha256"] == doc["frames_sha256"]

@@ -8,15 +8,17 @@ import os
 import shutil
 import subprocess
 
+import numpy as np
 import pandas as pd
 import pytest
 import yaml
 
 from lib import paths, validation
 
-STAGES = ["05-simulate-scene", "10-calibrate-camera", "20-detect-vehicles.cam1",
-          "30-track-vehicles.cam1", "40-trajectories.cam1", "45-smoothing-sweep",
-          "60-validate-simulation", "70-braking-events", "80-braking-statistics", "90-report"]
+STAGES = ["05-simulate-scene", "10-calibrate-camera", "15-frame-timing.cam1",
+          "20-detect-vehicles.cam1", "30-track-vehicles.cam1", "40-trajectories.cam1",
+          "45-smoothing-sweep", "60-validate-simulation", "70-braking-events",
+          "80-braking-statistics", "90-report"]
 
 
 def _snakemake(data, *args):
@@ -69,6 +71,16 @@ def test_recorded_events_match_the_scene(smoke):
     assert summary["quantities"]["mean_decel_ms2"]["n"] == 2
 
 
+def test_recorded_frame_timing_of_the_clean_clip(smoke):
+    from lib import timing
+
+    doc = timing.read_summary(smoke / "interim" / "smoke" / "cam1.timing.json")
+    assert doc["verdict"].startswith("clean: constant 25 fps, no dropped or repeated frames")
+    assert doc["time_source"] == "timestamps.csv" and doc["n_frames"] == 400
+    sig = timing.frame_sigma(smoke / "interim" / "smoke" / "cam1.timing.csv")
+    assert len(sig) == 400 and np.allclose(sig, doc["sigma_t_s"], rtol=1e-9, atol=0)  # CSV: 10 digits
+
+
 def test_the_dag_reruns_what_changed_and_only_that(smoke):
     r = _snakemake(smoke, "--dry-run")
     assert "Nothing to be done" in r.stdout, _planned(r)
@@ -84,6 +96,11 @@ def test_the_dag_reruns_what_changed_and_only_that(smoke):
         pts.write_bytes(original)
     assert "calibrate_camera" in planned and "trajectories" in planned and "report" in planned
     assert "detect_vehicles" not in planned and "track_vehicles" not in planned
+    assert "frame_timing" not in planned
+    # new frame timing reruns the events (their input `timing`) and what follows, not tracking
+    planned = _planned(_snakemake(smoke, "--dry-run", "--forcerun", "frame_timing"))
+    assert {"frame_timing", "braking_events", "braking_statistics", "report"} <= set(planned)
+    assert "trajectories" not in planned and "detect_vehicles" not in planned
     # a deleted artefact that the report shows is rebuilt, and the report after it
     summary = smoke / "processed" / "smoke" / "summary.json"
     kept = summary.read_bytes()

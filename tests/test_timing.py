@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from lib import params, simulate, timing, video
+from lib import params, paths, simulate, timing, video
 from lib.simulate import SpecError
 from lib.video import VideoError
 
@@ -232,3 +232,168 @@ def test_simulator_timing_defaults_and_limits():
     assert (tt.t_written == tt.t_slot).all() and (tt.t_capture == tt.t_slot).all()
     with pytest.raises(SpecError, match="timestamp_jitter_s"):
         simulate.timing_truth(simulate.validate_spec({"name": "x", "timestamp_jitter_s": 0.05}))
+
+
+# -- stage 15-frame-timing: the two files, their readers, the DAG declaration ----------------
+
+def _stage_files(d, clip="clip"):
+    return {"timing": d / f"{clip}.timing.csv", "timing_summary": d / f"{clip}.timing.json"}
+
+
+def test_stage_writes_the_summary_and_the_frame_table(constructed, tmp_path):
+    import dataclasses
+    import json
+
+    from lib import provenance
+
+    path, slots = constructed
+    outs = _stage_files(tmp_path)
+    s, fr = timing.run_stage({"video": [path]}, outs, {}, "x", "clip")
+    got = pd.read_csv(outs["timing"])
+    assert list(got.columns) == timing.FRAME_COLUMNS and len(got) == len(slots)
+    assert got["frame"].tolist() == list(range(len(slots)))
+    assert np.allclose(got["t"], fr["t"], atol=1e-9, rtol=0)
+    assert np.allclose(got["sigma_t_s"], fr["sigma_t_s"], rtol=1e-9, atol=0)
+    assert got["image_duplicate"].dtype == bool and got.index[got.image_duplicate].tolist() == [5, 17, 18, 30]
+    doc = json.loads(outs["timing_summary"].read_text())
+    fields = {f.name for f in dataclasses.fields(timing.TimingSummary)}
+    assert fields | {"crossing", "clip", "verdict", "frames_file", "frames_sha256",
+                     "provenance"} == set(doc)
+    assert {k: doc[k] for k in fields} == json.loads(provenance.dumps_json(s.to_dict()))
+    assert (doc["crossing"], doc["clip"], doc["frames_file"]) == ("x", "clip", "clip.timing.csv")
+    assert doc["frames_sha256"] == provenance.sha256(outs["timing"])
+    assert doc["provenance"]["stage"] == "15-frame-timing"
+    assert doc["provenance"]["params"]["timing"] == timing.section({})
+    assert list(doc["provenance"]["inputs"].values()) == [provenance.sha256(path)]
+    # the header's nominal 25 fps is right; its average rate (23.44) is lowered by the drops
+    assert doc["verdict"] == ("3 dropped frames in 2 gaps; 4 repeated images (shown after their "
+                              "capture); sigma_t 0.00321 ms, up to 80 ms")
+    assert timing.declared_rate(doc) == (25.0, "guessed_rate")
+    assert not list(tmp_path.glob(".*.tmp"))                  # written atomically
+
+
+def test_stage_times_are_the_detection_stage_times(sim, tmp_path):
+    """With ``<clip>.timestamps.csv`` declared, the frame times are lib.video's (the ones every
+    detection gets); a timestamps file lib.video would not read is refused."""
+    vid, ts = sim / "videos" / "cam1.mp4", sim / "videos" / "cam1.timestamps.csv"
+    outs = _stage_files(tmp_path, "cam1")
+    s, _ = timing.run_stage({"video": [vid, ts]}, outs, None, "t-timing", "cam1")
+    got = pd.read_csv(outs["timing"])
+    assert s.time_source == "timestamps.csv"
+    assert np.allclose(got["t"], video.frame_times(vid), atol=1e-9, rtol=0)
+    other = tmp_path / "elsewhere.timestamps.csv"
+    other.write_bytes(ts.read_bytes())
+    with pytest.raises(VideoError, match="elsewhere.timestamps.csv: declared as the frame times"):
+        timing.run_stage({"video": [vid, other]}, _stage_files(tmp_path / "x", "cam1"))
+    assert not (tmp_path / "x").exists()
+
+
+def test_stage_declaration_and_the_events_input(data_root):
+    from lib import stages
+
+    P = params.validate({"crossing": "x", "clips": ["north", "south"]})
+    ins, outs = stages.files("15-frame-timing", "x", "south", P)
+    assert ins == {"video": [paths.video_file("x", "south")]}       # no timestamps file here
+    assert outs == {"timing_summary": paths.timing_summary_file("x", "south"),
+                    "timing": paths.timing_file("x", "south")}
+    assert outs["timing"] == data_root / "interim" / "x" / "south.timing.csv"
+    assert outs["timing_summary"] == data_root / "interim" / "x" / "south.timing.json"
+    ts = paths.timestamps_file("x", "south")
+    ts.parent.mkdir(parents=True)
+    ts.write_text("frame,t\n")
+    assert stages.inputs("15-frame-timing", "x", "south", P)["video"][1] == ts
+    ev = stages.inputs("70-braking-events", "x", None, P)
+    assert ev["timing"] == [paths.timing_file("x", "north"), paths.timing_file("x", "south")]
+    assert ev["kinematics"] == [paths.kinematics_file("x", c) for c in ("north", "south")]
+    rep = stages.inputs("90-report", "x", None, P)
+    assert rep["timing_summary"] == [paths.timing_summary_file("x", c) for c in ("north", "south")]
+    got = stages.parameters("15-frame-timing", "x", "south", P)
+    assert set(got) == {"crossing", "clip", "timing", "inputs", "outputs"}
+    assert got["timing"] == timing.section({})
+
+
+def test_frame_sigma_reads_the_table(constructed, tmp_path):
+    path, _ = constructed
+    outs = _stage_files(tmp_path)
+    _, fr = timing.run_stage({"video": path}, outs)
+    sig = timing.frame_sigma(outs["timing"])
+    assert sig.name == "sigma_t_s" and sig.index.name == "frame"
+    assert sig.index.dtype == np.int64 and sig.dtype == np.float64
+    assert sig.index.tolist() == fr["frame"].tolist()
+    assert np.allclose(sig.to_numpy(), fr["sigma_t_s"].to_numpy(), rtol=1e-9, atol=0)
+    assert sig[18] == pytest.approx(math.hypot(sig[4], 2 * T), rel=1e-9)
+    # only frame and sigma_t_s are needed; rows in any order
+    small = tmp_path / "small.csv"
+    small.write_text("sigma_t_s,frame\n0.002,3\n0.001,1\n")
+    assert timing.frame_sigma(small).to_dict() == {1: 0.001, 3: 0.002}
+
+
+@pytest.mark.parametrize("text, match", [
+    (None, "nope.timing.csv: frame-timing table not found"),
+    ("", "bad.timing.csv: not a frame-timing table"),
+    ("frame,t\n0,0.0\n", "bad.timing.csv: no column 'sigma_t_s'"),
+    ("t,sigma_t_s\n0.0,0.001\n", "bad.timing.csv: no column 'frame'"),
+    ("frame,sigma_t_s\n", "bad.timing.csv: frame-timing table has no rows"),
+    ("frame,sigma_t_s\n0,0.001\n1.5,0.001\n", r"bad.timing.csv: column 'frame', line 3: '1.5' is not a frame number"),
+    ("frame,sigma_t_s\n0,0.001\n0,0.001\n", r"column 'frame', line 3: .* repeats"),
+    ("frame,sigma_t_s\n0,0.001\n1,x\n", r"column 'sigma_t_s', line 3: 'x' is not a timestamp sigma"),
+    ("frame,sigma_t_s\n0,-0.001\n", r"column 'sigma_t_s', line 2: '-0.001'"),
+])
+def test_frame_sigma_bad_file_names_file_and_column(tmp_path, text, match):
+    p = tmp_path / ("nope.timing.csv" if text is None else "bad.timing.csv")
+    if text is not None:
+        p.write_text(text)
+    with pytest.raises(timing.TimingError, match=match):
+        timing.frame_sigma(p)
+
+
+def test_report_table_one_row_per_clip(constructed, tmp_path):
+    import json
+
+    path, _ = constructed
+    rng = np.random.default_rng(3)
+    clean = video.write_video(tmp_path / "clean.mp4", _frames(40, rng),
+                              [k * 1001 / 30000 for k in range(40)], time_base=Fraction(1, 30000))
+    jit = video.write_video(tmp_path / "jit.mp4", _frames(60, rng),
+                            np.arange(60) * T + np.r_[0.0, rng.normal(0, 0.002, 59)])
+    files = []
+    for clip, v in (("cam2", clean), ("cam1", path), ("cam3", jit)):
+        outs = _stage_files(tmp_path, clip)
+        timing.run_stage({"video": v}, outs, {}, "x", clip)
+        files.append(outs["timing_summary"])
+    tab = timing.report_table(files)
+    assert list(tab.columns) == timing.REPORT_COLUMNS
+    assert tab["clip"].tolist() == ["cam2", "cam1", "cam3"]            # the order given
+    r = tab.set_index("clip")
+    assert r.loc["cam2", "measured fps"] == pytest.approx(29.97, abs=1e-4)
+    assert r.loc["cam2", "verdict"] == ("clean: constant 29.97 fps, no dropped or repeated "
+                                        "frames; sigma_t 0.00962 ms")
+    assert r.loc["cam1", ["frames", "dropped frames", "repeated images"]].tolist() == [45, 3, 4]
+    assert r.loc["cam1", "declared fps"] == 25.0
+    assert r.loc["cam1", "sigma_t max (ms)"] == pytest.approx(80.0, abs=1e-3)
+    assert r["VFR"].tolist() == ["no", "no", "yes"]
+    assert 1.0 < r.loc["cam3", "jitter (ms)"] == r.loc["cam3", "sigma_t (ms)"] < 3.0
+    assert "variable frame rate (timestamp jitter" in r.loc["cam3", "verdict"]
+    assert (r["time source"] == "pts").all()
+    doc = json.loads(files[0].read_text())
+    del doc["verdict"]
+    files[0].write_text(json.dumps(doc))
+    with pytest.raises(timing.TimingError, match="cam2.timing.json: no key 'verdict'"):
+        timing.report_table(files)
+    with pytest.raises(timing.TimingError, match="none.timing.json: frame-timing summary not found"):
+        timing.report_table([tmp_path / "none.timing.json"])
+
+
+def test_verdict_rate_tolerance_is_the_schema_default():
+    # a header stating 24 fps for a clip stamped at 24.04 fps (as the real residential-street.mp4)
+    s = {"n_missing": 0, "n_drop_gaps": 0, "n_image_duplicates": 0, "n_pts_duplicates": 0,
+         "vfr": False, "jitter_sd_s": 0.0, "declared_guessed_fps": None, "declared_base_fps": 24.0,
+         "declared_average_fps": 24.013, "measured_fps": 24.0397, "nominal_interval_s": 1 / 24.0397,
+         "n_static": 0, "sigma_t_s": 1e-5, "sigma_t_max_s": 1e-5}
+    assert timing.declared_rate(s) == (24.0, "base_rate")
+    assert abs(24.0 / 24.0397 - 1) > params.defaults("timing")["rate_tolerance"]
+    assert "declared 24 fps is 0.17 % below the measured 24.04 fps" in timing.verdict(s)
+    assert timing.verdict(s, {"rate_tolerance": 0.002}) == (
+        "clean: constant 24.04 fps, no dropped or repeated frames; sigma_t 0.01 ms")
+    assert timing.declared_rate({**s, "declared_base_fps": None}) == (24.013, "average_rate")
+    assert timing.declared_rate({"declared_average_fps": None}) == (None, None)
