@@ -7,15 +7,18 @@ this script
 1. builds the scene's params (:func:`lib.simulate.sweep.scene_params`) into ``OUT/params/``,
 2. renders it with ``lib.simulate`` into ``OUT/data`` (``$WORKBENCH_DATA``; reused when present),
 3. runs the pipeline's own stage functions with the schema defaults: calibration from the noisy
-   clicked points, detection (``mog2``), tracking (``deepsort``), trajectories, braking events
-   (measurement region: the control-point hull, as for a new crossing),
+   clicked points, detection (``mog2``), tracking (``deepsort``), trajectories, frame timing,
+   braking events with their 95 % intervals (measurement region: the control-point hull, as
+   for a new crossing),
 4. matches the events to the scene's exact stops (``lib.validation.scene_stops`` /
    ``match_stops``: onset and standstill from the simulator's motion pieces, not the frames),
 
 and prints per scene: stops, observable stops (in view in every frame from 1.5 s before the
 onset to the standstill), found, false events, signed mean error and RMSE of
 ``mean_decel_ms2`` (all found stops, and only those whose car is at least ``--min-px`` tall at
-the stop), median onset and stop time errors, plus the pooled figures. ``--json F`` writes
+the stop), median onset and stop time errors, plus the pooled figures and how often the
+events' 95 % intervals of ``mean_decel_ms2`` and ``v0_ms`` hold the truth
+(:func:`lib.validation.interval_coverage`). ``--json F`` writes
 everything, including one row per stop.
 
 Usage::
@@ -71,8 +74,8 @@ def write_params(table: dict, out: Path) -> dict[str, Path]:
 def run_scene(params_file: str, data_root: str, reuse: str, render_only: bool,
               min_px: float, set_params: dict | None = None) -> dict:
     os.environ["WORKBENCH_DATA"] = data_root
-    from lib import calibration, detection, events, params as lp, paths, tracking, trajectory
-    from lib import validation
+    from lib import calibration, detection, events, params as lp, paths, stages, tracking
+    from lib import timing as frame_timing, trajectory, validation
     from lib.simulate import simulate
 
     t0 = time.perf_counter()
@@ -103,6 +106,8 @@ def run_scene(params_file: str, data_root: str, reuse: str, render_only: bool,
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         trajectory.run_clip(name, clip, P)
+        ins, outs = stages.files("15-frame-timing", name, clip, P)
+        frame_timing.run_stage(ins, outs, P["timing"], name, clip)
         ev, rj, info = events.detect_crossing(name, P)
     timing["events_s"] = time.perf_counter() - t1
     scene = yaml.safe_load(paths.scene_file(name).read_text())

@@ -101,12 +101,17 @@ def scene_events(name: str, P: dict, kin: pd.DataFrame, truth: pd.DataFrame) -> 
 
     from lib import events, paths, validation
 
+    from lib import stages, timing as frame_timing
+
+    clip = P["clips"][0]
     region, _ = events.resolve_region(P["events"], paths.calibration_file(name))
     noise = events.noise_model(paths.calibration_file(name), P)
+    ins, outs = stages.files("15-frame-timing", name, clip, P)
+    frame_timing.run_stage(ins, outs, P["timing"], name, clip)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        ev, rj = events.detect_events(kin, P["events"], region, clip=P["clips"][0],
-                                      noise=noise)
+        ev, rj = events.detect_events(kin, P["events"], region, clip=clip, noise=noise,
+                                      timing=frame_timing.frame_sigma(outs["timing"]))
     scene = yaml.safe_load(paths.scene_file(name).read_text())
     m = validation.match_stops(ev, validation.scene_stops(scene, truth))
     return {"summary": validation.stop_summary(m), "intervals": validation.interval_coverage(m),
