@@ -160,13 +160,22 @@ def _truth_inputs(c: str, clip: str | None, P: Mapping) -> Files:
 
 
 def _report_inputs(c: str, clip: str | None, P: Mapping) -> Files:
+    """The report's files: every artefact it shows, and per clip (lists in the order of the
+    clips) the tracks, kinematics and video of which the per-event table draws each event's
+    thumbnail (``video``; ``timestamps`` where :func:`raw_files` declares them)."""
+    raw = raw_files(c, P)
     out: Files = {
         "calibration": paths.calibration_file(c),
         "tracks": _per_clip("tracks", c, P),
+        "kinematics": _per_clip("kinematics", c, P),
+        "video": [raw[f"video:{k}"] for k in P["clips"]],
         "events": paths.processed_file(c, "events.csv"),
         "summary": paths.processed_file(c, "summary.json"),
         "stages": [paths.stage_notebook(c, "10-calibrate-camera")],
     }
+    ts = [raw[f"timestamps:{k}"] for k in P["clips"] if f"timestamps:{k}" in raw]
+    if ts:
+        out["timestamps"] = ts
     if synthetic(P):
         out["simulate"] = paths.stage_notebook(c, "05-simulate-scene")
     if has_truth(c, P):

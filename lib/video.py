@@ -29,7 +29,7 @@ import numpy as np
 
 __all__ = [
     "VideoError", "VideoInfo", "Frame", "timestamps_path", "read_timestamps_file", "probe",
-    "frame_times", "iter_frames", "grab", "write_video", "median_frame_interval",
+    "frame_times", "iter_frames", "grab", "frames_at", "write_video", "median_frame_interval",
 ]
 
 
@@ -346,6 +346,93 @@ def grab(video: str | os.PathLike, t: float, timestamps: bool | str | os.PathLik
     finally:
         container.close()
     raise VideoError(f"{path}: frame at t={t} s could not be decoded (truncated video?)")
+
+
+def frames_at(video: str | os.PathLike, indices: Iterable[int],
+              timestamps: bool | str | os.PathLike = True, width: int | None = None,
+              max_skip: int = 64) -> Iterator[Frame]:
+    """Decode only the frames of the given indices (e.g. one per braking event), in index
+    order, each with its true time.
+
+    The packets are demuxed once; for each wanted frame the decoder seeks to the keyframe
+    before it and decodes forward, or, when the frame is at most ``max_skip`` frames after
+    the last one decoded, simply decodes on. A few frames of a long clip cost a few seeks
+    instead of a full decode.
+
+    Parameters
+    ----------
+    video : path
+        Video file.
+    indices : iterable of int
+        0-based decoded-frame indices (presentation order, the ``frame`` column of the
+        detections, tracks and kinematics tables); duplicates are decoded once.
+    timestamps : bool or path
+        As :func:`iter_frames`.
+    width : int, optional
+        Output width in px (aspect kept; ``None``: full size).
+    max_skip : int
+        Largest forward step, in frames, decoded through instead of seeking.
+
+    Yields
+    ------
+    Frame
+        ``(index, t, image)`` for every distinct index, in increasing order.
+
+    Raises
+    ------
+    VideoError
+        Unreadable video, or an index outside ``0 .. n_frames - 1``.
+    """
+    path = Path(video)
+    want = sorted({int(i) for i in indices})
+    if not want:
+        return
+    pts, tb = _packet_pts(path)
+    if len(pts) == 0:
+        raise VideoError(f"{path}: video has zero frames")
+    ts_file = _ts_file(path, timestamps)
+    if ts_file is not None:
+        times = read_timestamps_file(ts_file)
+        if len(times) != len(pts):
+            raise VideoError(f"{ts_file}: has {len(times)} rows but the video {path.name} has "
+                             f"{len(pts)} frames; the timestamps file must list every frame")
+    else:
+        times = (pts - pts[0]).astype(np.float64) * float(tb)
+    bad = [k for k in want if k < 0 or k >= len(pts)]
+    if bad:
+        raise VideoError(f"{path}: frame index {bad[0]} outside 0 .. {len(pts) - 1}")
+    index_of = {int(p): i for i, p in enumerate(pts)}
+    container = _open(path)
+    try:
+        stream = container.streams.video[0]
+        cc = stream.codec_context
+        ow, oh = _scaled_size(int(cc.width), int(cc.height), width)
+        scale = (ow, oh) != (int(cc.width), int(cc.height))
+        decoder, last = None, None
+        for k in want:
+            target = int(pts[k])
+            try:
+                if decoder is None or last is None or k <= last or k - last > max_skip:
+                    container.seek(target, stream=stream, backward=True, any_frame=False)
+                    decoder = container.decode(stream)
+                got = None
+                for frame in decoder:
+                    if frame.pts is None:
+                        continue
+                    last = index_of.get(int(frame.pts), last)
+                    if frame.pts >= target:
+                        got = (frame.to_ndarray(width=ow, height=oh, format="bgr24") if scale
+                               else frame.to_ndarray(format="bgr24"))
+                        break
+            except VideoError:
+                raise
+            except Exception as exc:  # av.error.InvalidDataError etc.
+                raise VideoError(f"{path}: cannot decode frame {k}: {exc}") from exc
+            if got is None:
+                raise VideoError(f"{path}: frame {k} could not be decoded (truncated video?)")
+            yield Frame(k, float(times[k]), got)
+    finally:
+        container.close()
 
 
 def write_video(path: str | os.PathLike, frames: Iterable[np.ndarray], times: Iterable[float],

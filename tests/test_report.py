@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
+import pytest
 
 from lib import paths, provenance
 from lib import report as R
@@ -103,3 +104,117 @@ def test_heading_banner_date_and_readable_numbers():
     assert out["share above [%]"].tolist() == ["12.3", "–"]
     assert out["t test p (mean = thr)"].tolist() == ["< 0.001", "0.041"]
     assert out["Wilcoxon p"].tolist() == ["–", "0.500"] and out["n"].tolist() == ["3", "4"]
+
+
+def test_table_html_shows_every_row_formatted_and_no_nan():
+    df = pd.DataFrame({"name": [f"r{i}" for i in range(120)], "x [m]": np.linspace(0, 1, 120),
+                       "n": np.arange(120)})
+    df.loc[3, "x [m]"] = np.nan
+    out = R.table_html(df, 2, formats={"x [m]": 3})
+    assert out.count("<tr>") == 121 and "r119" in out and "…" not in out and "..." not in out
+    assert "nan" not in out.lower() and R.DASH in out and ">0.008<" in out
+    assert '<td class="num">7</td>' in out
+
+
+def test_section_3_documents_become_tables():
+    """validation.json, gnss_alignment.json and smoothing.recommended.yaml as tables with
+    units, one sentence each; nothing printed as JSON or a dict repr, no 'nan'."""
+    m = {"s": {"rmse": 0.031, "nrmse": 0.0004, "range": 70.0}, "v": {"rmse": 0.02, "nrmse": 0.001},
+         "a": {"rmse": 0.05, "nrmse": None}, "pos": {"rmse": 0.04}, "n_samples": 900}
+    doc = {"crossing": "x", "study_case": {"yaw_deg": 60, "profile": "braking 4 m/s²"},
+           "study": {"s": {"rmse": 0.5, "nrmse": 0.01}, "v": {"rmse": 0.4, "nrmse": 0.02},
+                     "a": {"rmse": 0.01, "nrmse": 0.03}},
+           "ref_point": "footprint", "smoother": "rts", "smoother_params": {"q": 0.5, "r": 1},
+           "evaluation": {"settle_s": 1.0, "note": "from settle_s after first detection"},
+           "clips": {"cam1": {"metrics": m,
+                              "ref_points": {"footprint": {"metrics": m}, "center": {"metrics": m}},
+                              "braking": [{"vehicle_id": "v01", "track_id": 3, "onset_t_true": 4.0,
+                                           "mean_decel_est_ms2": 2.9, "mean_decel_true_ms2": 3.0,
+                                           "onset_lag_xcorr_s": 0.02, "phase_covered": True}]}},
+           "provenance": {"stage": "60"}}
+    tabs = R.validation_tables(doc)
+    assert len(tabs) == 4 and all(s.strip() for s, _ in tabs)
+    err = tabs[1][1].set_index("quantity")
+    assert err.loc["speed v", "unit"] == "m/s" and err.loc["speed v", "NRMSE [%]"] == 0.1
+    assert err.loc["acceleration a", "better than the study"] == "no"
+    assert tabs[3][1]["error [m/s²]"].iloc[0] == pytest.approx(-0.1)
+    html = "".join(R.table_html(t, css=False) for _, t in tabs)
+    assert "nan" not in html.lower() and "{" not in html and "q = 0.5, r = 1" in html
+    gdoc = {"drives": [{"gnss_file": "v01.nmea", "clip": "cam1", "status": "ok", "track_id": 4,
+                        "clock_offset": {"offset_s": 2.371, "sigma_s": 0.004},
+                        "metrics": {"position": {"rmse": 0.2}, "speed": {"rmse": 0.05, "nrmse": 0.004,
+                                                                         "bias": 0.01, "lag_s": 0.0}}},
+                       {"gnss_file": "v02.nmea", "clip": "cam1", "status": "no_match",
+                        "message": "no track within 3 m"}]}
+    g = R.gnss_tables(gdoc)
+    assert len(g) == 2 and list(g[0][1]["status"]) == ["ok", "no_match"]
+    assert set(g[1][1]["quantity"]) == {"position", "speed"}
+    assert R.gnss_tables({"drives": [], "note": "no GNSS log"}) == []
+    rec = {"per_smoother": {"savgol": {"params": {"window_s": 0.8, "order": 2}, "score": 2.0,
+                                       "s_rmse": 0.1, "v_rmse": None},
+                            "rts": {"params": {"q": 0.5}, "score": 1.0, "s_rmse": 0.05}},
+           "trajectory": {"smoother": "rts", "rts": {"q": 0.5}}, "score_weights": {"v": 1.0}}
+    s = R.smoothing_tables(rec)
+    assert s[0][1]["smoother"].tolist() == ["rts (recommended)", "savgol"]
+    assert s[1][1].set_index("params key").loc["trajectory.rts", "value"] == "q = 0.5"
+    assert "nan" not in R.table_html(s[0][1]).lower()
+
+
+def test_calibration_summary_has_units_and_the_leave_one_out_error(data_root):
+    cal = {"method": "ml", "rms_m": 0.028, "rms_px": 0.42, "loo_rms_m": 0.045,
+           "world_frame": {"kind": "enu"}, "image_size": [1280, 720],
+           "methods": {"ml": {"H": [[1, 0, 0]], "rms_m": 0.028, "loo_rms_m": 0.045},
+                       "dlt": {"rms_m": 0.027, "loo_rms_m": 0.044}},
+           "residuals": [{"point_id": "P01", "u": 67.9, "v": 115.2, "x": -52.0, "y": 5.0,
+                          "err_m": 0.023, "err_px": 0.17}],
+           "loo": [{"point_id": "P01", "err_m": 0.046}]}
+    f = paths.calibration_file("x")
+    provenance.write_json(f, cal)
+    c = R.calibration_summary(f)
+    assert c["methods"]["method"].tolist() == ["ml (selected)", "dlt"]
+    assert "leave-one-out RMS [m]" in c["methods"].columns and "H" not in c["methods"].columns
+    assert c["residuals"].loc[0, "leave-one-out error [m]"] == 0.046
+    assert list(c["residuals"].columns[:3]) == ["point", "u [px]", "v [px]"]
+
+
+def test_gnss_tables_of_a_real_alignment(tmp_path):
+    """The GNSS tables read the keys lib.gnss writes (a simulated drive with a 2.37 s clock
+    offset): the offset found, and every quantity's errors with its unit."""
+    from lib import gnss
+    from tests.test_gnss import FRAME, T0, _params, scene
+
+    kin, text = scene()
+    p = tmp_path / "car0.nmea"
+    p.write_text(text)
+    d = gnss.align_drive(p, kin, FRAME, _params(), clip="cam1",
+                         t_ref_utc=gnss.parse_utc(gnss.utc_iso(T0)))
+    tabs = R.gnss_tables({"drives": [gnss.jsonable(d)]})
+    drives, errors = tabs[0][1], tabs[1][1]
+    assert drives.loc[0, "status"] == "ok" and drives.loc[0, "track"] == 100
+    assert abs(drives.loc[0, "clock offset [s]"] - 2.37) < 0.02
+    assert errors["quantity"].tolist() == ["position", "distance", "speed", "acceleration"]
+    assert errors.set_index("quantity").loc["speed", "unit"] == "m/s"
+    assert "nan" not in R.table_html(errors, css=False).lower()
+
+
+def test_report_declares_what_the_event_thumbnails_read():
+    """Stage 90 reads every clip's video (and frame times), tracks and kinematics for the
+    event thumbnails, so Snakemake reruns the report when one changes."""
+    from lib import params, stages
+
+    P = params.load(paths.params_file("demo"))
+    ins = stages.inputs("90-report", "demo", None, P)
+    assert ins["video"] == [paths.video_file("demo", c) for c in P["clips"]]
+    assert ins["timestamps"] == [paths.timestamps_file("demo", c) for c in P["clips"]]
+    assert ins["tracks"] == [paths.tracks_file("demo", c) for c in P["clips"]]
+    assert ins["kinematics"] == [paths.kinematics_file("demo", c) for c in P["clips"]]
+
+
+def test_integer_rows_and_wrapped_columns():
+    t = pd.DataFrame({"quantity": ["number of stops n", "mean"], "study": [30.0, -2.89]})
+    out = R.readable(R.integer_rows(t, t["quantity"].str.startswith("number")), 3)
+    assert out["study"].tolist() == ["30", "-2.890"]
+    v = pd.DataFrame({"package": list("abcdefg"), "version": ["1"] * 7})
+    w = R.wrap_columns(v, 3)
+    assert w.shape == (3, 6) and w.iloc[0].tolist() == ["a", "1", "d", "1", "g", "1"]
+    assert w.iloc[2].tolist()[-2:] == ["", ""]

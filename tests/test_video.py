@@ -80,6 +80,24 @@ def test_grab_nearest_frame(dropped_clip):
     assert small.image.shape == (90, 160, 3)
 
 
+def test_frames_at_decodes_only_the_wanted_frames(dropped_clip):
+    """Frames by index, in index order (seeking back, decoding on, duplicates once), equal to
+    the frames of a full decode; an index beyond the clip is an error naming it."""
+    p, _ = dropped_clip
+    t_true = _true_times(p)
+    want = [60, 3, 41, 40, 3, len(t_true) - 1]
+    got = list(video.frames_at(p, want))
+    assert [f.index for f in got] == sorted(set(want))
+    full = {fr.index: fr.image for fr in video.iter_frames(p) if fr.index in set(want)}
+    for f in got:
+        assert f.t == pytest.approx(t_true[f.index])
+        np.testing.assert_array_equal(f.image, full[f.index])
+    assert [f.image.shape for f in video.frames_at(p, [5], width=160)] == [(90, 160, 3)]
+    assert list(video.frames_at(p, [])) == []
+    with pytest.raises(video.VideoError, match="outside"):
+        list(video.frames_at(p, [len(t_true)]))
+
+
 def test_missing_file():
     with pytest.raises(video.VideoError, match=r"nope\.mp4.*not found"):
         list(video.iter_frames("/nonexistent/nope.mp4"))
