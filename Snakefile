@@ -93,16 +93,24 @@ def final_targets(c):
     """The report and every artefact it shows, all requested: Snakemake does not rebuild a
     missing intermediate file when what is built from it is up to date, so a deleted
     ``summary.json`` is rebuilt (and the report after it) only because it is a target."""
+    return [rel(stages.outputs("90-report", c)["report"]), *registered(c),
+            rel(evidence.register_file(c))]
+
+
+def registered(c):
+    """Every artefact the report shows but the evidence register (made before the report,
+    from these files)."""
     shown = stages.inputs("90-report", c, None, PARAMS[c])
     shown.pop("notebook")
+    shown.pop("evidence", None)
     files = [p for v in shown.values() for p in (v if isinstance(v, list) else [v])]
-    return [rel(p) for p in [stages.outputs("90-report", c)["report"], *files]]
+    return [rel(p) for p in files]
 
 
 rule all:
     input:
         lambda w: [f for c in CROSSINGS for f in final_targets(c)],
-        [rel(evidence.register_file(c)) for c in CROSSINGS],
+        [rel(evidence.seal_file(c)) for c in CROSSINGS],
 
 
 # ---- 05 simulate: only for synthetic crossings whose raw folder does not exist yet -------
@@ -308,13 +316,26 @@ rule report:
         stage_cmd("90-report", extra="--no-input --html {output.report:q}")
 
 
-# ---- evidence register: every raw input and output by SHA-256 (make verify checks it) ------
+# ---- evidence register: every raw input and output by SHA-256, before the report (which
+# states its hash); the seal after it (make verify checks both) -----------------------------
 rule evidence:
     input:
-        lambda w: final_targets(w.c),
+        lambda w: registered(w.c),
     output:
         rel(evidence.register_file(C)),
     log:
         rel(paths.log_file(C, "99-evidence")),
     shell:
         (f"{PY} -m lib.evidence build {{wildcards.c:q}} > {{log:q}} 2>&1" + ON_FAILURE)
+
+
+rule evidence_seal:
+    input:
+        lambda w: [rel(p) for p in stages.outputs("90-report", w.c).values()],
+        rel(evidence.register_file(C)),
+    output:
+        rel(evidence.seal_file(C)),
+    log:
+        rel(paths.log_file(C, "99-evidence-seal")),
+    shell:
+        (f"{PY} -m lib.evidence seal {{wildcards.c:q}} > {{log:q}} 2>&1" + ON_FAILURE)

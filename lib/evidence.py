@@ -1,8 +1,8 @@
 """Evidence register of a crossing: every raw input and every output, by content hash, and a
 check that nothing has changed since.
 
-The register (``data/processed/<c>/evidence.json``, written by the DAG's last rule after the
-report, or by ``python -m lib.evidence build <c>``) holds
+The register (``data/processed/<c>/evidence.json``, written by the DAG after every stage but
+the report, or by ``python -m lib.evidence build <c>``) holds
 
 * ``params``: the params file ``params/<c>.yaml`` (path, SHA-256, size);
 * ``raw``: every file under ``data/raw/<c>`` (path relative to the data folder, SHA-256,
@@ -16,10 +16,17 @@ report, or by ``python -m lib.evidence build <c>``) holds
   at registration);
 * ``code`` (commit and dirty flag at registration) and ``created_utc``.
 
+The report is made after the register and states the register's SHA-256 on its first screen
+(:func:`register_line`), so a reader knows which evidence it was computed from; the DAG's last
+rule then writes the seal ``data/processed/<c>/evidence.seal.json`` (:func:`seal`): the
+register's SHA-256 and the report's files (``report.html``, its notebook) by SHA-256 and size.
+
 ``make verify CROSSING=<c>`` (``python -m lib.evidence verify <c>``) reruns nothing: it hashes
 the params file and every registered file again and exits 0 when each is byte-identical to
-its entry, or 1 naming the first file that differs, is missing or has changed size. A file is
-identified by its SHA-256 (FIPS 180-4), so one changed byte anywhere is found.
+its entry, or 1 naming the first file that differs, is missing or has changed size; where a
+seal exists it also checks that the register is the one sealed, that the report's files are
+the sealed ones and that the report names the register's hash. A file is identified by its
+SHA-256 (FIPS 180-4), so one changed byte anywhere is found.
 """
 from __future__ import annotations
 
@@ -34,11 +41,16 @@ from typing import Any, Mapping
 from . import params as _params
 from . import paths, provenance, stages
 
-__all__ = ["REGISTER_NAME", "VIDEO_SUFFIXES", "EvidenceError", "register_file", "build",
-           "write", "verify", "main"]
+__all__ = ["REGISTER_NAME", "SEAL_NAME", "REPORT_STAGE", "VIDEO_SUFFIXES", "EvidenceError",
+           "register_file", "seal_file", "build", "write", "register_line", "seal", "verify",
+           "main"]
 
 #: File name of the register in ``data/processed/<c>/``.
 REGISTER_NAME = "evidence.json"
+#: File name of the seal (register hash + the report's files) in ``data/processed/<c>/``.
+SEAL_NAME = "evidence.seal.json"
+#: The stage made after the register (its outputs are sealed, not registered).
+REPORT_STAGE = "90-report"
 #: Raw files whose media facts are recorded.
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".mov", ".m4v", ".ts", ".webm")
 
@@ -50,6 +62,11 @@ class EvidenceError(RuntimeError):
 def register_file(c: str) -> Path:
     """``data/processed/<c>/evidence.json``."""
     return paths.processed_file(c, REGISTER_NAME)
+
+
+def seal_file(c: str) -> Path:
+    """``data/processed/<c>/evidence.seal.json``."""
+    return paths.processed_file(c, SEAL_NAME)
 
 
 def _rel(p: Path) -> str:
@@ -98,9 +115,12 @@ def _artefact_code(p: Path) -> dict[str, Any] | None:
 
 
 def _stage_outputs(c: str, P: Mapping) -> list[tuple[str, str | None, Path]]:
-    """``(stage, clip, path)`` of every output file the crossing's stages declare."""
+    """``(stage, clip, path)`` of every output file the crossing's stages declare, but the
+    report's (made after the register; :func:`seal`)."""
     out = []
     for name, st in stages.STAGES.items():
+        if name == REPORT_STAGE:
+            continue
         for clip in (P["clips"] if st.per_clip else [None]):
             for v in stages.outputs(name, c, clip).values():
                 for p in (v if isinstance(v, (list, tuple)) else [v]):
@@ -151,6 +171,67 @@ def write(c: str) -> Path:
     return provenance.write_json(register_file(c), build(c))
 
 
+def register_line(c: str, path: str | Path | None = None) -> str:
+    """One line for the report's first screen naming the evidence register it was made
+    from (``path``, default :func:`register_file`): its path, SHA-256 and number of files (a
+    sentence saying it is absent otherwise)."""
+    rf = Path(path) if path is not None else register_file(c)
+    if not rf.is_file():
+        return (f"No evidence register ({_rel(rf)} is absent): the files behind this report "
+                "are not registered.")
+    reg = json.loads(rf.read_text())
+    n = len(reg.get("raw", [])) + len(reg.get("outputs", []))
+    return (f"Evidence register `{_rel(rf)}`, SHA-256 `{provenance.sha256(rf)}`: the params file "
+            f"and {n} files (every raw input and stage output) this report was computed from; "
+            f"`make verify CROSSING={c}` checks them and this report.")
+
+
+def seal(c: str) -> Path:
+    """Write the seal of ``c`` (see the module docstring): the register's SHA-256 and the
+    report stage's output files (SHA-256, size), after the report was made from them."""
+    rf = register_file(c)
+    if not rf.is_file():
+        raise EvidenceError(f"{rf}: no evidence register for crossing {c!r}; run `python -m "
+                            f"lib.evidence build {c}` before the report")
+    files = [_entry(Path(p)) for v in stages.outputs(REPORT_STAGE, c).values()
+             for p in (v if isinstance(v, (list, tuple)) else [v]) if Path(p).is_file()]
+    return provenance.write_json(seal_file(c), {
+        "crossing": c, "register": {"path": _rel(rf), "sha256": provenance.sha256(rf)},
+        "report": files,
+        "created_utc": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")})
+
+
+def _seal_problems(c: str) -> list[str]:
+    """What the seal finds wrong (empty without a seal): another register, changed report
+    files, a report that does not name the register."""
+    sf = seal_file(c)
+    if not sf.is_file():
+        return []
+    try:
+        doc = json.loads(sf.read_text())
+        reg, files = doc["register"], doc["report"]
+    except (ValueError, KeyError, TypeError) as exc:
+        return [f"{sf}: not an evidence seal ({exc}); rerun the report"]
+    out = []
+    rf = register_file(c)
+    h = provenance.sha256(rf)
+    if h != reg["sha256"]:
+        out.append(f"{rf}: register differs from the one sealed with the report (sha256 "
+                   f"{reg['sha256'][:12]} -> {h[:12]})")
+    for e in files:
+        p = _resolve(e["path"])
+        if not p.is_file():
+            out.append(f"{p}: report file missing (sealed sha256 {e['sha256'][:12]})")
+        elif p.stat().st_size != e["size"]:
+            out.append(f"{p}: report file changed size ({e['size']} -> {p.stat().st_size} bytes)")
+        elif provenance.sha256(p) != e["sha256"]:
+            out.append(f"{p}: report file differs from the seal")
+        elif p.suffix == ".html" and reg["sha256"] not in p.read_text(errors="replace"):
+            out.append(f"{p}: the report does not name the register's SHA-256 "
+                       f"{reg['sha256'][:12]}")
+    return out
+
+
 def _resolve(entry_path: str) -> Path:
     p = Path(entry_path)
     return p if p.is_absolute() else paths.data_dir() / p
@@ -190,19 +271,22 @@ def verify(c: str) -> list[str]:
             if h != e["sha256"]:
                 problems.append(f"{p}: {kind} file differs from the register (sha256 "
                                 f"{e['sha256'][:12]} -> {h[:12]})")
-    return problems
+    return problems + _seal_problems(c)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m lib.evidence",
                                  description="Build or verify a crossing's evidence register.")
-    ap.add_argument("action", choices=["build", "verify"])
+    ap.add_argument("action", choices=["build", "seal", "verify"])
     ap.add_argument("crossing")
     a = ap.parse_args(argv)
     try:
         paths.check_name(a.crossing)
         if a.action == "build":
             print(write(a.crossing))
+            return 0
+        if a.action == "seal":
+            print(seal(a.crossing))
             return 0
         problems = verify(a.crossing)
     except (EvidenceError, paths.InvalidName) as exc:
@@ -217,8 +301,10 @@ def main(argv=None) -> int:
         return 1
     rf = register_file(a.crossing)
     reg = json.loads(rf.read_text())
+    sealed = seal_file(a.crossing).is_file()
     print(f"OK {a.crossing}: params file and {len(reg['raw']) + len(reg['outputs'])} "
-          f"registered files match {rf}")
+          f"registered files match {rf}" + ("; the report is the sealed one and names the "
+                                            "register" if sealed else "; no seal (no report yet)"))
     return 0
 
 

@@ -183,6 +183,9 @@ def _report_inputs(c: str, clip: str | None, P: Mapping) -> Files:
         "summary": paths.processed_file(c, "summary.json"),
         "stages": [paths.stage_notebook(c, "10-calibrate-camera")],
         "timing_summary": _per_clip("timing_summary", c, P),
+        # the evidence register of every file above (lib.evidence; made before the report,
+        # which states its SHA-256)
+        "evidence": paths.processed_file(c, "evidence.json"),
     }
     ts = [raw[f"timestamps:{k}"] for k in P["clips"] if f"timestamps:{k}" in raw]
     if ts:

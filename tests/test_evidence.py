@@ -104,3 +104,33 @@ def test_register_lists_the_frame_timing_outputs(data_root):
     doc = json.loads(outs["timing_summary"].read_text())
     assert got["interim/smoke/cam1.timing.json"]["code"] == doc["provenance"]["git"]
     assert got["interim/smoke/cam1.timing.csv"]["sha256"] == doc["frames_sha256"]
+
+
+def test_the_report_names_the_register_and_the_seal_holds_the_report(data_root, capsys):
+    """Register before the report, the report states its hash, the seal after: verify passes;
+    a changed report, a report that does not name the register, or a rebuilt register that
+    is not the sealed one are each named."""
+    _crossing(data_root)
+    evidence.write(C)
+    line = evidence.register_line(C)
+    h = provenance.sha256(evidence.register_file(C))
+    assert h in line and "make verify CROSSING=smoke" in line
+    report = stages.outputs("90-report", C)["report"]
+    report.parent.mkdir(parents=True, exist_ok=True)
+    report.write_text(f"<html><p>{line}</p></html>")
+    reg = json.loads(evidence.register_file(C).read_text())
+    assert not any(e["path"].endswith("report.html") for e in reg["outputs"])
+    evidence.seal(C)
+    assert evidence.verify(C) == []
+    assert evidence.main(["verify", C]) == 0
+    assert "names the register" in capsys.readouterr().out
+    report.write_text(f"<html><p>{line}!</p></html>")            # edited after sealing
+    assert any("report.html" in p and "changed size" in p for p in evidence.verify(C))
+    report.write_text("<html><p>another register</p></html>")
+    evidence.seal(C)
+    assert any("does not name the register" in p for p in evidence.verify(C))
+    report.write_text(f"<html><p>{line}</p></html>")
+    evidence.seal(C)
+    evidence.write(C)                                            # a newer register
+    evidence.register_file(C).write_text(evidence.register_file(C).read_text() + " ")
+    assert any("differs from the one sealed" in p for p in evidence.verify(C))
