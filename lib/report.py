@@ -141,6 +141,23 @@ def missing_note(what: str, path: str | Path, stage: str = "") -> str:
 # calibration
 # --------------------------------------------------------------------------------------------
 
+def _variance_note(vt: Any) -> str:
+    """Words for ``calibration.json`` ``uncertainty.variance_test``
+    (:func:`lib.calibration.uncertainty.variance_factor`)."""
+    if not isinstance(vt, Mapping):
+        return "–"
+    if not vt.get("dof"):
+        return "not tested (no redundant control point)"
+    p = vt.get("p_value")
+    ptxt = "< 0.001" if p is not None and p < 0.001 else f"{p:.3f}"
+    if vt.get("scaled"):
+        return (f"yes: the residuals are {vt['scale']:.1f} x the stated sigmas (chi-square "
+                f"{vt['chi2']:.1f} on {vt['dof']} degrees of freedom, p {ptxt}); every interval "
+                "uses the sigmas scaled by that factor")
+    why = "rule: never" if vt.get("rule") == "never" else f"chi-square p {ptxt}"
+    return f"no: the residuals agree with the stated sigmas ({why})"
+
+
 def calibration_summary(path: str | Path) -> dict | None:
     """Key calibration-quality figures of a ``calibration.json`` (``None`` if absent).
 
@@ -169,6 +186,7 @@ def calibration_summary(path: str | Path) -> dict | None:
         ("image size [px]", cal.get("image_size")),
         ("click sigma [px]", unc.get("click_sigma_px")),
         ("survey sigma [m]", unc.get("survey_sigma_m")),
+        ("uncertainty scaled to the residuals", _variance_note(unc.get("variance_test"))),
     ], columns=["quantity", "value"])
     head["value"] = head["value"].map(_fmt)
     mnames = {"rms_m": "RMS residual [m]", "rms_px": "RMS residual [px]",

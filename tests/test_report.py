@@ -175,6 +175,13 @@ def test_calibration_summary_has_units_and_the_leave_one_out_error(data_root):
     assert "leave-one-out RMS [m]" in c["methods"].columns and "H" not in c["methods"].columns
     assert c["residuals"].loc[0, "leave-one-out error [m]"] == 0.046
     assert list(c["residuals"].columns[:3]) == ["point", "u [px]", "v [px]"]
+    note = dict(c["headline"].values)["uncertainty scaled to the residuals"]
+    assert note == "–"
+    cal["uncertainty"] = {"variance_test": {"dof": 2, "chi2": 38.1, "p_value": 5e-9,
+                                            "scale": 4.37, "scaled": True, "rule": "chi2"}}
+    provenance.write_json(f, cal)
+    note = dict(R.calibration_summary(f)["headline"].values)["uncertainty scaled to the residuals"]
+    assert note.startswith("yes: the residuals are 4.4 x") and "p < 0.001" in note
 
 
 def test_gnss_tables_of_a_real_alignment(tmp_path):
