@@ -697,6 +697,12 @@ def _params_text(p: Any) -> str:
     return ", ".join(f"{k} = {one(v)}" for k, v in p.items())
 
 
+def _clip_table(rows: list, clips: Mapping) -> pd.DataFrame:
+    """Rows as a table, without the ``clip`` column when the crossing has one clip."""
+    t = pd.DataFrame(rows)
+    return t.drop(columns="clip") if len(clips) == 1 else t
+
+
 def validation_tables(doc: Mapping) -> list[tuple[str, pd.DataFrame]]:
     """``validation.json`` as (sentence, table) pairs for the report, in reading order.
 
@@ -759,9 +765,7 @@ def validation_tables(doc: Mapping) -> list[tuple[str, pd.DataFrame]]:
                     r["better than the study"] = "yes" if r["RMSE"] < r["study RMSE"] else "no"
             rows.append(r)
     if rows:
-        t = pd.DataFrame(rows)
-        if len(clips) == 1:
-            t = t.drop(columns="clip")
+        t = _clip_table(rows, clips)
         out.append(("Error of the video measurement against truth, per quantity: root mean "
                     "square error (in the quantity's unit) and NRMSE (RMSE over the truth's "
                     "range, %)" + (", beside the reference study's figures for this case."
@@ -777,9 +781,7 @@ def validation_tables(doc: Mapping) -> list[tuple[str, pd.DataFrame]]:
                          "a RMSE [m/s²]": _num((m.get("a") or {}).get("rmse")),
                          "position RMSE [m]": _num((m.get("pos") or {}).get("rmse"))})
     if rows:
-        t = pd.DataFrame(rows)
-        if len(clips) == 1:
-            t = t.drop(columns="clip")
+        t = _clip_table(rows, clips)
         out.append(("The same errors with each reference point of the box (the point of the "
                     "vehicle that is projected onto the road):", t))
     rows = []
@@ -794,9 +796,7 @@ def validation_tables(doc: Mapping) -> list[tuple[str, pd.DataFrame]]:
                          "onset lag [s]": _num(b.get("onset_lag_xcorr_s")),
                          "braking phase covered": b.get("phase_covered")})
     if rows:
-        t = pd.DataFrame(rows)
-        if len(clips) == 1:
-            t = t.drop(columns="clip")
+        t = _clip_table(rows, clips)
         out.append(("Per braking vehicle of the scene: the mean deceleration over its true "
                     "braking phase from the smoothed kinematics, the true value, their "
                     "difference, and how late the measured deceleration starts (cross-"

@@ -164,7 +164,12 @@ def frame_times(video: str | os.PathLike, timestamps: bool | str | os.PathLike =
     ndarray, shape (N,), float64
         Seconds from the first frame.
     """
-    path = Path(video)
+    return _times_and_pts(Path(video), timestamps)[0]
+
+
+def _times_and_pts(path: Path, timestamps: bool | str | os.PathLike = True
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Frame times (s, :func:`frame_times`) and packet PTS (stream ticks) of every frame."""
     pts, tb = _packet_pts(path)
     if len(pts) == 0:
         raise VideoError(f"{path}: video has zero frames")
@@ -174,8 +179,8 @@ def frame_times(video: str | os.PathLike, timestamps: bool | str | os.PathLike =
         if len(t) != len(pts):
             raise VideoError(f"{ts_file}: has {len(t)} rows but the video {path.name} has "
                              f"{len(pts)} frames; the timestamps file must list every frame")
-        return t
-    return (pts - pts[0]).astype(np.float64) * float(tb)
+        return t, pts
+    return (pts - pts[0]).astype(np.float64) * float(tb), pts
 
 
 def _ts_file(path: Path, timestamps) -> Path | None:
@@ -387,17 +392,7 @@ def frames_at(video: str | os.PathLike, indices: Iterable[int],
     want = sorted({int(i) for i in indices})
     if not want:
         return
-    pts, tb = _packet_pts(path)
-    if len(pts) == 0:
-        raise VideoError(f"{path}: video has zero frames")
-    ts_file = _ts_file(path, timestamps)
-    if ts_file is not None:
-        times = read_timestamps_file(ts_file)
-        if len(times) != len(pts):
-            raise VideoError(f"{ts_file}: has {len(times)} rows but the video {path.name} has "
-                             f"{len(pts)} frames; the timestamps file must list every frame")
-    else:
-        times = (pts - pts[0]).astype(np.float64) * float(tb)
+    times, pts = _times_and_pts(path, timestamps)
     bad = [k for k in want if k < 0 or k >= len(pts)]
     if bad:
         raise VideoError(f"{path}: frame index {bad[0]} outside 0 .. {len(pts) - 1}")
