@@ -354,36 +354,36 @@ def covariance_parts(w: "Whitener", jac, scale: float, idx, temper: float = 1.0)
 
 
 def white_scale(t, s, sigma, theta, tau=None) -> float:
-    """Factor ``k`` on ``sigma`` of the independent box error from the first differences
-    ``d_i`` of the residuals of ``theta`` (they remove an error shared by neighbouring
-    samples). Without timing errors ``k = 1.4826 MAD(d / sigma) / sqrt(2)``. With the timing
-    variances ``tau_i`` (m^2) of the positions, ``k`` solves (bisection)::
+    """Factor ``k`` on ``sigma`` of the independent box error from the first differences of
+    the normalised residuals ``z_i = (s_model - s)_i / sigma_i`` of ``theta`` (differences
+    remove an error shared by neighbouring samples). Without timing errors
+    ``k = 1.4826 MAD(diff(z)) / sqrt(2)``. With the timing variances ``tau_i`` (m^2) of the
+    positions ``k`` solves (bisection)::
 
-        1.4826 MAD(d_i / sqrt(k^2 (sigma_i^2 + sigma_(i-1)^2) + tau_i + tau_(i-1))) = 1
+        1.4826 MAD(d_i / sqrt(2 k^2 + tau_i / sigma_i^2 + tau_(i-1) / sigma_(i-1)^2)) = 1,
+        d_i = z_i - z_(i-1)
 
-    so that the box noise is not credited with the scatter the timestamps cause (a floor of
-    ``1e-3`` when the timing explains all of it)."""
-    r = evaluate(t, theta)[0] - np.asarray(s, float)
+    which is the closed form when every ``tau_i = 0``, so that the box noise is not credited
+    with the scatter the timestamps cause (a floor of ``1e-3`` when the timing explains all
+    of it)."""
     sig = np.asarray(sigma, float)
-    if r.size < 4:
+    d = np.diff((evaluate(t, theta)[0] - np.asarray(s, float)) / sig)
+    if d.size < 3:
         return 1.0
+    k0 = max(1.4826 * float(np.median(np.abs(d - np.median(d)))) / math.sqrt(2.0), 1e-9)
     if tau is None or not np.any(np.asarray(tau, float) > 0):
-        d = np.diff(r / sig)
-        return max(1.4826 * float(np.median(np.abs(d - np.median(d)))) / math.sqrt(2.0), 1e-9)
-    tau = np.asarray(tau, float)
-    d = np.diff(r)
-    s2 = sig[1:] ** 2 + sig[:-1] ** 2
-    t2 = tau[1:] + tau[:-1]
+        return k0
+    u = np.asarray(tau, float) / sig ** 2
+    t2 = u[1:] + u[:-1]
 
     def spread(k):
-        z = d / np.sqrt(k * k * s2 + t2)
+        z = d / np.sqrt(2 * k * k + t2)
         return 1.4826 * float(np.median(np.abs(z - np.median(z))))
 
-    lo, hi = 1e-3, max(1.4826 * float(np.median(np.abs(np.diff(r / sig)))) / math.sqrt(2.0),
-                       2e-3) * 2
+    lo, hi = 1e-3, max(2 * k0, 2e-3)
     if spread(lo) <= 1.0:
         return lo
-    for _ in range(50):
+    for _ in range(60):
         mid = 0.5 * (lo + hi)
         if spread(mid) > 1.0:
             lo = mid

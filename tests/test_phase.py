@@ -260,3 +260,15 @@ def test_posterior_parts_add_up_to_the_posterior_sd():
         tot = np.sqrt(sum(parts[x][k] ** 2 for x in phase.PARTS))
         assert tot == pytest.approx(sd[k], rel=0.05)
         assert parts["time"][k] > 0
+
+
+def test_white_scale_with_negligible_timing_is_the_closed_form():
+    rng = np.random.default_rng(1)
+    m, t_on, t_st = _motion(12.0, 3.0)
+    t = np.arange(t_on - 2.0, t_st + 1.5, 1 / 25)
+    sig = np.linspace(0.02, 0.2, len(t))
+    s = m.evaluate(t)[0] + rng.normal(0, 1, len(t)) * sig * 1.7
+    th = phase.fit_phase(t, s, sig, {"v0": 12.2, "t_on": t_on, "D": 3.0}).theta
+    k0 = phase.white_scale(t, s, sig, th)
+    assert k0 == pytest.approx(1.7, rel=0.25)
+    assert phase.white_scale(t, s, sig, th, np.full(len(t), 1e-12)) == pytest.approx(k0, rel=1e-6)
