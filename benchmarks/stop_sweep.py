@@ -161,19 +161,9 @@ def report(results: list[dict], min_px: float) -> tuple[str, dict]:
                      f"{fmt(s['median_dt_stop_s']):>7s} {s['min_box_h_px']:6.0f}  "
                      f"{'ok ' if ok else 'OUT'} {rr}")
     e = np.asarray(errs, float)
-    cover = {}
-    for r in results:
-        for q, c in r["summary"].get("intervals", {}).items():
-            d = cover.setdefault(q, {"n": 0, "covered": 0, "half": []})
-            d["n"] += c["n"]
-            d["covered"] += c["covered"]
-            d["half"] += [x["ev_" + q + "_hi"] / 2 - x["ev_" + q + "_lo"] / 2 for x in r["stops"]
-                          if x.get("observable") and x.get("event_id") is not None
-                          and x.get("ev_" + q + "_lo") is not None]
-    cover = {q: {"n": d["n"], "covered": d["covered"],
-                 "share": d["covered"] / d["n"] if d["n"] else float("nan"),
-                 "median_half_width": float(np.median(d["half"])) if d["half"] else float("nan")}
-             for q, d in cover.items()}
+    from lib import validation
+
+    cover = validation.interval_coverage(pd.DataFrame([x for r in results for x in r["stops"]]))
     pooled = {**tot, "intervals": cover, "found_share": tot["found"] / tot["observable"] if tot["observable"] else float("nan"),
               "mean_err_ms2": float(e.mean()) if e.size else float("nan"),
               "rmse_ms2": float(np.sqrt(np.mean(e ** 2))) if e.size else float("nan"),

@@ -162,18 +162,14 @@ def report(results: list[dict], main_ref: str = "footprint") -> str:
                          f"{fmt(b['mean_decel_est_ms2']):>6s} {fmt(b['mean_decel_err_ms2'], 3):>6s} | "
                          f"{fmt(b['mean_decel_est_eval_ms2']):>9s} {fmt(b['mean_decel_err_eval_ms2'], 3):>9s} | "
                          f"{fmt(b['onset_lag_xcorr_s'], 3):>9s} {fmt(b['onset_lag_half_s'], 3):>8s} {b['phase_covered']}")
-    tot: dict = {}
-    for r in results:
-        for q, c in (r.get("events") or {}).get("intervals", {}).items():
-            d = tot.setdefault(q, [0, 0, []])
-            d[0] += c["n"]
-            d[1] += c["covered"]
-            d[2] += [(x[f"ev_{q}_hi"] - x[f"ev_{q}_lo"]) / 2 for x in r["events"]["stops"]
-                     if x.get(f"ev_{q}_lo") is not None]
-    for q, (n, k, half) in tot.items():
-        lines.append(f"events: 95 % intervals of {q} hold the truth for {k} of {n} found stops"
-                     f"{'' if not n else f' ({100 * k / n:.0f} %)'}, median half-width "
-                     f"{np.median(half) if half else float('nan'):.3f}")
+    from lib import validation
+
+    stops = [x for r in results for x in (r.get("events") or {}).get("stops", [])]
+    for q, c in (validation.interval_coverage(pd.DataFrame(stops)).items() if stops else ()):
+        share = f" ({100 * c['share']:.0f} %)" if c["n"] else ""
+        lines.append(f"events: 95 % intervals of {q} hold the truth for {c['covered']} of "
+                     f"{c['n']} found stops{share}, median half-width "
+                     f"{c['median_half_width']:.3f}")
     return "\n".join(lines)
 
 

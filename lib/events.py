@@ -101,6 +101,7 @@ import pandas as pd
 
 from . import paths, provenance
 from .params import section_params, with_defaults
+from .phase import PARTS
 
 #: Columns of ``events.csv`` (in order).
 EVENT_COLUMNS = [
@@ -116,8 +117,8 @@ EVENT_COLUMNS = [
 #: Quantities that carry a 95 % interval and an error budget (``events.intervals``).
 UNCERTAIN_QUANTITIES = ("v0_ms", "mean_decel_ms2", "mfdd_decel_ms2", "braking_distance_m",
                         "duration_s")
-#: Error sources of the budget (:data:`lib.phase.PARTS`).
-ERROR_PARTS = ("calib", "track", "time")
+#: Error sources of the budget.
+ERROR_PARTS = PARTS
 EVENT_COLUMNS += [f"{q}_{x}" for q in UNCERTAIN_QUANTITIES
                   for x in ("lo", "hi", "sd_calib", "sd_track", "sd_time")]
 #: Columns of ``events.rejected.csv``.
@@ -471,14 +472,12 @@ def phase_problem(g, row, w0, prm, sigma, noise=None
         return None, ("fit", f"{int(m.sum())} raw samples between {t_on0 - 2:.2f} and "
                       f"{t_stop0:.2f} s (phase.min_samples = {ph['min_samples']})")
     sraw = along_track_raw(g)
-    cov = None
-    if noise and noise.get("H_samples") is not None and sigma is not None \
-            and ph["calibration_errors"]:
-        xy = np.column_stack([g["x_raw"], g["y_raw"]])[m]
-        cov = phase.calibration_covariance(xy, g["heading"][m], noise["H"], noise["H_samples"])
-    bias = None
+    cov = bias = None
     if noise and noise.get("H") is not None and sigma is not None:
         xy = np.column_stack([g["x_raw"], g["y_raw"]])[m]
+        if noise.get("H_samples") is not None and ph["calibration_errors"]:
+            cov = phase.calibration_covariance(xy, g["heading"][m], noise["H"],
+                                               noise["H_samples"])
         bias = box_bias_covariance(noise["H"], xy, g["heading"][m],
                                    float(prm["intervals"]["box_bias_px"]))
     errors = {"cov": cov, "sys_share": float(ph["drift_share"]),
@@ -1083,14 +1082,13 @@ def interval_table(events: pd.DataFrame, digits: int = 2) -> pd.DataFrame:
     :data:`UNCERTAIN_QUANTITIES` the value with its interval (``"2.91 (2.83–2.99)"``) and
     the share of each error source in its variance (``calib / track / time`` in %); a dash
     where a figure is missing."""
+    from .report import value_with_interval
+
     rows = []
     for _, e in events.iterrows():
         r = {"event_id": e["event_id"]}
         for q in UNCERTAIN_QUANTITIES:
-            val, lo, hi = (float(e.get(c, np.nan)) for c in (q, f"{q}_lo", f"{q}_hi"))
-            r[q] = ("–" if not np.isfinite(val) else f"{val:.{digits}f}" if not
-                    (np.isfinite(lo) and np.isfinite(hi)) else
-                    f"{val:.{digits}f} ({lo:.{digits}f}–{hi:.{digits}f})")
+            r[q] = value_with_interval(e, q, digits=digits)
         parts = np.array([float(e.get(f"mean_decel_ms2_sd_{p}", np.nan)) for p in ERROR_PARTS])
         var = np.where(np.isfinite(parts), parts ** 2, 0.0)
         tot = var.sum()

@@ -13,11 +13,8 @@ from __future__ import annotations
 
 from typing import Any, Mapping
 
+from .report import number as _num
 from .stats import verdicts
-
-
-def _num(x: Any, nd: int = 2) -> str:
-    return "–" if not isinstance(x, (int, float)) or x != x else f"{x:.{nd}f}"
 
 
 def _iv(iv: Any, nd: int = 2) -> str:

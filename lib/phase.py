@@ -228,7 +228,7 @@ class Whitener:
     cancel there). Without ``cov`` this is the plain weighting ``r / sigma``.
     """
 
-    def __init__(self, sigma, cov=None, k: float = 1.0, calib=None, tau=None):
+    def __init__(self, sigma, cov=None, k: float = 1.0, calib=None, tau=None, budget=None):
         self.sigma = np.asarray(sigma, float)
         self.k = float(k)
         self.L = None
@@ -238,7 +238,7 @@ class Whitener:
         #: the timing error's variance of each position, ``(v_i sigma_t,i)^2`` (m^2, eq. 14)
         self.tau = np.zeros(n) if tau is None else np.asarray(tau, float)
         #: errors that enter only the error budget's track part, not the fit's weights (m^2)
-        self.budget = None
+        self.budget = None if budget is None else np.asarray(budget, float)
         if cov is None and tau is not None:
             cov = np.zeros((n, n))
         self.shared = None if cov is None else np.asarray(cov, float)
@@ -393,7 +393,7 @@ def white_scale(t, s, sigma, theta, tau=None) -> float:
 
 
 def error_whitener(t, s, sigma, init=None, cov=None, sys_share: float = 0.0,
-                   sys_time_s: float = 1.0, time_sigma=None) -> "Whitener":
+                   sys_time_s: float = 1.0, time_sigma=None, budget=None) -> "Whitener":
     """The :class:`Whitener` of one stop's positions (eq. 10 with eq. 11 and the timing
     part of eq. 14).
 
@@ -409,11 +409,12 @@ def error_whitener(t, s, sigma, init=None, cov=None, sys_share: float = 0.0,
     ``v_i dt_i`` off the track: variance ``tau_i = (v_i sigma_t,i)^2`` on the diagonal, with
     ``v_i`` the speed of a first fit. ``k`` is :func:`white_scale` of that first fit (with
     build-up and release). Without ``cov``, ``sys_share = 0`` and ``time_sigma`` this is the
-    plain ``1 / sigma`` weighting.
+    plain ``1 / sigma`` weighting. ``budget`` (m^2): an error kept for the error budget only
+    (:attr:`Whitener.budget`).
     """
     sig = np.asarray(sigma, float)
     if cov is None and not sys_share > 0 and time_sigma is None:
-        return Whitener(sig)
+        return Whitener(sig, budget=budget)
     flex = fit_phase(t, s, sig, init, variants=("build_up_release",))
     tau = None
     if time_sigma is not None:
@@ -427,7 +428,7 @@ def error_whitener(t, s, sigma, init=None, cov=None, sys_share: float = 0.0,
         a = float(sys_share) * k * sig
         tt = np.asarray(t, float)
         C = C + np.outer(a, a) * np.exp(-np.abs(tt[:, None] - tt[None, :]) / float(sys_time_s))
-    return Whitener(sig, C, k, calib=calib, tau=tau)
+    return Whitener(sig, C, k, calib=calib, tau=tau, budget=budget)
 
 
 def calibration_covariance(xy, heading, H, H_samples) -> np.ndarray:
@@ -524,7 +525,7 @@ def fit_phase(t, s, sigma=None, init: Mapping | None = None, variants=tuple(VARI
     budget_cov : (n, n) array, optional
         Covariance (m^2) of a position error that enters only the error budget's track part
         (e.g. a box bias all samples share, :func:`lib.events.box_bias_covariance`), not the
-        fit's weights.
+        fit's weights; ignored with ``whitener``.
 
     Returns
     -------
@@ -555,9 +556,7 @@ def fit_phase(t, s, sigma=None, init: Mapping | None = None, variants=tuple(VARI
     s0 = float(np.interp(t_on, t, s))
     base0 = np.array([s0, max(v0, 0.5), t_on, ini.get("tau_r", 0.3), D,
                       ini.get("tau_e", 0.3), ini.get("r", 0.6)], float)
-    w = whitener or error_whitener(t, s, sig, init, cv, sys_share, sys_time_s, tsig)
-    if bcov is not None:
-        w.budget = bcov
+    w = whitener or error_whitener(t, s, sig, init, cv, sys_share, sys_time_s, tsig, bcov)
     fits = []
     for name in variants:
         free = ("s_eq", "v0", "t_eq", "D") + VARIANTS[name]
@@ -727,8 +726,7 @@ def profile(t, s, sigma=None, init: Mapping | None = None, tau_r_grid=TAU_R_GRID
     if n < 8:
         return Profile([], np.zeros(0), np.zeros((0, 7)), [], n, np.nan, 1.0, False,
                        f"{n} samples (need 8)")
-    w = error_whitener(t, s, sig, init, cv, sys_share, sys_time_s, tsig)
-    w.budget = bcov
+    w = error_whitener(t, s, sig, init, cv, sys_share, sys_time_s, tsig, bcov)
     first = fit_phase(t, s, sig, init, variants=("step",), whitener=w)
     if not first.ok:
         return Profile([], np.zeros(0), np.zeros((0, 7)), [], n, np.nan, 1.0, False,

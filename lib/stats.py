@@ -640,12 +640,11 @@ def corrected_frame(summary: Mapping, quantity: str | None = None):
     as text (m/s^2, shares in %); one column ``observed``, one ``noise-corrected``."""
     import pandas as pd
 
+    from .report import number as f
+
     q = quantity or next(iter(summary["quantities"]))
     d = summary["quantities"][q]
     c = d.get("corrected") if isinstance(d.get("corrected"), Mapping) else {}
-
-    def f(x):
-        return "–" if not isinstance(x, (int, float)) or x != x else f"{x:.2f}"
 
     def iv(x):
         return f"{f(x['low'])} – {f(x['high'])}" if isinstance(x, Mapping) else "–"
