@@ -23,7 +23,7 @@ test: venv
 
 demo: venv
 	@$(PY) -m lib.crossing check $(CROSSING)
-	$(VENV)/bin/snakemake --cores $(CORES) --config crossings=$(CROSSING)
+	$(VENV)/bin/snakemake --cores $(CORES) --rerun-incomplete --config crossings=$(CROSSING)
 	$(PY) -m lib.report_summary $(CROSSING)
 
 verify: venv

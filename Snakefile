@@ -87,6 +87,12 @@ ON_FAILURE = " || {{ tail -n 1 {log:q} >&2; echo 'full log: '{log:q} >&2; exit 1
 wildcard_constraints:
     c=paths.NAME_PATTERN.strip("^$"),
     clip=paths.CLIP_PATTERN.strip("^$"),
+    chunk=paths.CHUNK_PATTERN.strip("^$"),
+
+
+def bench(stage, *parts):
+    """The rule's ``benchmark:`` file (Snakemake records the job's wall time and peak RSS)."""
+    return rel(paths.benchmark_file(C, ".".join((stage,) + parts)))
 
 
 def final_targets(c):
@@ -126,6 +132,8 @@ for _c in CROSSINGS:
                 directory(rel(paths.gnss_dir(_c))),
             log:
                 logf("05-simulate-scene", c=_c),
+            benchmark:
+                rel(paths.benchmark_file(_c, "05-simulate")),
             params:
                 spec=rel(paths.params_file(_c)),
                 out=rel(paths.raw_dir(_c)),
@@ -142,6 +150,8 @@ rule simulate_scene_notebook:
         **stage_out("05-simulate-scene"),
     log:
         logf("05-simulate-scene.notebook"),
+    benchmark:
+        bench("05-simulate-scene.notebook"),
     params:
         sections=sections("05-simulate-scene"),
         io=io_json,
@@ -157,6 +167,8 @@ rule calibrate_camera:
         **stage_out("10-calibrate-camera"),
     log:
         logf("10-calibrate-camera"),
+    benchmark:
+        bench("10-calibrate-camera"),
     params:
         sections=sections("10-calibrate-camera"),
         io=io_json,
@@ -172,6 +184,8 @@ rule frame_timing:
         **stage_out("15-frame-timing"),
     log:
         logf("15-frame-timing", CLIP),
+    benchmark:
+        bench("15-frame-timing", CLIP),
     params:
         sections=sections("15-frame-timing"),
         io=io_json,
@@ -187,12 +201,69 @@ rule detect_vehicles:
         **stage_out("20-detect-vehicles"),
     log:
         logf("20-detect-vehicles", CLIP),
+    benchmark:
+        bench("20-detect-vehicles", CLIP),
     params:
         sections=sections("20-detect-vehicles"),
         io=io_json,
     threads: 2
     shell:
         stage_cmd("20-detect-vehicles")
+
+
+# ---- chunk jobs of a chunked clip (video.chunk_s; lib.chunks): detection and tracking of one
+# chunk each, gathered by stage 20 and stitched by stage 30 -----------------------------------
+def chunk_in(step):
+    return lambda w: {k: rel_any(v) for k, v in
+                      stages.chunk_inputs(step, w.c, w.clip, w.chunk, PARAMS[w.c]).items()}
+
+
+def chunk_out(step):
+    return {k: rel(v) for k, v in stages.chunk_outputs(step, C, CLIP, "{chunk}").items()}
+
+
+def chunk_sections(section):
+    return lambda w: json.dumps({section: PARAMS[w.c][section], "video": PARAMS[w.c]["video"]},
+                                sort_keys=True)
+
+
+def chunk_cmd(step):
+    return (f"{PY} -m lib.chunks {step} {{wildcards.c:q}} {{wildcards.clip:q}} "
+            "{wildcards.chunk:q} --io {params.io:q} > {log:q} 2>&1" + ON_FAILURE)
+
+
+rule detect_chunk:
+    input:
+        unpack(chunk_in("detect")),
+    output:
+        **chunk_out("detect"),
+    log:
+        rel(paths.log_file(C, "20-detect-vehicles", CLIP, "{chunk}")),
+    benchmark:
+        bench("20-detect-vehicles", CLIP, "{chunk}"),
+    params:
+        sections=chunk_sections("detection"),
+        io=io_json,
+    threads: 2
+    shell:
+        chunk_cmd("detect")
+
+
+rule track_chunk:
+    input:
+        unpack(chunk_in("track")),
+    output:
+        **chunk_out("track"),
+    log:
+        rel(paths.log_file(C, "30-track-vehicles", CLIP, "{chunk}")),
+    benchmark:
+        bench("30-track-vehicles", CLIP, "{chunk}"),
+    params:
+        sections=chunk_sections("tracking"),
+        io=io_json,
+    threads: 2
+    shell:
+        chunk_cmd("track")
 
 
 # ---- 30 track-vehicles (per clip) ------------------------------------------------------------
@@ -203,6 +274,8 @@ rule track_vehicles:
         **stage_out("30-track-vehicles"),
     log:
         logf("30-track-vehicles", CLIP),
+    benchmark:
+        bench("30-track-vehicles", CLIP),
     params:
         sections=sections("30-track-vehicles"),
         io=io_json,
@@ -219,6 +292,8 @@ rule trajectories:
         **stage_out("40-trajectories"),
     log:
         logf("40-trajectories", CLIP),
+    benchmark:
+        bench("40-trajectories", CLIP),
     params:
         sections=sections("40-trajectories"),
         io=io_json,
@@ -234,6 +309,8 @@ rule smoothing_sweep:
         **stage_out("45-smoothing-sweep"),
     log:
         logf("45-smoothing-sweep"),
+    benchmark:
+        bench("45-smoothing-sweep"),
     params:
         sections=sections("45-smoothing-sweep"),
         io=io_json,
@@ -249,6 +326,8 @@ rule align_gnss:
         **stage_out("50-align-gnss"),
     log:
         logf("50-align-gnss"),
+    benchmark:
+        bench("50-align-gnss"),
     params:
         sections=sections("50-align-gnss"),
         io=io_json,
@@ -264,6 +343,8 @@ rule validate_simulation:
         **stage_out("60-validate-simulation"),
     log:
         logf("60-validate-simulation"),
+    benchmark:
+        bench("60-validate-simulation"),
     params:
         sections=sections("60-validate-simulation"),
         io=io_json,
@@ -279,6 +360,8 @@ rule braking_events:
         **stage_out("70-braking-events"),
     log:
         logf("70-braking-events"),
+    benchmark:
+        bench("70-braking-events"),
     params:
         sections=sections("70-braking-events"),
         io=io_json,
@@ -294,6 +377,8 @@ rule braking_statistics:
         **stage_out("80-braking-statistics"),
     log:
         logf("80-braking-statistics"),
+    benchmark:
+        bench("80-braking-statistics"),
     params:
         sections=sections("80-braking-statistics"),
         io=io_json,
@@ -309,6 +394,8 @@ rule report:
         **stage_out("90-report"),
     log:
         logf("90-report"),
+    benchmark:
+        bench("90-report"),
     params:
         sections=sections("90-report"),
         io=io_json,

@@ -188,6 +188,9 @@ class Detector:
 
     name = "base"
     default_confidence = 0.0
+    #: the detector's output depends on the frames before (a background model): a chunk of a
+    #: long recording then starts with a warm-up (:func:`lib.chunks.detect_chunk`)
+    stateful = False
     #: ``nms_inside`` when the params leave it null (None = no IoS suppression)
     default_nms_inside: float | None = None
 
@@ -417,6 +420,7 @@ class Mog2Detector(Detector):
 
     name = "mog2"
     default_confidence = 0.0
+    stateful = True
 
     def __init__(self, params):
         import cv2
@@ -1090,6 +1094,17 @@ BACKENDS: dict[str, type[Detector]] = {
 }
 
 
+def detector_class(params: Mapping[str, Any]) -> type:
+    """The :class:`Detector` class of the ``detection`` section's backend (not built)."""
+    from .params import section_params
+
+    backend = section_params("detection", params)["backend"]
+    if backend not in BACKENDS:
+        raise DetectionError(f"detection.backend: unknown backend {backend!r}; choose one of "
+                             f"{', '.join(BACKENDS)}")
+    return BACKENDS[backend]
+
+
 def make_detector(params: Mapping[str, Any]) -> Detector:
     """Detector for the ``detection`` params section (``params["backend"]`` selects it).
 
@@ -1140,25 +1155,44 @@ def detections_frame(rows: list[tuple[int, float, Detections]]) -> pd.DataFrame:
     return df[DETECTION_COLUMNS]
 
 
-def _start_frames(video_path, seconds: float, n: int, max_frames: int | None
-                  ) -> list[np.ndarray]:
-    """Up to ``n`` frames sampled evenly (in time) over the first ``seconds`` of a clip."""
+def _start_frames(video_path, seconds: float, n: int, max_frames: int | None, start: int = 0,
+                  errors: str = "raise") -> list[np.ndarray]:
+    """Up to ``n`` frames sampled evenly (in time) over the first ``seconds`` from frame
+    ``start`` of a clip (a chunk's own start: :mod:`lib.chunks`). With ``errors="skip"`` an
+    undecodable sample is replaced by the next frame that decodes."""
     times = _video.frame_times(video_path)
     if max_frames is not None:
         times = times[:max_frames]
-    if len(times) == 0:
+    if len(times) <= start:
         return []
-    span = times <= times[0] + seconds
-    last = int(np.flatnonzero(span)[-1])
-    want = set(np.unique(np.round(np.linspace(0, last, max(1, n))).astype(int)).tolist())
-    return [fr.image for fr in _video.iter_frames(video_path, stop=last + 1)
-            if fr.index in want]
+    span = np.flatnonzero(times[start:] <= times[start] + seconds)
+    last = start + int(span[-1])
+    want = np.unique(np.round(np.linspace(start, last, max(1, n))).astype(int))
+    step = max(1, int(want[1] - want[0])) if len(want) > 1 else 1
+    out, k, extra = [], 0, None
+    for fr in _video.iter_frames(video_path, start=start, errors=errors):
+        if k < len(want):
+            if fr.index >= want[k]:
+                out.append(fr.image)
+                k = int(np.searchsorted(want, fr.index, "right"))
+            continue
+        # samples lost in an undecodable stretch: go on past the window at the same spacing
+        # until the median has its 3 frames
+        if len(out) >= min(3, len(want)):
+            break
+        extra = fr.index if extra is None else extra
+        if fr.index >= extra:
+            out.append(fr.image)
+            extra = fr.index + step
+    return out
 
 
 def detect_video(video_path: str | os.PathLike, params: Mapping[str, Any],
                  max_frames: int | None = None,
                  on_frame: Callable[[_video.Frame, Detections], None] | None = None,
-                 progress: bool = False) -> pd.DataFrame:
+                 progress: bool = False, start: int = 0, stop: int | None = None,
+                 errors: str = "raise", faults: list | None = None,
+                 record_from: int | None = None) -> pd.DataFrame:
     """Run the configured detector over a clip.
 
     Parameters
@@ -1173,6 +1207,18 @@ def detect_video(video_path: str | os.PathLike, params: Mapping[str, Any],
         Called as ``on_frame(frame, detections)`` for every frame (plots, previews).
     progress : bool
         Show a tqdm progress bar.
+    start, stop : int
+        Only the decoded frames ``[start, stop)`` (a chunk of a long recording,
+        :mod:`lib.chunks`); a stateful detector (MOG2) starts at ``start`` as it would at the
+        clip's first frame, its background taken from the ``mog2.init_background_s`` seconds
+        after ``start`` (also past ``stop``: a clip's first chunk starts exactly as the whole
+        clip does).
+    errors, faults
+        As :func:`lib.video.iter_frames`: ``errors="skip"`` detects around undecodable frames
+        and appends their time ranges to ``faults``.
+    record_from : int, optional
+        Frames ``[start, record_from)`` are a warm-up: the detector sees them (MOG2 learns the
+        background as in a continuous run) but their detections are not kept.
 
     Returns
     -------
@@ -1181,11 +1227,15 @@ def detect_video(video_path: str | os.PathLike, params: Mapping[str, Any],
         nothing was detected).
     """
     det = make_detector(params)
+    if max_frames is not None:
+        stop = max_frames if stop is None else min(stop, max_frames)
     if isinstance(det, Mog2Detector) and float(det.m["init_background_s"]) > 0:
         det.initialise_background(_start_frames(video_path, float(det.m["init_background_s"]),
-                                                int(det.m["init_background_frames"]), max_frames))
+                                                int(det.m["init_background_frames"]), max_frames,
+                                                start=start, errors=errors))
     rows = []
-    frames = _video.iter_frames(video_path, stop=max_frames)
+    frames = _video.iter_frames(video_path, start=start, stop=stop, errors=errors,
+                                faults=faults)
     if progress:
         from tqdm.auto import tqdm
 
@@ -1196,6 +1246,8 @@ def detect_video(video_path: str | os.PathLike, params: Mapping[str, Any],
             det.check_frame(fr.image.shape[1], fr.image.shape[0], str(video_path))
             first = False
         d = det.detect(fr.image)
+        if record_from is not None and fr.index < record_from:
+            continue
         rows.append((fr.index, fr.t, d))
         if on_frame is not None:
             on_frame(fr, d)
@@ -1212,17 +1264,46 @@ def write_detections(path: str | os.PathLike, df: pd.DataFrame, params: Mapping[
 
 
 def run_stage(inputs: Mapping[str, Any], outputs: Mapping[str, Any], params: Mapping[str, Any],
-              progress: bool = False) -> pd.DataFrame:
+              progress: bool = False, video: Mapping[str, Any] | None = None) -> pd.DataFrame:
     """Stage 20 on named files: detect on ``inputs["video"]`` and write
-    ``outputs["detections"]``; returns the table. Nothing is written when detection fails.
+    ``outputs["detections"]`` and the clip's chunk log ``outputs["chunks"]``
+    (:func:`lib.chunks.chunk_log`); returns the table. Nothing is written when detection
+    fails.
 
     ``inputs["video"]`` is the clip's video, or ``[video, timestamps.csv]`` (the frame times
     beside the video are read by :mod:`lib.video`; listed here for the provenance record).
-    ``params`` is the ``detection`` section.
+    ``params`` is the ``detection`` section, ``video`` the ``video`` section (schema defaults
+    when ``None``). A chunked clip (``video.chunk_s`` set) was detected chunk by chunk
+    (:func:`lib.chunks.detect_chunk`, one job each); then ``inputs["chunks"]`` and
+    ``inputs["decode"]`` list the chunks' detections and decode logs, and this gathers them
+    (each frame's detections from the chunk that owns it).
     """
+    from . import chunks as CH
+    from .params import section_params
+
+    vp = section_params("video", video)
     vids = [Path(p) for p in _as_list(inputs["video"])]
-    df = detect_video(vids[0], params, progress=progress)
-    write_detections(outputs["detections"], df, params, vids)
+    times = _video.frame_times(vids[0])
+    if "chunks" in inputs:
+        plan = CH.plan(float(times[-1] - times[0]), float(vp["chunk_s"]), float(vp["overlap_s"]))
+        files = _as_list(inputs["chunks"])
+        df = CH.gather_detections(files, plan)
+        log = CH.chunk_log(_as_list(inputs["decode"]), plan, vp["chunk_s"], vp["overlap_s"],
+                           len(times))
+        ins = vids + [Path(p) for p in files]
+    else:
+        df = detect_video(vids[0], params, progress=progress)
+        whole = CH.Chunk(0, -float("inf"), float("inf"), -float("inf"), float("inf"))
+        log = {"chunked": False, "chunk_s": None, "overlap_s": vp["overlap_s"],
+               "frames": len(times),
+               "chunks": [{"chunk": CH._json_chunk(whole), "first_frame": 0,
+                           "stop_frame": len(times), "frames": len(times),
+                           "decoded": len(times), "faults": []}],
+               "faults": [], "undecodable_frames": 0}
+        ins = vids
+    write_detections(outputs["detections"], df, params, ins)
+    if "chunks" in outputs:
+        CH.write_clip_log(outputs["chunks"], log)
     return df
 
 

@@ -31,11 +31,13 @@ ROOT: Path = Path(os.environ.get("WORKBENCH_ROOT", Path(__file__).resolve().pare
 NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]*$"
 #: Clip names: the same without ``.`` (a clip stem sits between dots in ``<stage>.<clip>.ipynb``).
 CLIP_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_-]*$"
+#: Chunk names of a chunked clip (:mod:`lib.chunks`): ``c`` and at least three digits.
+CHUNK_PATTERN = r"^c[0-9][0-9][0-9]+$"
 
 
 #: Snakemake wildcards accepted in place of a name, so that the Snakefile builds its path patterns
 #: with these same functions (``paths.tracks_file("{c}", "{clip}")``).
-WILDCARDS = ("{c}", "{clip}")
+WILDCARDS = ("{c}", "{clip}", "{chunk}")
 
 
 class InvalidName(ValueError):
@@ -103,12 +105,26 @@ def stage_notebook(crossing: str, stage: str, clip: str | None = None) -> Path:
     return notebooks_out_dir(crossing) / name
 
 
-def log_file(crossing: str, stage: str, clip: str | None = None) -> Path:
-    """``logs/<crossing>/<stage>[.<clip>].log``: a stage's full output, under the project root
-    (or under ``$WORKBENCH_DATA/logs`` when the data live elsewhere)."""
-    name = f"{stage}.{check_name(clip, 'clip')}.log" if clip else f"{stage}.log"
+def log_file(crossing: str, stage: str, clip: str | None = None, chunk: str | None = None
+             ) -> Path:
+    """``logs/<crossing>/<stage>[.<clip>[.<chunk>]].log``: a stage's (or one chunk job's) full
+    output, under the project root (or under ``$WORKBENCH_DATA/logs`` when the data live
+    elsewhere)."""
+    name = f"{stage}.{check_name(clip, 'clip')}" if clip else stage
+    if clip and chunk:
+        if chunk not in WILDCARDS and not re.match(CHUNK_PATTERN, str(chunk)):
+            raise InvalidName(f"chunk name {chunk!r} is not allowed: c000, c001, ...")
+        name += f".{chunk}"
+    name += ".log"
     base = ROOT / "logs" if data_dir() == ROOT / "data" else data_dir() / "logs"
     return base / check_name(crossing) / name
+
+
+def benchmark_file(crossing: str, job: str) -> Path:
+    """``logs/<crossing>/benchmarks/<job>.tsv``: Snakemake's resource record of one job (wall
+    time, peak RSS ``max_rss`` in MB, CPU time; the ``benchmark:`` of every rule). ``job`` is
+    the stage name with the clip and chunk it ran on, e.g. ``20-detect-vehicles.cam1.c003``."""
+    return log_file(crossing, "x").parent / "benchmarks" / f"{job}.tsv"
 
 
 def figures_dir(crossing: str) -> Path:
@@ -175,6 +191,27 @@ def timing_file(crossing: str, clip: str) -> Path:
 def detections_file(crossing: str, clip: str) -> Path:
     """``data/interim/<c>/<clip>.detections.parquet``."""
     return interim_dir(crossing) / f"{check_name(clip, 'clip')}.detections.parquet"
+
+
+def chunk_log_file(crossing: str, clip: str) -> Path:
+    """``data/interim/<c>/<clip>.chunks.json``: the clip's chunk plan and every chunk's decode
+    log, with the time ranges of undecodable frames (stage 20, :mod:`lib.chunks`)."""
+    return interim_dir(crossing) / f"{check_name(clip, 'clip')}.chunks.json"
+
+
+def stitch_file(crossing: str, clip: str) -> Path:
+    """``data/interim/<c>/<clip>.stitch.json``: how the chunks' tracks were joined at each chunk
+    border (stage 30, :mod:`lib.chunks`)."""
+    return interim_dir(crossing) / f"{check_name(clip, 'clip')}.stitch.json"
+
+
+def chunk_file(crossing: str, clip: str, chunk: str, kind: str) -> Path:
+    """``data/interim/<c>/chunks/<clip>.<chunk>.<kind>``: one chunk's ``detections.parquet``,
+    ``decode.json`` or ``tracks.parquet`` (chunk names ``c000``, ``c001``, ...:
+    :data:`CHUNK_PATTERN`)."""
+    if chunk not in WILDCARDS and not re.match(CHUNK_PATTERN, str(chunk)):
+        raise InvalidName(f"chunk name {chunk!r} is not allowed: c000, c001, ...")
+    return interim_dir(crossing) / "chunks" / f"{check_name(clip, 'clip')}.{chunk}.{kind}"
 
 
 def tracks_file(crossing: str, clip: str) -> Path:

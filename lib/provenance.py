@@ -8,6 +8,7 @@ that produced it, the SHA-256 of its input files, package versions and the git c
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import io
 import json
@@ -128,6 +129,29 @@ def glob_escape(text: str) -> str:
     return re.sub(r"([*?\[])", r"[\1]", text)
 
 
+#: errno values of a write that fails for lack of space or rights (re-raised naming the target)
+_WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EPERM, errno.EROFS, errno.EFBIG}
+
+
+class WriteError(OSError):
+    """An output could not be written (disk full, no permission, read-only file system); the
+    message names the output file and its folder."""
+
+
+def _write_error(path: Path, exc: OSError, tmp: str | None = None) -> OSError:
+    """``exc`` as a :class:`WriteError` naming ``path`` when it is a space or permission error
+    of the write itself (no file name, or the temporary file / the folder), else ``exc``."""
+    if exc.errno not in _WRITE_ERRNOS or isinstance(exc, WriteError):
+        return exc
+    if exc.filename not in (None, tmp, str(path), str(path.parent)):
+        return exc            # an error of another file the writer touched: not ours to name
+    why = {errno.ENOSPC: "no space left on the device", errno.EDQUOT: "disk quota exceeded",
+           errno.EFBIG: "file too large for the file system",
+           errno.EROFS: "the file system is read-only"}.get(exc.errno, "permission denied")
+    return WriteError(exc.errno, f"{path}: cannot write the output ({why}); free space or fix "
+                                 f"the permissions of {path.parent}, then rerun")
+
+
 @contextlib.contextmanager
 def atomic_write(path: str | os.PathLike, mode: str = "w", **kwargs) -> Iterator[io.IOBase]:
     """Open a temporary file beside ``path``; on success rename it onto ``path``.
@@ -136,9 +160,12 @@ def atomic_write(path: str | os.PathLike, mode: str = "w", **kwargs) -> Iterator
     The parent folder is created when missing.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    _remove_stale_temps(path.parent, f".{path.name}.", ".tmp")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _remove_stale_temps(path.parent, f".{path.name}.", ".tmp")
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise _write_error(path, exc, exc.filename) from exc
     try:
         with os.fdopen(fd, mode, **kwargs) as f:
             yield f
@@ -146,9 +173,13 @@ def atomic_write(path: str | os.PathLike, mode: str = "w", **kwargs) -> Iterator
             os.fsync(f.fileno())
         os.chmod(tmp, _umask_mode())  # mkstemp makes 0600 files; give the usual mode
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+        if isinstance(exc, OSError):
+            err = _write_error(path, exc, tmp)
+            if err is not exc:
+                raise err from exc
         raise
 
 
@@ -161,18 +192,25 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     name keep working.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    _remove_stale_temps(path.parent, f".{path.stem}.", suffix or path.suffix or ".tmp")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=suffix or path.suffix or ".tmp",
-                               dir=path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _remove_stale_temps(path.parent, f".{path.stem}.", suffix or path.suffix or ".tmp")
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.",
+                                   suffix=suffix or path.suffix or ".tmp", dir=path.parent)
+    except OSError as exc:
+        raise _write_error(path, exc, exc.filename) from exc
     os.close(fd)
     try:
         yield Path(tmp)
         os.chmod(tmp, _umask_mode())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+        if isinstance(exc, OSError):
+            err = _write_error(path, exc, tmp)
+            if err is not exc:
+                raise err from exc
         raise
 
 

@@ -146,6 +146,50 @@ def _clip_video(c: str, clip: str, P: Mapping | None) -> Files:
     return {"video": [paths.video_file(c, clip)] + ([ts] if with_ts else [])}
 
 
+def _detect_inputs(c: str, clip: str, P: Mapping) -> Files:
+    """Stage 20's inputs: the clip's video and, for a chunked clip (``video.chunk_s``,
+    :mod:`lib.chunks`), every chunk's detections and decode log (the chunk jobs' outputs,
+    which the stage gathers)."""
+    from . import chunks
+
+    out = _clip_video(c, clip, P)
+    plan = chunks.clip_chunks(c, clip, P) if P is not None else []
+    if plan:
+        out["chunks"] = chunks.chunk_files(c, clip, plan, "detections")
+        out["decode"] = chunks.chunk_files(c, clip, plan, "decode")
+    return out
+
+
+def _track_inputs(c: str, clip: str, P: Mapping) -> Files:
+    """Stage 30's inputs: the clip's detections and video and, for a chunked clip, every
+    chunk's tracks (which the stage stitches)."""
+    from . import chunks
+
+    out = {"detections": paths.detections_file(c, clip), **_clip_video(c, clip, P)}
+    plan = chunks.clip_chunks(c, clip, P) if P is not None else []
+    if plan:
+        out["chunk_tracks"] = chunks.chunk_files(c, clip, plan, "tracks")
+    return out
+
+
+def chunk_inputs(step: str, c: str, clip: str, chunk: str, P: Mapping) -> Files:
+    """Inputs of one chunk job (``step`` ``detect`` or ``track``; Snakefile rules
+    ``detect_chunk`` / ``track_chunk``): the clip's video (and frame times) and, to track, the
+    chunk's detections."""
+    out = _clip_video(c, clip, P)
+    if step == "track":
+        out["detections"] = paths.chunk_file(c, clip, chunk, "detections.parquet")
+    return out
+
+
+def chunk_outputs(step: str, c: str, clip: str, chunk: str) -> Files:
+    """Outputs of one chunk job: its detections and decode log, or its tracks."""
+    if step == "detect":
+        return {"detections": paths.chunk_file(c, clip, chunk, "detections.parquet"),
+                "decode": paths.chunk_file(c, clip, chunk, "decode.json")}
+    return {"tracks": paths.chunk_file(c, clip, chunk, "tracks.parquet")}
+
+
 def _raw_inputs(c: str, clip: str | None, P: Mapping) -> Files:
     """Every raw file of a synthetic crossing, by kind: ``scene``, ``points``, and per clip
     ``video``, ``timestamps``, ``truth`` (lists in the order of the clips)."""
@@ -211,13 +255,12 @@ STAGES: dict[str, Stage] = {s.name: s for s in [
           lambda c, clip, P: _clip_video(c, clip, P),
           lambda c, clip: {"timing_summary": paths.timing_summary_file(c, clip),
                            "timing": paths.timing_file(c, clip)}),
-    Stage("20-detect-vehicles", ("detection",), True,
-          lambda c, clip, P: _clip_video(c, clip, P),
-          lambda c, clip: {"detections": paths.detections_file(c, clip)}),
-    Stage("30-track-vehicles", ("tracking",), True,
-          lambda c, clip, P: {"detections": paths.detections_file(c, clip),
-                              **_clip_video(c, clip, P)},
-          lambda c, clip: {"tracks": paths.tracks_file(c, clip)}),
+    Stage("20-detect-vehicles", ("detection", "video"), True, _detect_inputs,
+          lambda c, clip: {"detections": paths.detections_file(c, clip),
+                           "chunks": paths.chunk_log_file(c, clip)}),
+    Stage("30-track-vehicles", ("tracking", "video"), True, _track_inputs,
+          lambda c, clip: {"tracks": paths.tracks_file(c, clip),
+                           "stitch": paths.stitch_file(c, clip)}),
     Stage("40-trajectories", ("trajectory",), True,
           lambda c, clip, P: {"calibration": paths.calibration_file(c),
                               "tracks": paths.tracks_file(c, clip)},

@@ -1346,7 +1346,8 @@ def empty_tracks() -> pd.DataFrame:
 
 def track_video(video_path: str | os.PathLike, detections: pd.DataFrame,
                 params: Mapping[str, Any], max_frames: int | None = None,
-                progress: bool = False, tracker: Tracker | None = None) -> pd.DataFrame:
+                progress: bool = False, tracker: Tracker | None = None, start: int = 0,
+                stop: int | None = None, errors: str = "raise") -> pd.DataFrame:
     """Track a clip's detections.
 
     Parameters
@@ -1359,6 +1360,12 @@ def track_video(video_path: str | os.PathLike, detections: pd.DataFrame,
         ``tracking`` params section.
     max_frames : int, optional
         Only the first frames (tests, previews).
+    start, stop : int
+        Only the decoded frames ``[start, stop)`` (a chunk, :mod:`lib.chunks`); the frame
+        interval that converts the ``*_s`` params is still the whole clip's.
+    errors : {"raise", "skip"}
+        As :func:`lib.video.iter_frames` (frames for the appearance features): ``"skip"``
+        tracks on around undecodable frames, as across dropped ones.
 
     Returns
     -------
@@ -1371,17 +1378,18 @@ def track_video(video_path: str | os.PathLike, detections: pd.DataFrame,
     if len(times) < 2:
         raise TrackingError(f"{video_path}: need at least 2 frames to track")
     dt = _video.median_frame_interval(times)
+    stop = len(times) if stop is None else min(int(stop), len(times))
     tr = tracker or make_tracker(params, dt)
     by_frame = {f: g for f, g in detections.groupby("frame", sort=True)}
     empty = np.zeros((0, 4))
     if tr.needs_image:
-        frames = _video.iter_frames(video_path, stop=max_frames)
+        frames = _video.iter_frames(video_path, start=start, stop=stop, errors=errors)
     else:
-        frames = (_video.Frame(i, float(t), None) for i, t in enumerate(times))
+        frames = (_video.Frame(i, float(times[i]), None) for i in range(start, stop))
     if progress:
         from tqdm.auto import tqdm
 
-        frames = tqdm(frames, total=len(times), desc=f"track {Path(video_path).name}",
+        frames = tqdm(frames, total=max(0, stop - start), desc=f"track {Path(video_path).name}",
                       unit="frame")
     for fr in frames:
         g = by_frame.get(fr.index)
@@ -1403,18 +1411,47 @@ def write_tracks(path: str | os.PathLike, df: pd.DataFrame, params: Mapping[str,
 
 
 def run_stage(inputs: Mapping[str, Any], outputs: Mapping[str, Any], params: Mapping[str, Any],
-              progress: bool = False) -> pd.DataFrame:
+              progress: bool = False, video: Mapping[str, Any] | None = None) -> pd.DataFrame:
     """Stage 30 on named files: track ``inputs["detections"]`` (with frames from
     ``inputs["video"]``: the video or ``[video, timestamps.csv]``) and write
-    ``outputs["tracks"]``; returns the table. ``params`` is the ``tracking`` section."""
+    ``outputs["tracks"]`` and the stitch report ``outputs["stitch"]``; returns the table.
+    ``params`` is the ``tracking`` section, ``video`` the ``video`` section (schema defaults
+    when ``None``).
+
+    A chunked clip was tracked chunk by chunk (:func:`lib.chunks.track_chunk`, one job each):
+    then ``inputs["chunk_tracks"]`` lists the chunks' tracks and this joins them where they
+    overlap (:func:`lib.chunks.stitch`).
+    """
+    from . import chunks as CH
+    from .params import section_params
+    from .provenance import write_json
+
+    vp = section_params("video", video)
     dp = Path(inputs["detections"])
-    if not dp.is_file():
-        raise TrackingError(f"{dp}: detections file not found (run 20-detect-vehicles first)")
-    det = pd.read_parquet(dp)
     vids = [Path(p) for p in (inputs["video"] if isinstance(inputs["video"], (list, tuple))
                               else [inputs["video"]])]
-    df = track_video(vids[0], det, params, progress=progress)
-    write_tracks(outputs["tracks"], df, params, [vids[0], dp] + vids[1:])
+    if "chunk_tracks" in inputs:
+        times = _video.frame_times(vids[0])
+        plan = CH.plan(float(times[-1] - times[0]), float(vp["chunk_s"]), float(vp["overlap_s"]))
+        files = [Path(p) for p in inputs["chunk_tracks"]]
+        parts = [CH._read_chunk_table(f, "tracks") for f in files]
+        df, report = CH.stitch(parts, plan, params, float(vp["stitch_min_iou"]),
+                               int(vp["stitch_min_frames"]))
+        report = {"chunked": True, "chunk_s": vp["chunk_s"], "overlap_s": vp["overlap_s"],
+                  **report}
+        ins = [vids[0], *files] + vids[1:]
+    else:
+        if not dp.is_file():
+            raise TrackingError(f"{dp}: detections file not found (run 20-detect-vehicles first)")
+        det = pd.read_parquet(dp)
+        df = track_video(vids[0], det, params, progress=progress)
+        report = {"chunked": False, "chunk_s": None, "overlap_s": vp["overlap_s"],
+                  "borders": [], "chunk_tracks": int(df["track_id"].nunique()) if len(df) else 0,
+                  "tracks": int(df["track_id"].nunique()) if len(df) else 0}
+        ins = [vids[0], dp] + vids[1:]
+    write_tracks(outputs["tracks"], df, params, ins)
+    if "stitch" in outputs:
+        write_json(outputs["stitch"], report)
     return df
 
 

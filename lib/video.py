@@ -29,7 +29,7 @@ import numpy as np
 
 __all__ = [
     "VideoError", "VideoInfo", "Frame", "timestamps_path", "read_timestamps_file", "probe",
-    "frame_times", "iter_frames", "grab", "frames_at", "write_video", "median_frame_interval",
+    "frame_times", "iter_frames", "missing_ranges", "grab", "frames_at", "write_video", "median_frame_interval",
 ]
 
 
@@ -230,7 +230,8 @@ def _scaled_size(w: int, h: int, width: int | None) -> tuple[int, int]:
 
 def iter_frames(video: str | os.PathLike, timestamps: bool | str | os.PathLike = True,
                 start: int = 0, stop: int | None = None, width: int | None = None,
-                threads: bool = True, fmt: str = "bgr24") -> Iterator[Frame]:
+                threads: bool = True, fmt: str = "bgr24", errors: str = "raise",
+                faults: list | None = None) -> Iterator[Frame]:
     """Decode frames in presentation order with their true times.
 
     Parameters
@@ -241,8 +242,11 @@ def iter_frames(video: str | os.PathLike, timestamps: bool | str | os.PathLike =
         ``True`` (default): prefer ``<clip>.timestamps.csv`` beside the video when present;
         ``False``: PTS only; a path: that file.
     start, stop : int
-        Decoded-frame index range ``[start, stop)`` (``stop=None``: to the end). Frames before
-        ``start`` are decoded but not converted.
+        Decoded-frame index range ``[start, stop)`` (``stop=None``: to the end). With
+        ``start > 0`` the decoder seeks to the keyframe before frame ``start`` (each frame's
+        index is the rank of its PTS among the demuxed packets), so a chunk late in a long
+        recording costs the decoding of one group of pictures, not of the whole file before
+        it.
     width : int, optional
         Output width in px; frames wider than this are downscaled by the decoder's scaler
         (aspect kept). ``None``: full size.
@@ -250,6 +254,15 @@ def iter_frames(video: str | os.PathLike, timestamps: bool | str | os.PathLike =
         Use FFmpeg frame/slice threading.
     fmt : str
         PyAV pixel format of ``Frame.image`` (``"bgr24"``, ``"gray"``, ``"rgb24"``).
+    errors : {"raise", "skip"}
+        ``"raise"``: an undecodable frame raises :class:`VideoError`. ``"skip"``: packets are
+        decoded one by one, a packet the decoder rejects is skipped, and every frame of
+        ``[start, stop)`` that was not decoded is recorded in ``faults`` as a time range
+        (:func:`missing_ranges`): a recording with a corrupt stretch is processed around it.
+    faults : list, optional
+        With ``errors="skip"``, receives one dict per run of undecodable frames (keys
+        ``first_frame``, ``last_frame``, ``frames``, ``t_start_s``, ``t_end_s``, ``error``),
+        appended when the iteration ends.
 
     Yields
     ------
@@ -259,12 +272,18 @@ def iter_frames(video: str | os.PathLike, timestamps: bool | str | os.PathLike =
     Raises
     ------
     VideoError
-        Missing/empty/corrupt file, zero frames, decoding error, a frame without PTS (and no
-        timestamps file), or a timestamps file whose row count differs from the decoded frames
-        (checked as soon as it is known: when a frame beyond the file's rows is decoded, or at
-        the end of a full read).
+        Missing/empty/corrupt file, zero frames, decoding error (``errors="raise"``), a frame
+        without PTS (and no timestamps file), or a timestamps file whose row count differs
+        from the decoded frames (checked as soon as it is known: when a frame beyond the
+        file's rows is decoded, or at the end of a full read).
     """
+    if errors not in ("raise", "skip"):
+        raise ValueError(f"errors must be 'raise' or 'skip', got {errors!r}")
     path = Path(video)
+    if start > 0 or errors == "skip":
+        yield from _iter_indexed(path, timestamps, start, stop, width, threads, fmt, errors,
+                                 faults)
+        return
     ts_file = _ts_file(path, timestamps)
     ts = read_timestamps_file(ts_file) if ts_file is not None else None
     container = _open(path)
@@ -295,20 +314,15 @@ def iter_frames(video: str | os.PathLike, timestamps: bool | str | os.PathLike =
                     if pts0 is None:
                         pts0 = frame.pts
                     t = (frame.pts - pts0) * tb
-                if idx < start:
-                    continue
                 if stop is not None and idx >= stop:
                     return
-                if scale:
-                    img = frame.to_ndarray(width=ow, height=oh, format=fmt)
-                else:
-                    img = frame.to_ndarray(format=fmt)
-                yield Frame(idx, t, img)
+                yield Frame(idx, t, _image(frame, ow, oh, scale, fmt))
         except VideoError:
             raise
         except Exception as exc:  # av.error.InvalidDataError etc.
             raise VideoError(f"{path}: corrupt or truncated video (decoding failed after {n} "
-                             f"frames): {exc}") from exc
+                             f"frames): {exc}; chunked processing (video.chunk_s) skips "
+                             "undecodable frames and reports their time range") from exc
         if n == 0:
             raise VideoError(f"{path}: video has zero frames (zero-length video)")
         declared = int(stream.frames or 0)
@@ -320,6 +334,116 @@ def iter_frames(video: str | os.PathLike, timestamps: bool | str | os.PathLike =
                              "decoded frames; the timestamps file must list every frame")
     finally:
         container.close()
+
+
+def _image(frame, ow: int, oh: int, scale: bool, fmt: str) -> np.ndarray:
+    return (frame.to_ndarray(width=ow, height=oh, format=fmt) if scale
+            else frame.to_ndarray(format=fmt))
+
+
+def _decode_packets(container, stream, rejected: list) -> Iterator:
+    """Decoded frames of ``stream``, packet by packet; a packet the decoder rejects is
+    skipped and ``(pts, message)`` appended to ``rejected``."""
+    for packet in container.demux(stream):
+        try:
+            frames = packet.decode()
+        except Exception as exc:  # av.error.InvalidDataError etc.
+            rejected.append((packet.pts, str(exc)))
+            continue
+        yield from frames
+
+
+def _iter_indexed(path: Path, timestamps, start: int, stop: int | None, width: int | None,
+                  threads: bool, fmt: str, errors: str, faults: list | None
+                  ) -> Iterator[Frame]:
+    """:func:`iter_frames` by PTS rank: seek to ``start``, optionally skip bad packets."""
+    times, pts = _times_and_pts(path, timestamps)
+    n_all = len(pts)
+    stop = n_all if stop is None else min(int(stop), n_all)
+    start = max(0, int(start))
+    if start >= stop:
+        return
+    index_of = {int(p): i for i, p in enumerate(pts)}
+    done = np.zeros(stop - start, dtype=bool)
+    last = -1
+    rejected: list = []
+    container = _open(path)
+    try:
+        stream = container.streams.video[0]
+        if threads:
+            stream.thread_type = "AUTO"
+        cc = stream.codec_context
+        ow, oh = _scaled_size(int(cc.width), int(cc.height), width)
+        scale = (ow, oh) != (int(cc.width), int(cc.height))
+        try:
+            if start > 0:
+                container.seek(int(pts[start]), stream=stream, backward=True, any_frame=False)
+            src = (_decode_packets(container, stream, rejected) if errors == "skip"
+                   else container.decode(stream))
+            for frame in src:
+                if frame.pts is None:
+                    raise VideoError(f"{path}: a decoded frame has no presentation timestamp; "
+                                     "cannot place it (decode from the start instead)")
+                idx = index_of.get(int(frame.pts))
+                if idx is None or idx < start or idx <= last:
+                    continue      # before the range, or late (after an error a decoder may
+                                  # flush frames out of order): frames go out in index order
+                if idx >= stop:
+                    break
+                last = idx
+                done[idx - start] = True
+                yield Frame(idx, float(times[idx]), _image(frame, ow, oh, scale, fmt))
+        except VideoError:
+            raise
+        except Exception as exc:  # av.error.InvalidDataError etc.
+            raise VideoError(f"{path}: corrupt or truncated video (decoding failed after frame "
+                             f"{start + int(done.sum())}): {exc}; chunked processing "
+                             "(video.chunk_s) skips undecodable frames and reports their time "
+                             "range") from exc
+    finally:
+        container.close()
+    if done.all():
+        return
+    if errors == "raise":
+        k = start + int(np.flatnonzero(~done)[0])
+        raise VideoError(f"{path}: truncated or corrupt video: frame {k} (t = {times[k]:.3f} s) "
+                         "could not be decoded")
+    if faults is not None:
+        msg = rejected[0][1] if rejected else "frames not produced by the decoder"
+        faults.extend(missing_ranges(~done, start, times, msg))
+
+
+def missing_ranges(missing: np.ndarray, start: int, times: np.ndarray, error: str = ""
+                   ) -> list[dict]:
+    """Runs of undecoded frames as time ranges.
+
+    Parameters
+    ----------
+    missing : ndarray of bool, shape (n,)
+        ``missing[i]``: frame ``start + i`` was not decoded.
+    start : int
+        Index of the first frame of ``missing``.
+    times : ndarray, shape (N,)
+        True times of all frames of the clip, s.
+    error : str
+        The decoder's message, recorded with every run.
+
+    Returns
+    -------
+    list of dict
+        One per run: ``first_frame``, ``last_frame`` (inclusive), ``frames``, ``t_start_s``,
+        ``t_end_s`` (times of the first and last undecoded frame), ``error``.
+    """
+    idx = np.flatnonzero(np.asarray(missing, dtype=bool))
+    if len(idx) == 0:
+        return []
+    cuts = np.flatnonzero(np.diff(idx) > 1) + 1
+    out = []
+    for run in np.split(idx, cuts):
+        a, b = start + int(run[0]), start + int(run[-1])
+        out.append({"first_frame": a, "last_frame": b, "frames": b - a + 1,
+                    "t_start_s": float(times[a]), "t_end_s": float(times[b]), "error": error})
+    return out
 
 
 def grab(video: str | os.PathLike, t: float, timestamps: bool | str | os.PathLike = True,

@@ -44,6 +44,8 @@ LOADERS = {
     "tracking": lambda sec: tracking.Tracker(sec, 0.04).params,
     "trajectory": trajectory.section,
     "validation": validation.section,
+    # lib.chunks (the Snakefile's chunk plan) and stages 20 / 30 fill it with section_params
+    "video": lambda sec: params.section_params("video", sec),
 }
 
 

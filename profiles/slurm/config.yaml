@@ -18,3 +18,10 @@ set-resources:
     runtime: 120
   track_vehicles:
     runtime: 120
+  # one chunk of a long recording (video.chunk_s): minutes of video, bounded memory
+  detect_chunk:
+    runtime: 60
+    mem_mb: 4000
+  track_chunk:
+    runtime: 60
+    mem_mb: 4000
