@@ -49,7 +49,7 @@ from . import paths
 
 __all__ = ["Chunk", "ChunkError", "plan", "clip_duration", "clip_chunks", "frame_range",
            "detect_chunk", "track_chunk", "gather_detections", "stitch", "chunk_log",
-           "write_clip_log", "chunk_files"]
+           "write_clip_log", "chunk_files", "decode_table"]
 
 #: the kinds of per-chunk files (``paths.chunk_file``)
 KINDS = {"detections": "detections.parquet", "decode": "decode.json",
@@ -305,6 +305,36 @@ def write_clip_log(path: str | Path, log: Mapping) -> Path:
     return write_json(path, dict(log))
 
 
+def decode_table(files: Sequence[str | Path]) -> pd.DataFrame:
+    """The clips' chunking and undecodable stretches as a report table, one row per clip.
+
+    Parameters
+    ----------
+    files : sequence of path
+        The clips' ``<clip>.chunks.json`` (stage 20; the report's input ``chunks``).
+
+    Returns
+    -------
+    DataFrame
+        ``clip``, ``jobs`` (``one`` or ``N chunks of L s``), ``undecodable frames`` and
+        ``undecodable stretches`` (each as ``t_start-t_end s``, or ``none``).
+    """
+    rows = []
+    for f in files:
+        p = Path(f)
+        try:
+            d = json.loads(p.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ChunkError(f"{p}: cannot read the chunk log ({exc}); rerun stage 20") from None
+        clip = p.name[: -len(".chunks.json")] if p.name.endswith(".chunks.json") else p.stem
+        jobs = (f"{len(d['chunks'])} chunks of {d['chunk_s']:g} s" if d.get("chunked")
+                else "one")
+        where = ", ".join(f"{fl['t_start_s']:.2f}-{fl['t_end_s']:.2f} s" for fl in d["faults"])
+        rows.append([clip, jobs, int(d["undecodable_frames"]), where or "none"])
+    return pd.DataFrame(rows, columns=["clip", "jobs", "undecodable frames",
+                                       "undecodable stretches"])
+
+
 # ---------------------------------------------------------------------------------------------
 # stitch
 # ---------------------------------------------------------------------------------------------
@@ -371,8 +401,7 @@ def stitch(parts: Sequence[pd.DataFrame], chunks: Sequence[Chunk], tracking: Map
     if len(parts) != len(chunks):
         raise ChunkError(f"{len(parts)} chunk track tables for {len(chunks)} chunks")
     tp = section_params("tracking", tracking)
-    nxt: dict[tuple[int, int], tuple[int, int]] = {}
-    prv: dict[tuple[int, int], tuple[int, int]] = {}
+    prv: dict[tuple[int, int], tuple[int, int]] = {}   # (chunk, id) -> its partner before
     borders = []
     for k in range(1, len(chunks)):
         b_t = chunks[k].own_start_s
@@ -387,7 +416,6 @@ def stitch(parts: Sequence[pd.DataFrame], chunks: Sequence[Chunk], tracking: Map
             cost = np.where(ok, -np.nan_to_num(s), 1.0)
             for i, j in zip(*linear_sum_assignment(cost)):
                 if ok[i, j]:
-                    nxt[(k - 1, int(ia[i]))] = (k, int(ib[j]))
                     prv[(k, int(ib[j]))] = (k - 1, int(ia[i]))
                     joined.append(float(s[i, j]))
         borders.append({"border_s": b_t, "tracks_before": int(len(ia)),

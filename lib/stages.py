@@ -204,7 +204,7 @@ def _per_clip(kind: str, c: str, P: Mapping) -> list[Path]:
     """One file of ``kind`` per clip, in the order of ``P["clips"]``."""
     fn = {"tracks": paths.tracks_file, "kinematics": paths.kinematics_file,
           "truth": paths.truth_file, "timing": paths.timing_file,
-          "timing_summary": paths.timing_summary_file}[kind]
+          "timing_summary": paths.timing_summary_file, "chunks": paths.chunk_log_file}[kind]
     return [fn(c, clip) for clip in P["clips"]]
 
 
@@ -227,6 +227,8 @@ def _report_inputs(c: str, clip: str | None, P: Mapping) -> Files:
         "summary": paths.processed_file(c, "summary.json"),
         "stages": [paths.stage_notebook(c, "10-calibrate-camera")],
         "timing_summary": _per_clip("timing_summary", c, P),
+        # every clip's chunk log: how it was cut into jobs, undecodable stretches (stage 20)
+        "chunks": _per_clip("chunks", c, P),
         # the evidence register of every file above (lib.evidence; made before the report,
         # which states its SHA-256)
         "evidence": paths.processed_file(c, "evidence.json"),

@@ -287,18 +287,21 @@ def image_differences(path: str | os.PathLike, width_px: int, block_px: int,
         ``b_k``: largest mean absolute difference of a ``block_px`` x ``block_px`` block
         (a small mover changes a few blocks a lot), grey levels; ``b_0 = NaN``.
     """
-    d, b = [np.nan], [np.nan]
-    prev = None
-    for fr in video.iter_frames(path, timestamps, width=width_px, fmt="gray"):
+    n = len(video.frame_times(path, timestamps))
+    d, b = np.full(n, np.nan), np.full(n, np.nan)
+    prev, prev_k = None, -2
+    # undecodable frames (a corrupt stretch; stage 20 reports it) are skipped: the frames
+    # beside them have no predecessor to compare with (NaN)
+    for fr in video.iter_frames(path, timestamps, width=width_px, fmt="gray", errors="skip"):
         g = fr.image.astype(np.int16)
-        if prev is not None:
+        if prev is not None and fr.index == prev_k + 1:
             a = np.abs(g - prev)
-            d.append(float(np.mean(a)))
+            d[fr.index] = float(np.mean(a))
             h, w = (a.shape[0] // block_px) * block_px, (a.shape[1] // block_px) * block_px
             blocks = a[:h, :w].reshape(h // block_px, block_px, w // block_px, block_px)
-            b.append(float(blocks.mean(axis=(1, 3)).max()) if h and w else d[-1])
-        prev = g
-    return np.asarray(d, dtype=float), np.asarray(b, dtype=float)
+            b[fr.index] = float(blocks.mean(axis=(1, 3)).max()) if h and w else d[fr.index]
+        prev, prev_k = g, fr.index
+    return d, b
 
 
 def _local_level(x: np.ndarray, half_window: int) -> np.ndarray:

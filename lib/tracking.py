@@ -1655,9 +1655,13 @@ def contact_sheet(video_path: str | os.PathLike, table: pd.DataFrame, n: int = 6
             lo, hi = t_all[0], t_all[-1]
         times = np.linspace(lo, hi, n + 2)[1:-1] if n > 1 else [(lo + hi) / 2]
     tiles = []
+    src_w = _video.probe(video_path).width
     for t in times:
-        fr = _video.grab(video_path, float(t), width=width)
-        s = fr.image.shape[1] / _video.probe(video_path).width
+        try:
+            fr = _video.grab(video_path, float(t), width=width)
+        except _video.VideoError:
+            continue      # an undecodable stretch of the file (stage 20 lists it): no tile
+        s = fr.image.shape[1] / src_w
         rows = table[table.frame == fr.index]
         tr = None
         if label_col == "track_id" and trail_s > 0 and len(table):
@@ -1668,6 +1672,9 @@ def contact_sheet(video_path: str | os.PathLike, table: pd.DataFrame, n: int = 6
         cv2.putText(img, f"frame {fr.index}  t={fr.t:.3f} s  n={len(rows)}", (6, 18),
                     cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
         tiles.append(img)
+    if not tiles:
+        raise _video.VideoError(f"{video_path}: none of the contact sheet's frames could be "
+                                "decoded")
     cols = 3 if len(tiles) > 4 else 2 if len(tiles) > 1 else 1
     h, w = tiles[0].shape[:2]
     while len(tiles) % cols:
@@ -1686,7 +1693,7 @@ def write_preview(video_path: str | os.PathLike, tracks: pd.DataFrame, out: str 
     matched = tracks[tracks.matched] if len(tracks) else tracks
 
     def frames():
-        for fr in _video.iter_frames(video_path, width=width):
+        for fr in _video.iter_frames(video_path, width=width, errors="skip"):
             if fr.t > max_s:
                 return
             s = fr.image.shape[1] / src_w

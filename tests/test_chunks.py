@@ -315,3 +315,27 @@ def test_killing_the_dag_mid_chunk_and_rerunning_redoes_only_the_unfinished_chun
     redone = [ln for ln in r.stderr.splitlines() if ln.strip().startswith("wildcards:")]
     assert len(redone) == 2 * len(plan) - len(done) + len(rewritten)   # only those jobs
     assert not list(chunk_dir.glob(".*.tmp"))                 # no temporary file left behind
+
+
+def test_frame_timing_contact_sheets_and_the_report_table_survive_a_corrupt_stretch(clip, tmp_path):
+    """Stage 15 and the notebooks' pictures decode around a corrupt stretch; the report's
+    table names it."""
+    from lib import timing
+
+    bad = tmp_path / "cam1.mp4"
+    _corrupt(clip, bad, 2.4, 3.0)
+    summary, frames = timing.analyse(bad)
+    assert summary.n_frames == 150 and summary.n_missing == 0
+    sheet = TR.contact_sheet(bad, TR.empty_tracks(), n=6, width=160)
+    assert sheet.ndim == 3
+    log = tmp_path / "cam1.chunks.json"
+    plan = CH.plan(V.frame_times(bad)[-1], 2.0, 1.0)
+    for ch in plan:
+        CH.detect_chunk(bad, ch, MOG2, tmp_path / f"{ch.name}.parquet",
+                        tmp_path / f"{ch.name}.decode.json", warmup_s=1.0)
+    CH.write_clip_log(log, CH.chunk_log([tmp_path / f"{ch.name}.decode.json" for ch in plan],
+                                        plan, 2.0, 1.0, 150))
+    tab = CH.decode_table([log])
+    assert tab.loc[0, "clip"] == "cam1" and tab.loc[0, "jobs"] == "3 chunks of 2 s"
+    assert tab.loc[0, "undecodable frames"] >= 16
+    assert tab.loc[0, "undecodable stretches"].startswith("2.")
