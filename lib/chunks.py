@@ -506,8 +506,11 @@ def main(argv: list[str] | None = None) -> int:
             tr = track_chunk(vids[0], ins["detections"], ch, P["tracking"], outs["tracks"],
                              vids[1:])
             print(f"{a.crossing}/{a.clip} {ch.name}: {tr['track_id'].nunique()} tracks")
-    except OSError as exc:
-        print(f"error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
+    except (OSError, ValueError) as exc:   # WriteError, VideoError, ChunkError, ...
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        print(f"error: {a.step} {a.crossing}/{a.clip} {a.chunk}: {where}"
+              f"{exc.strerror if isinstance(exc, OSError) and exc.strerror else exc}",
+              file=sys.stderr)
         return 1
     return 0
 

@@ -339,3 +339,32 @@ def test_frame_timing_contact_sheets_and_the_report_table_survive_a_corrupt_stre
     assert tab.loc[0, "clip"] == "cam1" and tab.loc[0, "jobs"] == "3 chunks of 2 s"
     assert tab.loc[0, "undecodable frames"] >= 16
     assert tab.loc[0, "undecodable stretches"].startswith("2.")
+
+
+def test_a_chunk_job_that_cannot_write_says_which_file_in_its_last_line(clip, tmp_path, capsys,
+                                                                        monkeypatch):
+    """``python -m lib.chunks`` (a chunk job): a full disk ends with one line naming the output."""
+    root = tmp_path / "root"
+    (root / "params").mkdir(parents=True)
+    (root / "params" / "tiny.yaml").write_text(yaml.safe_dump({
+        "crossing": "tiny", "clips": ["cam1"], "detection": MOG2,
+        "video": {"chunk_s": 2.0, "overlap_s": 0.5}}))
+    vid = root / "data" / "raw" / "tiny" / "videos" / "cam1.mp4"
+    vid.parent.mkdir(parents=True)
+    shutil.copy(clip, vid)
+    monkeypatch.setattr(paths, "ROOT", root)
+    monkeypatch.setenv("WORKBENCH_DATA", str(root / "data"))
+    out = paths.chunk_file("tiny", "cam1", "c001", "detections.parquet")
+    io = {"input": {"video": [str(vid)]},
+          "output": {"detections": str(out),
+                     "decode": str(paths.chunk_file("tiny", "cam1", "c001", "decode.json"))}}
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with mock.patch("pyarrow.parquet.write_table", full):
+        rc = CH.main(["detect", "tiny", "cam1", "c001", "--io", json.dumps(io)])
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert rc == 1
+    assert err.startswith("error: detect tiny/cam1 c001: ") and str(out) in err
+    assert "no space left" in err and not out.exists()
