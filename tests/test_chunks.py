@@ -139,15 +139,14 @@ def _track(tid, frames, x0, vx, matched=True):
 
 def test_stitch_joins_the_same_boxes_across_the_border_and_trims_the_unjoined():
     plan = CH.plan(10.0, 4.0, 2.0)          # borders at 4 and 8 s; overlap +-1 s
-    assert len(plan) == 2 or len(plan) == 3
-    plan = plan[:2] if len(plan) == 2 else plan
+    assert len(plan) == 3
     # vehicle A: seen by chunk 0 until 5 s and by chunk 1 from 3 s (local ids 7 and 2)
     a0 = _track(7, range(0, 125), 0.0, 1.0)
     a1 = _track(2, range(75, 200), 0.0, 1.0)
     # vehicle B only in chunk 1's overlap before the border (chunk 0 missed it): trimmed
     b1 = _track(5, range(80, 95), 300.0, 0.0)
     c0, c1 = a0, pd.concat([a1, b1], ignore_index=True)
-    parts = [c0, c1] + [TR.empty_tracks()] * (len(plan) - 2)
+    parts = [c0, c1, TR.empty_tracks()]
     out, rep = CH.stitch(parts, plan, {"link": {"enabled": False}})
     assert rep["borders"][0]["joined"] == 1
     assert rep["borders"][0]["median_iou"] == pytest.approx(1.0)
@@ -284,7 +283,7 @@ def test_killing_the_dag_mid_chunk_and_rerunning_redoes_only_the_unfinished_chun
     shutil.copy(clip, vid)
     env = dict(os.environ, WORKBENCH_ROOT=str(root), WORKBENCH_DATA=str(root / "data"))
     plan = CH.plan(V.frame_times(vid)[-1], 2.0, 0.5)
-    targets = [str(Path("data/interim/tiny/chunks") / f"cam1.{c.name}.tracks.parquet")
+    targets = [str(Path("data/interim/tiny/chunks") / f"cam1.{c.name}.detections.parquet")
                for c in plan]
     # --rerun-incomplete as in profiles/local and the Makefile: the job that was running
     # when the DAG was killed is redone (its output, written atomically, may or may not exist)
@@ -295,12 +294,12 @@ def test_killing_the_dag_mid_chunk_and_rerunning_redoes_only_the_unfinished_chun
     proc = subprocess.Popen(cmd, cwd=root, env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 240
-    while len(outs()) < 2 and proc.poll() is None and time.time() < deadline:
+    while len(outs()) < 1 and proc.poll() is None and time.time() < deadline:
         time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGKILL)        # the DAG and the chunk job it was running
     proc.wait()
     done = {p.name: p.stat().st_mtime_ns for p in outs()}
-    assert 2 <= len(done) < 2 * len(plan), done
+    assert 1 <= len(done) < len(plan), done
     # a killed Snakemake leaves its lock: --unlock (README, "When a run is killed"), then rerun
     u = subprocess.run(cmd + ["--unlock"], cwd=root, env=env, capture_output=True, text=True,
                        timeout=120)
@@ -308,12 +307,12 @@ def test_killing_the_dag_mid_chunk_and_rerunning_redoes_only_the_unfinished_chun
     r = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     after = {p.name: p.stat().st_mtime_ns for p in outs()}
-    assert len(after) == 2 * len(plan)
+    assert len(after) == len(plan)
     rewritten = [k for k, v in done.items() if after[k] != v]
     assert len(rewritten) <= 1             # finished chunks were not redone (but the one job
     #                                        running at the kill, if it had just written)
     redone = [ln for ln in r.stderr.splitlines() if ln.strip().startswith("wildcards:")]
-    assert len(redone) == 2 * len(plan) - len(done) + len(rewritten)   # only those jobs
+    assert len(redone) == len(plan) - len(done) + len(rewritten)   # only those jobs
     assert not list(chunk_dir.glob(".*.tmp"))                 # no temporary file left behind
 
 
