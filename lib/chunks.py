@@ -185,8 +185,10 @@ def detect_chunk(video: str | Path, chunk: Chunk, params: Mapping[str, Any],
     """Detect over one chunk (stage 20, scatter) and write its detections and decode log.
 
     Undecodable frames are skipped and their time ranges recorded (``faults`` of the decode
-    log); the detector starts ``warmup_s`` before the chunk's first frame (a stateful one
-    only) as it would at a clip's (MOG2's initial background from the seconds after it).
+    log). A stateful detector (MOG2) starts from the background the whole clip starts from
+    (``mog2.init_background_s`` at the clip's start) and runs ``warmup_s`` before the chunk's
+    first frame, learning without freezing, so that at the chunk's start its model is close
+    to that of one continuous run.
 
     Parameters
     ----------
@@ -206,6 +208,7 @@ def detect_chunk(video: str | Path, chunk: Chunk, params: Mapping[str, Any],
     """
     from . import detection as D
     from . import video as _video
+    from .params import section_params
     from .provenance import write_json
 
     times = _video.frame_times(video)
@@ -215,8 +218,15 @@ def detect_chunk(video: str | Path, chunk: Chunk, params: Mapping[str, Any],
         w0 = int(np.searchsorted(times, times[i0] - warmup_s, "left"))
     faults: list[dict] = []
     if i1 > i0:
+        # every chunk starts from the background the whole clip starts from (MOG2's initial
+        # background of the clip's first seconds, where no queue has formed yet): a background
+        # estimated at a busy moment inside a long recording takes in the dark parts that the
+        # vehicles queuing at a stop line share, and keeps them as a ghost for minutes; the
+        # warm-up then adapts it to the chunk's own light (frozen pixels are learned there)
+        m = section_params("detection", params)["mog2"]
+        bg = (0, float(m["init_background_s"]), None)
         det = D.detect_video(video, params, start=w0, stop=i1, errors="skip", faults=faults,
-                             record_from=i0)
+                             record_from=i0, background=bg)
     else:
         det = D.detections_frame([])
     # each undecodable frame is reported once: by the chunk that owns it (eq. 1)

@@ -433,6 +433,9 @@ class Mog2Detector(Detector):
         self.bg.setBackgroundRatio(float(m["background_ratio"]))
         self.learning_rate = float(m["learning_rate"])
         self.n_seen = 0
+        #: frames still to be learned without freezing (a chunk's warm-up: a ghost the
+        #: starting background holds is learned away before the chunk's own frames)
+        self.free_frames = 0
         self.last_mask: np.ndarray | None = None
         self._fg_count: np.ndarray | None = None
 
@@ -454,7 +457,8 @@ class Mog2Detector(Detector):
             small = cv2.GaussianBlur(small, (k, k), 0)
         return small, s
 
-    def initialise_background(self, images: Iterable[np.ndarray]) -> np.ndarray:
+    def initialise_background(self, images: Iterable[np.ndarray],
+                              early_weight: float | None = None) -> np.ndarray:
         """Start the background model from the per-pixel temporal median of ``images``.
 
         The median (at processing size) is learned as if it had been seen for ``history``
@@ -466,6 +470,10 @@ class Mog2Detector(Detector):
         ----------
         images : iterable of (H, W, 3) uint8 arrays
             BGR frames sampled from the clip start (full-frame size).
+        early_weight : float, optional
+            ``mode``: weight of the first sample against the last (default
+            ``mog2.init_background_early_weight``; 1 where the first sample is not the scene
+            before any vehicle arrived, e.g. a chunk of a long recording).
 
         Returns
         -------
@@ -479,7 +487,8 @@ class Mog2Detector(Detector):
         stack = np.stack(prepared)
         if self.m["init_background_method"] == "mode":
             med = modal_background(stack, float(self.m["init_background_tol"]),
-                                   early_weight=float(self.m["init_background_early_weight"]))
+                                   early_weight=float(self.m["init_background_early_weight"]
+                                                      if early_weight is None else early_weight))
         else:
             med = np.median(stack, axis=0).astype(np.uint8)
         hist = int(self.m["history"])
@@ -500,8 +509,9 @@ class Mog2Detector(Detector):
         hold_max = int(self.m["freeze_max_frames"])
         # no freezing while the model builds up (the first `history` frames): vehicles in view
         # at the start of the clip would otherwise leave frozen "ghosts" where they stood
-        if hold_max > 0 and self.n_seen < int(self.m["history"]):
+        if hold_max > 0 and (self.n_seen < int(self.m["history"]) or self.free_frames > 0):
             hold_max = 0
+        self.free_frames = max(0, self.free_frames - 1)
         if hold_max > 0:
             # selective update: classify without learning, then learn from a frame in which the
             # current foreground is replaced by the background estimate, so that a vehicle that
@@ -1192,7 +1202,8 @@ def detect_video(video_path: str | os.PathLike, params: Mapping[str, Any],
                  on_frame: Callable[[_video.Frame, Detections], None] | None = None,
                  progress: bool = False, start: int = 0, stop: int | None = None,
                  errors: str = "raise", faults: list | None = None,
-                 record_from: int | None = None) -> pd.DataFrame:
+                 record_from: int | None = None,
+                 background: tuple[int, float, float] | None = None) -> pd.DataFrame:
     """Run the configured detector over a clip.
 
     Parameters
@@ -1219,6 +1230,10 @@ def detect_video(video_path: str | os.PathLike, params: Mapping[str, Any],
     record_from : int, optional
         Frames ``[start, record_from)`` are a warm-up: the detector sees them (MOG2 learns the
         background as in a continuous run) but their detections are not kept.
+    background : (int, float, float), optional
+        MOG2's starting background sampled from ``seconds`` after frame ``first`` with mode
+        weight ``early_weight`` (``(first, seconds, early_weight)``) instead of from
+        ``mog2.init_background_s`` after ``start`` (a chunk: :func:`lib.chunks.detect_chunk`).
 
     Returns
     -------
@@ -1230,9 +1245,13 @@ def detect_video(video_path: str | os.PathLike, params: Mapping[str, Any],
     if max_frames is not None:
         stop = max_frames if stop is None else min(stop, max_frames)
     if isinstance(det, Mog2Detector) and float(det.m["init_background_s"]) > 0:
-        det.initialise_background(_start_frames(video_path, float(det.m["init_background_s"]),
+        b0, bs, bw = (start, float(det.m["init_background_s"]), None) if background is None \
+            else background
+        det.initialise_background(_start_frames(video_path, bs,
                                                 int(det.m["init_background_frames"]), max_frames,
-                                                start=start, errors=errors))
+                                                start=b0, errors=errors), early_weight=bw)
+    if isinstance(det, Mog2Detector) and record_from is not None and record_from > start:
+        det.free_frames = record_from - start
     rows = []
     frames = _video.iter_frames(video_path, start=start, stop=stop, errors=errors,
                                 faults=faults)
