@@ -546,3 +546,42 @@ def test_scene_stops_observability_and_matching():
     assert r1.dt_onset_s == pytest.approx(-0.02) and r1.dt_stop_s == pytest.approx(0.05)
     s = validation.stop_summary(m)
     assert s["observable"] == 1 and s["found"] == 1 and s["false"] == 1
+
+
+def test_braking_study_anchors_span_the_given_times():
+    """A stop stands still (or brakes) across every anchor time; the stops before the first
+    anchored one keep their schedule; too many stops raise StudyOverflow with the count that
+    fits, which study_capacity returns."""
+    from lib.simulate import StudyOverflow, study_capacity
+    from lib.simulate.scene import Road, build_vehicles
+
+    anchors = [{"t_s": 40.0}, {"t_s": 75.0, "phase": "braking"}]
+    base = _study_spec(n=12, other_lane_per_min=0.0)
+    base["duration_s"] = 100.0
+    n_fit = study_capacity(base)
+    spec = copy.deepcopy(base)
+    spec["braking_study"]["anchors"] = anchors
+    n_anch = study_capacity(spec)
+    assert 0 < n_anch <= n_fit
+    spec["braking_study"]["n"] = n_anch
+    study = [v for v in build_scene(spec).vehicles if v.source == "braking_study"]
+    assert len(study) == n_anch
+    for an in anchors:
+        key = f"anchor_{an.get('phase', 'standstill')}_s"
+        (v,) = [v for v in study if v.meta.get(key) == an["t_s"]]
+        t_on, t_st = v.meta["t_on"], v.meta["t_stop"]
+        lo, hi = (t_on, t_st) if key == "anchor_braking_s" else (t_st, t_st + v.meta["wait_s"])
+        assert lo <= an["t_s"] <= hi
+    plain = [v for v in build_scene(dict(base, braking_study={**base["braking_study"], "n": n_fit}))
+             .vehicles if v.source == "braking_study"]
+    first = min(v.meta["study_index"] for v in study if any(k.startswith("anchor") for k in v.meta))
+    for a, b in zip(plain[:first], study[:first]):
+        assert a.meta["t_on"] == b.meta["t_on"] and a.meta["decel_ms2"] == b.meta["decel_ms2"]
+    s = validate_spec(dict(spec, braking_study={**spec["braking_study"], "n": n_anch + 1}))
+    with pytest.raises(StudyOverflow) as ei:
+        build_vehicles(s, Road(s["road"]))
+    assert ei.value.fitted == n_anch
+    with pytest.raises(SpecError, match=r"braking_study.anchors\[0\].t_s"):
+        build_scene(dict(spec, braking_study={**spec["braking_study"], "anchors": [{"t_s": 120.0}]}))
+    with pytest.raises(SpecError, match="no stop left"):
+        build_scene(dict(spec, braking_study={**spec["braking_study"], "n": 2}))

@@ -58,12 +58,12 @@ from ..gnss.nmea import NmeaStyle, course_from_heading, nmea_sentences
 from . import kinematics
 from .render import Renderer
 from .scene import DIMS, Road, Vehicle, build_vehicles, choose_markers
-from .spec import SCENE_SCHEMA, SpecError, load_spec, validate_spec
+from .spec import SCENE_SCHEMA, SpecError, StudyOverflow, load_spec, validate_spec
 
 __all__ = ["SpecError", "SCENE_SCHEMA", "Scene", "build_scene", "load_spec", "validate_spec",
            "simulate", "frame_times", "PinholeCamera", "kinematics", "TRUTH_COLUMNS", "CLIP",
            "VideoWriter", "params_for", "gnss_section", "timing_truth",
-           "TIMING_TRUTH_COLUMNS"]
+           "TIMING_TRUTH_COLUMNS", "StudyOverflow", "study_capacity"]
 
 CLIP = "cam1"
 TRUTH_COLUMNS = ["frame", "t", "vehicle_id", "cls", "x", "y", "antenna_x", "antenna_y",
@@ -535,6 +535,41 @@ def build_scene(spec: dict | str | os.PathLike, source: str | None = None) -> Sc
         return Scene(s, str(spec), "scene" if params else "")
     s = validate_spec(spec, source or "<spec>")
     return Scene(s, source or "<spec>")
+
+
+def study_capacity(spec: dict, source: str = "<spec>") -> int:
+    """How many stops of the spec's ``braking_study`` fit in its clip.
+
+    The study is scheduled with the schema's largest ``n``; the stops before the first that
+    would end less than 0.5 s before ``duration_s`` fit. A stop's draws and schedule do not
+    depend on ``n``, so the spec with ``n`` set to the result keeps the same stops.
+
+    Parameters
+    ----------
+    spec : dict
+        Bare scene spec (not validated yet) with a ``braking_study``.
+    source : str
+        Name in error messages.
+
+    Returns
+    -------
+    int
+        The number of stops that fit (at most the schema's maximum of ``n``).
+
+    Raises
+    ------
+    SpecError
+        When the spec is invalid or an anchor cannot be spanned.
+    """
+    s = dict(spec)
+    n_max = SCENE_SCHEMA["properties"]["braking_study"]["properties"]["n"]["maximum"]
+    s["braking_study"] = {**(spec.get("braking_study") or {}), "n": n_max}
+    s = validate_spec(s, source)
+    try:
+        build_vehicles(s, Road(s["road"]), source)
+    except StudyOverflow as exc:
+        return exc.fitted
+    return n_max
 
 
 class VideoWriter:

@@ -19,12 +19,18 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import kinematics as kin
-from .spec import SpecError
+from .spec import SpecError, StudyOverflow
 
 KMH = 1 / 3.6
 
 #: Nominal body dimensions (length, width, height), m.
 DIMS = {"car": (4.6, 1.8, 1.45), "van": (5.4, 2.0, 2.3), "bus": (12.0, 2.55, 3.1)}
+
+#: A braking-study anchor at t is given to the first stop whose earliest-scheduled phase (its
+#: standstill or braking) is centred at most this many seconds before t: that stop is delayed
+#: to centre its phase on t. Consecutive study stops are 4-5 s apart in the shipped scenes, so
+#: the next stop could not have reached t any earlier (it would start after t).
+ANCHOR_LOOKAHEAD_S = 8.0
 
 #: Body colours (B, G, R) drawn with jitter.
 PALETTE = [(235, 235, 235), (190, 192, 195), (120, 122, 125), (40, 40, 42), (140, 60, 25),
@@ -187,6 +193,52 @@ def _schedule(make, lead, lane, L, t_min, min_gap, t_horizon):
     raise RuntimeError("could not schedule a vehicle")
 
 
+def _anchor(pending: list, make, lead, lane, L, m, T, min_gap, horizon, phases, i, source, pre):
+    """Give the stop scheduled at enter time ``T`` the anchors it spans (see
+    :data:`ANCHOR_LOOKAHEAD_S`), delaying it when it is the stop to span the next one.
+
+    Parameters
+    ----------
+    pending : list of (index, anchor)
+        The anchors not yet spanned, in time order; spanned ones are removed.
+    make, lead, lane, L, min_gap, horizon
+        As for :func:`_schedule`.
+    m, T : Motion, float
+        The stop's earliest schedule.
+    phases : (float, float, float)
+        Onset, standstill start and departure, s after the enter time.
+    i : int
+        The stop's index (messages).
+
+    Returns
+    -------
+    (Motion, float, list)
+        The schedule (delayed or not) and the anchors it spans.
+    """
+    t_on, t_hold, t_go = phases
+    window = {"braking": (t_on, t_hold), "standstill": (t_hold, t_go)}
+    held: list = []
+    while pending:
+        k, an = pending[0]
+        a, b = (T + x for x in window[an["phase"]])
+        if a <= an["t_s"] <= b:
+            held.append(pending.pop(0))
+            continue
+        if a > an["t_s"]:
+            raise SpecError(f"{source}: {pre}braking_study.anchors[{k}].t_s: stop {i + 1} "
+                            f"starts its {an['phase']} at {a:.2f} s, after t = {an['t_s']} s, "
+                            f"and no earlier stop came within {ANCHOR_LOOKAHEAD_S} s of it")
+        if held or (a + b) / 2 + ANCHOR_LOOKAHEAD_S < an["t_s"]:
+            break
+        m, T = _schedule(make, lead, lane, L, T + an["t_s"] - (a + b) / 2, min_gap, horizon)
+        a, b = (T + x for x in window[an["phase"]])
+        if not a <= an["t_s"] <= b:
+            raise SpecError(f"{source}: {pre}braking_study.anchors[{k}].t_s: stop {i + 1} "
+                            f"cannot span t = {an['t_s']} s (its {an['phase']} is {a:.2f}-"
+                            f"{b:.2f} s after keeping min_gap_m)")
+    return m, T, held
+
+
 def _occupancy(veh: Vehicle, box, t_max) -> tuple[float, float] | None:
     tt = np.arange(veh.motion.t_enter, t_max, 0.05)
     st = veh.state(tt)
@@ -244,6 +296,8 @@ def _braking_study(spec, bs, road: Road, rng, source, pre) -> list[Vehicle]:
     leads: dict[int, Vehicle | None] = {k: None for k in lanes}
     t_min = bs["start_s"]
     horizon = 60.0
+    order = {"standstill": 0, "braking": 1}
+    pending = sorted(enumerate(bs["anchors"]), key=lambda x: (x[1]["t_s"], order[x[1]["phase"]]))
     for i in range(bs["n"]):
         v0 = rng.uniform(*bs["v0_kmh"]) * KMH
         D = float(rng.normal(bs["decel_mean_ms2"], bs["decel_sd_ms2"]))
@@ -273,13 +327,20 @@ def _braking_study(spec, bs, road: Road, rng, source, pre) -> list[Vehicle]:
                                ease_ratio=law[2])
 
         m, T = _schedule(make, leads[k_lane], lane, L, t_min, bs["min_gap_m"], horizon)
-        t_on = T + s_on / v0
-        t_stop = t_on + kin.braking_duration(v0, D, *law)
+        t_brake = s_on / v0
+        t_hold = t_brake + kin.braking_duration(v0, D, *law)
+        m, T, held = _anchor(pending, make, leads[k_lane], lane, L, m, T, bs["min_gap_m"],
+                             horizon, (t_brake, t_hold, t_hold + wait), i, source, pre)
+        t_on = T + t_brake
+        t_stop = T + t_hold
         if t_stop + 0.5 > dur:
-            raise SpecError(f"{source}: {pre}braking_study.n: only {i} of {bs['n']} stops fit "
-                            f"in duration_s = {dur} s (stop {i + 1} would end at {t_stop:.1f} s)")
+            raise StudyOverflow(f"{source}: {pre}braking_study.n: only {i} of {bs['n']} stops "
+                                f"fit in duration_s = {dur} s (stop {i + 1} would end at "
+                                f"{t_stop:.1f} s)", fitted=i)
         meta = {"decel_ms2": D, "v0_ms": v0, "t_on": t_on, "t_stop": t_stop,
                 "s_stop": stop_s, "wait_s": wait, "accel_ms2": A, "study_index": i}
+        for k_an, an in held:
+            meta[f"anchor_{an['phase']}_s"] = float(an["t_s"])
         if J is not None or ease_s > 0:
             meta.update({"jerk_ms3": J, "ease_s": ease_s, "ease_ratio": ease_r,
                          "mean_decel_ms2": v0 / (t_stop - t_on)})
@@ -288,6 +349,10 @@ def _braking_study(spec, bs, road: Road, rng, source, pre) -> list[Vehicle]:
         out.append(veh)
         leads[k_lane] = veh
         t_min = T + 0.5
+    if pending:
+        k_an, an = pending[0]
+        raise SpecError(f"{source}: {pre}braking_study.anchors[{k_an}].t_s: no stop left for "
+                        f"t = {an['t_s']} s ({an['phase']}): all {bs['n']} stops end before it")
     # other traffic -----------------------------------------------------------------------
     n = road.n
     traffic: list[Vehicle] = []

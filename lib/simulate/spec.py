@@ -17,11 +17,20 @@ from typing import Any
 import yaml
 from jsonschema import Draft202012Validator
 
-__all__ = ["SpecError", "SCENE_SCHEMA", "validate_spec", "load_spec", "is_params_file"]
+__all__ = ["SpecError", "StudyOverflow", "SCENE_SCHEMA", "validate_spec", "load_spec",
+           "is_params_file"]
 
 
 class SpecError(ValueError):
     """Invalid scene spec; the message names the file and the key path."""
+
+
+class StudyOverflow(SpecError):
+    """A braking study with more stops than fit in the clip; ``fitted`` = how many fit."""
+
+    def __init__(self, message: str, fitted: int):
+        super().__init__(message)
+        self.fitted = int(fitted)
 
 
 def _num(default, desc, **kw):
@@ -250,6 +259,22 @@ SCENE_SCHEMA: dict = {
                 "ease_share": _num(1.0, "share of the stops that ease off when ease_s is given",
                                    minimum=0, maximum=1),
                 "start_s": _num(0.0, "earliest enter time of the first stop, s"),
+                "anchors": {
+                    "type": "array", "default": [],
+                    "description": "scene times a stop must span: the first stop whose "
+                                   "earliest schedule comes within ANCHOR_LOOKAHEAD_S of "
+                                   "t_s is delayed so that its standstill (or braking) phase "
+                                   "is centred on t_s (e.g. chunk borders)",
+                    "items": {
+                        "type": "object", "additionalProperties": False, "required": ["t_s"],
+                        "properties": {
+                            "t_s": {"type": "number", "description": "scene time, s"},
+                            "phase": {"enum": ["standstill", "braking"],
+                                      "default": "standstill",
+                                      "description": "the phase that spans t_s"},
+                        },
+                    },
+                },
                 "stop_gap_m": _num(1.0, "front bumper to stop line at rest, m", minimum=0),
                 "wait_s": {"type": "array", "items": {"type": "number", "minimum": 0},
                            "minItems": 2, "maxItems": 2, "default": [0.8, 1.5],
@@ -389,6 +414,10 @@ def _semantic_checks(s: dict, source: str, prefix: str) -> None:
             err(["braking_study", "v0_kmh"], "range must be [low, high]")
         if bs["cross_per_min"] > 0 and road["cross_x_m"] is None:
             err(["braking_study", "cross_per_min"], "cross traffic needs road.cross_x_m")
+        for k, an in enumerate(bs["anchors"]):
+            if not 0 < an["t_s"] < s["duration_s"]:
+                err(["braking_study", "anchors", k, "t_s"], f"{an['t_s']} s is not inside the "
+                    f"clip (0 .. {s['duration_s']} s)")
 
 
 def is_params_file(data: dict) -> bool:
