@@ -14,7 +14,8 @@ For every ``--minutes M`` this script
    files are git-ignored), with ``video: {chunk_s: CHUNK_S}`` when the params have a ``video``
    section;
 3. renders it with ``lib.simulate`` into ``$WORKBENCH_DATA/raw/<crossing>`` (``render_s``;
-   an existing raw folder is reused) and runs the whole DAG on it from an empty interim and
+   an existing raw folder is reused, its render time read back from
+   ``$WORKBENCH_DATA/long_recording/<crossing>.render.json``) and runs the whole DAG on it from an empty interim and
    processed folder: ``snakemake --cores N --config crossings=<crossing>`` from the
    repository root (``wall_s``);
 4. reads the Snakemake ``benchmark:`` TSV files of the run (``max_rss`` per job, MB) for the
@@ -44,6 +45,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import json
 import math
 import os
 import shutil
@@ -383,16 +385,37 @@ def write_params(P: dict) -> Path:
     return f
 
 
-def render(params_file: Path, name: str) -> float | None:
-    """Render the crossing's raw folder unless it exists; seconds taken (None = reused)."""
+def render_record(name: str) -> Path:
+    """``$WORKBENCH_DATA/long_recording/<crossing>.render.json``: how long the crossing's raw
+    folder took to render (kept beside the data, as the raw folder is immutable)."""
     from lib import paths
+
+    return paths.data_dir() / "long_recording" / f"{name}.render.json"
+
+
+def render(params_file: Path, name: str) -> tuple[float | None, bool]:
+    """Render the crossing's raw folder unless it exists.
+
+    Returns
+    -------
+    (float or None, bool)
+        Seconds the render took (read from :func:`render_record` when the folder was
+        reused; None when unknown) and whether the folder was reused.
+    """
+    from lib import paths, provenance
     from lib.simulate import simulate
 
+    rec = render_record(name)
     if paths.raw_dir(name).exists():
-        return None
+        if rec.is_file():
+            return float(json.loads(rec.read_text(encoding="utf-8"))["render_s"]), True
+        return None, True
     t0 = time.perf_counter()
     simulate(params_file, out=paths.raw_dir(name), write_params=False)
-    return time.perf_counter() - t0
+    dt = time.perf_counter() - t0
+    provenance.write_json(rec, {"crossing": name, "render_s": dt,
+                                "params_sha256": provenance.sha256(params_file)})
+    return dt, False
 
 
 def log_dir(name: str) -> Path:
@@ -437,8 +460,9 @@ def run_dag(name: str, cores: int) -> tuple[float, int, Path]:
 
 
 def measure(name: str, minutes: float, chunk_s: float | None, cores: int,
-            render_s: float | None) -> dict:
-    """Run the DAG on the crossing and collect every figure of one run."""
+            render_s: float | None, border_chunk_s: float = CHUNK_S) -> dict:
+    """Run the DAG on the crossing and collect every figure of one run (border stops at the
+    borders of ``border_chunk_s``, also for the unchunked comparison)."""
     from lib import paths
 
     clean(name)
@@ -466,7 +490,7 @@ def measure(name: str, minutes: float, chunk_s: float | None, cores: int,
     truth = pd.read_csv(paths.truth_file(name, clip))
     m = match_events(ev, scene, truth)
     res.update(event_figures(m))
-    borders = chunk_borders(minutes * 60.0, CHUNK_S)
+    borders = chunk_borders(minutes * 60.0, border_chunk_s)
     res["border_stops"] = border_results(border_stops(stop_phases(scene), borders), m)
     res["_matched"] = m
     return res
@@ -563,13 +587,14 @@ def main(argv=None) -> int:
         print(f"[{name}] {m:g} min, {P['scene']['braking_study']['n']} stops, "
               f"{len(P['scene']['braking_study']['anchors'])} anchored on borders; "
               f"params {pf}", flush=True)
-        rs = render(pf, name)
+        rs, reused = render(pf, name)
         if rs is not None:
-            print(f"[{name}] rendered in {rs:.0f} s ({m * 60 * P['scene']['fps'] / rs:.1f} "
-                  f"frames/s)", flush=True)
+            print(f"[{name}] {'raw folder reused, rendered' if reused else 'rendered'} in "
+                  f"{rs:.0f} s ({m * 60 * P['scene']['fps'] / rs:.1f} frames/s)", flush=True)
         if a.render_only:
             continue
-        res = measure(name, m, ck, a.cores, rs)
+        res = measure(name, m, ck, a.cores, rs, a.chunk_s)
+        res["render_reused"] = reused
         results.append(res)
         print(report([res], None, {}).split("\n", 1)[1], flush=True)
         comparison, verdict = summarise(results, minutes[0], a.compare_unchunked)
