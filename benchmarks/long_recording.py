@@ -173,10 +173,25 @@ def params_text(P: dict) -> str:
 # measurements (pure on files / tables)
 # --------------------------------------------------------------------------------------------
 
+def job_rule(job: str) -> str:
+    """The rule a benchmark file's job name stands for: its stage (the first dot-separated
+    part), with `` chunk`` for a chunk job (last part ``c000``, ``c001``, ...:
+    :data:`lib.paths.CHUNK_PATTERN`), e.g. ``20-detect-vehicles.cam1.c003`` ->
+    ``20-detect-vehicles chunk``."""
+    import re
+
+    from lib import paths
+
+    parts = Path(job).name.split(".")
+    chunk = len(parts) > 2 and re.match(getattr(paths, "CHUNK_PATTERN", r"^c[0-9]{3,}$"),
+                                        parts[-1])
+    return parts[0] + (" chunk" if chunk else "")
+
+
 def read_benchmarks(folder: str | os.PathLike) -> pd.DataFrame:
     """Every Snakemake benchmark TSV under ``folder``: one row per file (its last line, the
     measured run), columns ``job`` (file name without ``.tsv``, relative to ``folder``),
-    ``rule`` (the job name's first dot-separated part: the stage) and the TSV's columns."""
+    ``rule`` (:func:`job_rule`) and the TSV's columns."""
     rows = []
     for f in sorted(Path(folder).rglob("*.tsv")):
         try:
@@ -186,7 +201,7 @@ def read_benchmarks(folder: str | os.PathLike) -> pd.DataFrame:
         if not len(t) or "max_rss" not in t.columns:
             continue
         job = str(f.relative_to(folder).with_suffix(""))
-        rows.append({"job": job, "rule": Path(job).name.split(".")[0], **t.iloc[-1].to_dict()})
+        rows.append({"job": job, "rule": job_rule(job), **t.iloc[-1].to_dict()})
     return pd.DataFrame(rows, columns=["job", "rule", *BENCHMARK_COLUMNS])
 
 
@@ -426,14 +441,11 @@ def log_dir(name: str) -> Path:
 
 
 def benchmark_dir(name: str) -> Path:
-    """Where the Snakefile's ``benchmark:`` files of the crossing are (``lib.paths`` when it
-    names the folder, else ``<logs>/<crossing>/benchmarks``)."""
+    """Where the Snakefile's ``benchmark:`` files of the crossing are
+    (:func:`lib.paths.benchmark_file`'s folder)."""
     from lib import paths
 
-    for fn in ("benchmark_dir", "benchmarks_dir"):
-        if hasattr(paths, fn):
-            return Path(getattr(paths, fn)(name))
-    return log_dir(name) / "benchmarks"
+    return paths.benchmark_file(name, "x").parent
 
 
 def clean(name: str) -> None:
@@ -479,11 +491,17 @@ def measure(name: str, minutes: float, chunk_s: float | None, cores: int,
                 "study_stops": int(scene["spec"]["braking_study"]["n"]),
                 "render_fps": n_frames / render_s if render_s else None,
                 "dag_fps": n_frames / wall})
-    res["chunks"] = n_chunks(minutes * 60.0, chunk_s)
+    res["chunks_planned"] = n_chunks(minutes * 60.0, chunk_s)
     res.update(rss_figures(read_benchmarks(benchmark_dir(name))))
     if rc != 0:
         print(f"[{name}] snakemake failed (rc {rc}); see {log}", flush=True)
         return res
+    clog = json.loads(paths.chunk_log_file(name, clip).read_text(encoding="utf-8"))
+    res["chunks"] = len(clog["chunks"]) if clog["chunked"] else 1
+    res["undecodable_frames"] = clog["undecodable_frames"]
+    if paths.stitch_file(name, clip).is_file():
+        st = json.loads(paths.stitch_file(name, clip).read_text(encoding="utf-8"))
+        res["stitch"] = {k: st.get(k) for k in ("chunk_tracks", "tracks", "borders")}
     tracks = pd.read_parquet(paths.tracks_file(name, clip), columns=["track_id"])
     res["tracks"] = int(tracks["track_id"].nunique())
     ev = pd.read_csv(paths.processed_file(name, "events.csv"))
@@ -507,7 +525,8 @@ def report(runs: list[dict], comparison: dict | None, verdict: dict) -> str:
              f"{'false':>5s} {'bias':>7s} {'RMSE':>6s}"]
     for r in runs:
         lines.append(f"{r['crossing']:24s} {r['minutes']:4g} {r.get('frames', 0):6d} "
-                     f"{r['chunks']:6d} {_fmt(r['render_s'], '8.0f'):>8s} "
+                     f"{r.get('chunks', r['chunks_planned']):6d} "
+                     f"{_fmt(r['render_s'], '8.0f'):>8s} "
                      f"{_fmt(r['wall_s'], '7.0f'):>7s} {_fmt(r.get('peak_rss_mb'), '7.0f'):>7s} "
                      f"{r.get('tracks', '-')!s:>6s} {r.get('events_found', '-')!s:>5s} "
                      f"{r.get('events_truth', '-')!s:>5s} {r.get('false_events', '-')!s:>5s} "

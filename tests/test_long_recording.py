@@ -111,16 +111,18 @@ def test_compare_events():
 def test_read_benchmarks_and_rss(tmp_path):
     cols = "\t".join(LR.BENCHMARK_COLUMNS)
     (tmp_path / "sub").mkdir()
-    (tmp_path / "20-detect-vehicles.cam1.chunk000.tsv").write_text(
+    (tmp_path / "20-detect-vehicles.cam1.c000.tsv").write_text(
         f"{cols}\n12.3\t0:00:12\t812.5\t900\t700\t710\t1\t2\t95\t11.0\n")
     (tmp_path / "sub" / "40-trajectories.cam1.tsv").write_text(
         f"{cols}\n2.0\t0:00:02\t300.0\t400\t250\t260\t1\t2\t90\t1.8\n")
     (tmp_path / "empty.tsv").write_text("")
     b = LR.read_benchmarks(tmp_path)
-    assert sorted(b["rule"]) == ["20-detect-vehicles", "40-trajectories"]
+    assert sorted(b["rule"]) == ["20-detect-vehicles chunk", "40-trajectories"]
     r = LR.rss_figures(b)
     assert r["peak_rss_mb"] == 812.5 and r["jobs_measured"] == 2
-    assert r["peak_rss_by_rule"] == {"20-detect-vehicles": 812.5, "40-trajectories": 300.0}
+    assert r["peak_rss_by_rule"] == {"20-detect-vehicles chunk": 812.5, "40-trajectories": 300.0}
+    assert LR.job_rule("20-detect-vehicles.cam1") == "20-detect-vehicles"
+    assert LR.job_rule("05-simulate-scene.notebook") == "05-simulate-scene"
     assert LR.rss_figures(LR.read_benchmarks(tmp_path / "none"))["peak_rss_mb"] is None
 
 
