@@ -155,7 +155,8 @@ def decode_fps(path, max_frames=None) -> tuple[float, float]:
 
 def run_pipeline(path, det_params: dict, trk_params: dict, max_frames: int | None = None
                  ) -> tuple[float, pd.DataFrame, dict]:
-    """Decode + detect + track in one pass (as the two stages do together).
+    """Decode + detect + track in one pass (as the two stages do together; frames decoded
+    ahead in a thread, :func:`lib.video.prefetch`, as the stages do).
 
     Returns (wall-clock fps, tracks table, per-frame ms {decode, detect, track: wall clock;
     cpu: CPU time of this process, all threads})."""
@@ -167,7 +168,7 @@ def run_pipeline(path, det_params: dict, trk_params: dict, max_frames: int | Non
     parts = {"decode": 0.0, "detect": 0.0, "track": 0.0}
     n = 0
     t_start, c_start = time.perf_counter(), time.process_time()
-    it = _video.iter_frames(path, stop=max_frames)
+    it = _video.prefetch(_video.iter_frames(path, stop=max_frames))
     while True:
         a = time.perf_counter()
         try:

@@ -1253,8 +1253,8 @@ def detect_video(video_path: str | os.PathLike, params: Mapping[str, Any],
     if isinstance(det, Mog2Detector) and record_from is not None and record_from > start:
         det.free_frames = record_from - start
     rows = []
-    frames = _video.iter_frames(video_path, start=start, stop=stop, errors=errors,
-                                faults=faults)
+    frames = _video.prefetch(_video.iter_frames(video_path, start=start, stop=stop,
+                                                 errors=errors, faults=faults))
     if progress:
         from tqdm.auto import tqdm
 

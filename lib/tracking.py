@@ -1383,7 +1383,8 @@ def track_video(video_path: str | os.PathLike, detections: pd.DataFrame,
     by_frame = {f: g for f, g in detections.groupby("frame", sort=True)}
     empty = np.zeros((0, 4))
     if tr.needs_image:
-        frames = _video.iter_frames(video_path, start=start, stop=stop, errors=errors)
+        frames = _video.prefetch(_video.iter_frames(video_path, start=start, stop=stop,
+                                                     errors=errors))
     else:
         frames = (_video.Frame(i, float(times[i]), None) for i in range(start, stop))
     if progress:

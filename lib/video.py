@@ -20,6 +20,8 @@ Bad input raises :class:`VideoError` (a ``ValueError``) whose message names the 
 from __future__ import annotations
 
 import os
+import queue
+import threading
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
@@ -29,7 +31,7 @@ import numpy as np
 
 __all__ = [
     "VideoError", "VideoInfo", "Frame", "timestamps_path", "read_timestamps_file", "probe",
-    "frame_times", "iter_frames", "missing_ranges", "grab", "frames_at", "write_video", "median_frame_interval",
+    "frame_times", "iter_frames", "prefetch", "missing_ranges", "grab", "frames_at", "write_video", "median_frame_interval",
 ]
 
 
@@ -334,6 +336,79 @@ def iter_frames(video: str | os.PathLike, timestamps: bool | str | os.PathLike =
                              "decoded frames; the timestamps file must list every frame")
     finally:
         container.close()
+
+
+class _Raised(NamedTuple):
+    exc: BaseException
+
+
+_END = object()
+
+
+def prefetch(frames: Iterable[Frame], depth: int = 4) -> Iterator[Frame]:
+    """Decode ahead in a background thread: the frames of ``frames``, in the same order.
+
+    FFmpeg's decoding and the BGR conversion release the GIL, as do OpenCV's MOG2, the
+    morphology and the ONNX sessions, so the next frames are decoded while the caller works
+    on this one: per frame the wall time becomes about ``max(decode, work)`` instead of
+    ``decode + work`` (on 2 cores). The frames and their order are those of ``frames``; an
+    exception raised while decoding is raised here, at the frame where it happened.
+
+    Parameters
+    ----------
+    frames : iterable of Frame
+        Typically :func:`iter_frames`; it is iterated by the background thread only, and
+        closed (``frames.close()``, which closes the container) when this iterator ends or is
+        closed.
+    depth : int
+        Frames decoded ahead (a 1920x1080 BGR frame is 6.2 MB). ``0``: no thread, ``frames``
+        as they are.
+
+    Yields
+    ------
+    Frame
+    """
+    if depth <= 0:
+        yield from frames
+        return
+    q: queue.Queue = queue.Queue(maxsize=int(depth))
+    halt = threading.Event()
+
+    def put(item) -> bool:
+        while not halt.is_set():
+            try:
+                q.put(item, timeout=0.05)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def work() -> None:
+        try:
+            for fr in frames:
+                if not put(fr):
+                    return
+        except BaseException as exc:  # re-raised in the caller's thread
+            put(_Raised(exc))
+            return
+        put(_END)
+
+    worker = threading.Thread(target=work, name="frame-prefetch", daemon=True)
+    worker.start()
+    try:
+        while True:
+            item = q.get()
+            if item is _END:
+                return
+            if isinstance(item, _Raised):
+                raise item.exc
+            yield item
+    finally:
+        halt.set()
+        worker.join()
+        close = getattr(frames, "close", None)
+        if close is not None:
+            close()
 
 
 def _image(frame, ow: int, oh: int, scale: bool, fmt: str) -> np.ndarray:

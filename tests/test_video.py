@@ -151,3 +151,38 @@ def test_real_clip_fractional_rate():
     np.testing.assert_allclose(np.diff(t), 1001 / 24000, atol=1e-6)
     info = video.probe(p)
     assert (info.width, info.height, info.n_frames) == (640, 360, 480)
+
+
+def test_prefetch_gives_the_same_frames_and_raises_where_decoding_failed(dropped_clip):
+    p, _ = dropped_clip
+    direct = list(video.iter_frames(p))
+    ahead = list(video.prefetch(video.iter_frames(p), depth=3))
+    assert [(f.index, f.t) for f in ahead] == [(f.index, f.t) for f in direct]
+    assert all(np.array_equal(a.image, b.image) for a, b in zip(ahead, direct))
+    assert [f.index for f in video.prefetch(iter(direct), depth=0)] == [f.index for f in direct]
+
+    def failing():
+        yield from direct[:5]
+        raise video.VideoError("x.mp4: corrupt")
+
+    got = []
+    with pytest.raises(video.VideoError, match="x.mp4"):
+        for fr in video.prefetch(failing(), depth=2):
+            got.append(fr.index)
+    assert got == [f.index for f in direct[:5]]
+
+
+def test_prefetch_closed_early_closes_the_source():
+    closed = []
+
+    def source():
+        try:
+            for i in range(1000):
+                yield video.Frame(i, i / 25.0, np.zeros((2, 2, 3), np.uint8))
+        finally:
+            closed.append(True)
+
+    it = video.prefetch(source(), depth=2)
+    assert [next(it).index for _ in range(3)] == [0, 1, 2]
+    it.close()
+    assert closed == [True]
