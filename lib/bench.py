@@ -38,6 +38,12 @@ from . import video as _video
 __all__ = ["synthetic_clip", "scaled_clip", "run_pipeline", "yolox_runtimes", "main"]
 
 
+#: Throughput targets (frames per second on 2 cores at 1920x1080, 25 fps; issue 17): a row
+#: meets its target when its measured fps is at least this.
+TARGETS_FPS = {"mog2+deepsort": 50.0, "mog2+bytetrack": 100.0, "yolox+deepsort": 15.0,
+               "ssd-mobilenet-coco+deepsort": 10.0}
+
+
 def synthetic_clip(path: str | os.PathLike, width: int = 320, height: int = 180,
                    fps: float = 25.0, duration_s: float = 4.0, n_vehicles: int = 2,
                    drop_prob: float = 0.0, seed: int = 0, noise_sigma: float = 2.0,
@@ -328,7 +334,7 @@ def main(argv=None) -> int:
         print(f"load average after the runs: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores "
               "(other processes share the cores: fps are lower bounds; cpu ms/frame is this "
               "process's own CPU time, 2 cores = 2000 ms of CPU per wall second)")
-        tgt = {"mog2+deepsort": 25.0, "yolox+deepsort": 10.0, "ssd-mobilenet-coco+deepsort": 10.0}
+        tgt = dict(TARGETS_FPS)
         tgt.update({k + " (real)": tgt[k] for k in list(tgt) if k + " (real)" in results})
         tgt = {k: v for k, v in tgt.items() if k not in blind}
         print("\ntargets:", ", ".join(f"{k} >= {v:g} fps: {'met' if results[k] >= v else 'NOT met'}"
