@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # A real SLURM run on one machine (issue 17, item 4). Run as root, e.g. in a Debian 12 container:
 #
-#   profiles/slurm/local-cluster.sh                    # crossings smoke and sim-brake4-60
+#   profiles/slurm/local-cluster.sh                    # crossings smoke and smoke-chunked
+#                                                      # (the same clip in 6 s chunks: chunk jobs)
 #   profiles/slurm/local-cluster.sh smoke demo         # other crossings
 #
 # 1. installs Debian's slurm-wlm, slurmdbd, munge and mariadb-server (apt-get);
@@ -33,7 +34,7 @@ VENV=${VENV:-$REPO/.venv}
 CHECK_DIR=${CHECK_DIR:-/var/tmp/braking-slurm-check}
 CORES=${CORES:-2}
 CROSSINGS=("$@")
-[ ${#CROSSINGS[@]} -gt 0 ] || CROSSINGS=(smoke sim-brake4-60)
+[ ${#CROSSINGS[@]} -gt 0 ] || CROSSINGS=(smoke smoke-chunked)
 CSV=$(IFS=,; echo "${CROSSINGS[*]}")
 HOST=$(hostname -s)
 CONF=/etc/slurm/slurm.conf
