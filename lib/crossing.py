@@ -1,6 +1,7 @@
 """A new real crossing in one command: raw folder, params file and the checks that go with them.
 
 ``python -m lib.crossing new NAME --video FILE [FILE ...] --points FILE [--crs EPSG:N]``
+``python -m lib.crossing new NAME --video FILE [FILE ...] --segments FILE``
 
 * copies every video to ``data/raw/NAME/videos/<its name>`` (the clip name is the file stem;
   MP4 only, each probed for frames first) and records its SHA-256, size, frame count, size in
@@ -10,6 +11,11 @@
   The points file is a CSV (``point_id, u, v`` plus ``lat, lon[, h]``, ``x, y``, ``e, n`` or
   ``easting, northing``) or an OTVision ``.otrfpts`` (JSON: per point ``x_px, y_px`` and
   ``lon_utm, lat_utm`` = easting, northing in UTM ``zone_utm`` / ``hemisphere``);
+* or, for a camera without a survey, copies the road-marking segments (``--segments``: lines
+  along / across the road and segments of known length, the CSV of
+  :mod:`lib.calibration.lines`) to ``data/raw/NAME/calibration/segments.csv`` and sets
+  ``calibration.source: lines``; the camera is fitted once as a check (a constraint the fit
+  cannot use, or parameters the segments leave undetermined, stop it here);
 * writes ``params/NAME.yaml`` (schema-valid, commented): the clips, the calibration section
   (``world``, ``crs``), the CNN detector (``yolox``: on real footage background subtraction
   takes foliage and parked cars for vehicles, see ``benchmarks/real_detection.py``), every
@@ -54,7 +60,7 @@ class CrossingError(ValueError):
 
 def scaffold_hint(name: str = "NAME") -> str:
     return (f"python -m lib.crossing new {name} --video FILE.mp4 [FILE.mp4 ...] --points "
-            "POINTS.csv|.otrfpts [--crs EPSG:N]")
+            "POINTS.csv|.otrfpts [--crs EPSG:N] (or --segments SEGMENTS.csv)")
 
 
 def check_configured(name: str) -> Path:
@@ -178,8 +184,9 @@ def _probe_video(p: Path) -> dict:
             "time_source": info.time_source}
 
 
-def _params_text(name: str, clips: Sequence[str], world: str, crs: str | None,
+def _params_text(name: str, clips: Sequence[str], world: str | None, crs: str | None,
                  description: str) -> str:
+    """The commented params file; ``world`` None: calibration from segments (source lines)."""
     lines = [
         f"# {name}: a real crossing made by `python -m lib.crossing new` (raw files and hashes in",
         f"# data/raw/{name}/manifest.json). Every section not written here takes its schema",
@@ -189,9 +196,17 @@ def _params_text(name: str, clips: Sequence[str], world: str, crs: str | None,
         f"clips: [{', '.join(clips)}]          # data/raw/{name}/videos/<clip>.mp4",
         f"description: {json.dumps(description)}",
         "calibration:",
-        "  points_file: calibration/points.csv   # point_id,u,v + world columns",
-        f"  world: {world}                            # which world columns define the fit",
     ]
+    if world is None:
+        lines += [
+            "  source: lines      # no survey: a pinhole camera fitted to road markings",
+            "  segments_file: calibration/segments.csv   # along/across lines, known lengths",
+        ]
+    else:
+        lines += [
+            "  points_file: calibration/points.csv   # point_id,u,v + world columns",
+            f"  world: {world}                            # which world columns define the fit",
+        ]
     if crs:
         lines.append(f"  crs: {crs}                    # projected CRS of the e,n columns")
     lines += [
@@ -203,39 +218,11 @@ def _params_text(name: str, clips: Sequence[str], world: str, crs: str | None,
     return "\n".join(lines)
 
 
-def new_crossing(name: str, videos: Sequence[str | os.PathLike], points: str | os.PathLike,
-                 crs: str | None = None, description: str = "") -> dict:
-    """Make ``data/raw/<name>/`` and ``params/<name>.yaml`` (see the module docstring).
-
-    Returns a summary ``{"params", "raw", "clips", "points", "crs", "world"}``.
-
-    Raises
-    ------
-    CrossingError
-        Any failed check; nothing is written then.
-    """
-    from . import params as P
+def _checked_points(points: str | os.PathLike, crs: str | None,
+                    sizes: set) -> tuple[pd.DataFrame, str, str | None]:
+    """The control points, their world columns and CRS, every check of the module docstring
+    passed (:class:`CrossingError` otherwise)."""
     from .calibration import CalibrationError, validate_points
-
-    if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name) \
-            or ".." in name:
-        raise CrossingError(f"crossing name {name!r} is not a plain identifier: use letters, "
-                            "digits, '_', '.' and '-' (no '/', '..' or spaces)")
-    pfile = paths.params_file(name)
-    raw = paths.raw_dir(name)
-    if pfile.exists():
-        raise CrossingError(f"{pfile}: crossing {name!r} exists already; pick another name")
-    if raw.exists():
-        raise CrossingError(f"{raw}: raw folder of {name!r} exists already (data/raw is never "
-                            "overwritten); pick another name")
-    if not videos:
-        raise CrossingError("--video: give at least one video file")
-    clips = [_probe_video(Path(v)) for v in videos]
-    names = [c["clip"] for c in clips]
-    dup = sorted({n for n in names if names.count(n) > 1})
-    if dup:
-        raise CrossingError(f"--video: two files with the clip name {dup[0]!r}; rename one")
-    sizes = {(c["width_px"], c["height_px"]) for c in clips}
 
     df, stated = read_points(points)
     src = str(points)
@@ -266,9 +253,97 @@ def new_crossing(name: str, videos: Sequence[str | os.PathLike], points: str | o
         validate_points(df, {"calibration": sec}, source=src)
     except CalibrationError as exc:
         raise CrossingError(str(exc)) from exc
+    return df, world, use_crs
+
+
+def _checked_segments(segments: str | os.PathLike, sizes: set) -> int:
+    """Number of constraints in the segments file, after reading it against every clip's frame
+    size and fitting the camera once with the schema's ``calibration.lines`` defaults
+    (:func:`lib.calibration.lines.fit_lines`); :class:`CrossingError` names the file and the
+    constraint otherwise."""
+    import warnings
+
+    from . import params as P
+    from .calibration import CalibrationError
+    from .calibration import lines as LN
+
+    p = Path(segments)
+    if not p.is_file():
+        raise CrossingError(f"{p}: --segments file not found")
+    if len(sizes) != 1:
+        raise CrossingError(f"{p}: the clips have different frame sizes {sorted(sizes)}; "
+                            "one segments file calibrates clips of one camera")
+    size = next(iter(sizes))
+    opts = P.defaults("calibration", "lines")
+    sigma = float(P.defaults("calibration", "click_sigma_px"))
+    try:
+        seg = LN.read_segments(p, image_size=size, sigma_px=sigma)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")     # contradictions are the stage's to report
+            LN.fit_lines(seg, image_size=size, sigma_px=sigma,
+                         free_principal_point=bool(opts["free_principal_point"]),
+                         distortion=str(opts["distortion"]), source=str(p))
+    except (CalibrationError, ValueError) as exc:
+        msg = str(exc)
+        raise CrossingError(msg if str(p) in msg else f"{p}: {msg}") from exc
+    return int(len(seg))
+
+
+def new_crossing(name: str, videos: Sequence[str | os.PathLike],
+                 points: str | os.PathLike | None = None, crs: str | None = None,
+                 description: str = "", segments: str | os.PathLike | None = None) -> dict:
+    """Make ``data/raw/<name>/`` and ``params/<name>.yaml`` (see the module docstring).
+
+    Exactly one of ``points`` (surveyed control points) and ``segments`` (road markings for
+    ``calibration.source: lines``) is given.
+
+    Returns a summary ``{"params", "raw", "clips", "points", "segments", "crs", "world"}``
+    (``points`` / ``segments``: how many rows were written, 0 for the one not given;
+    ``world`` None for segments).
+
+    Raises
+    ------
+    CrossingError
+        Any failed check; nothing is written then.
+    """
+    from . import params as P
+
+    if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name) \
+            or ".." in name:
+        raise CrossingError(f"crossing name {name!r} is not a plain identifier: use letters, "
+                            "digits, '_', '.' and '-' (no '/', '..' or spaces)")
+    if (points is None) == (segments is None):
+        raise CrossingError("give either --points (surveyed control points) or --segments "
+                            "(road markings: lines along / across the road, known lengths)")
+    pfile = paths.params_file(name)
+    raw = paths.raw_dir(name)
+    if pfile.exists():
+        raise CrossingError(f"{pfile}: crossing {name!r} exists already; pick another name")
+    if raw.exists():
+        raise CrossingError(f"{raw}: raw folder of {name!r} exists already (data/raw is never "
+                            "overwritten); pick another name")
+    if not videos:
+        raise CrossingError("--video: give at least one video file")
+    clips = [_probe_video(Path(v)) for v in videos]
+    names = [c["clip"] for c in clips]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise CrossingError(f"--video: two files with the clip name {dup[0]!r}; rename one")
+    sizes = {(c["width_px"], c["height_px"]) for c in clips}
+
+    if points is not None:
+        df, world, use_crs = _checked_points(points, crs, sizes)
+        n_points, n_segments = int(len(df)), 0
+        what = f"{n_points} control points"
+    else:
+        if crs:
+            raise CrossingError(f"--crs {crs}: segments give a local road frame (metres along "
+                                "and across the road); --crs goes with --points")
+        df, world, use_crs = None, None, None
+        n_points, n_segments = 0, _checked_segments(segments, sizes)
+        what = f"calibration from {n_segments} road-marking constraints"
     text = _params_text(name, names, world, use_crs,
-                        description or f"real crossing {name}: {len(names)} clip(s), "
-                                       f"{len(df)} control points")
+                        description or f"real crossing {name}: {len(names)} clip(s), {what}")
     import yaml
 
     P.validate(yaml.safe_load(text), source=pfile)
@@ -285,12 +360,18 @@ def new_crossing(name: str, videos: Sequence[str | os.PathLike], points: str | o
             dst = tmp / c["file"]
             shutil.copyfile(v, dst)
             c["sha256"] = sha256(dst)
-        cols = ["point_id", "u", "v"] + [c for c in ("e", "n", "lat", "lon", "h", "x", "y")
-                                         if c in df.columns]
-        df[cols].to_csv(tmp / "calibration" / "points.csv", index=False)
-        manifest = {"crossing": name, "clips": clips, "points": {"source": str(Path(points).resolve()),
-                                                                "world": world, "crs": use_crs,
-                                                                "n": int(len(df))}}
+        manifest = {"crossing": name, "clips": clips}
+        if df is not None:
+            cols = ["point_id", "u", "v"] + [c for c in ("e", "n", "lat", "lon", "h", "x", "y")
+                                             if c in df.columns]
+            df[cols].to_csv(tmp / "calibration" / "points.csv", index=False)
+            manifest["points"] = {"source": str(Path(points).resolve()), "world": world,
+                                  "crs": use_crs, "n": n_points}
+        else:
+            dst = tmp / "calibration" / "segments.csv"
+            shutil.copyfile(segments, dst)          # as given, comments and all
+            manifest["segments"] = {"source": str(Path(segments).resolve()),
+                                    "sha256": sha256(dst), "n": n_segments}
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
         os.replace(tmp, raw)
     except BaseException:
@@ -299,8 +380,8 @@ def new_crossing(name: str, videos: Sequence[str | os.PathLike], points: str | o
     from .provenance import write_text
 
     write_text(pfile, text)
-    return {"params": pfile, "raw": raw, "clips": names, "points": int(len(df)), "crs": use_crs,
-            "world": world}
+    return {"params": pfile, "raw": raw, "clips": names, "points": n_points,
+            "segments": n_segments, "crs": use_crs, "world": world}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -309,7 +390,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     n = sub.add_parser("new", help="scaffold data/raw/NAME and params/NAME.yaml")
     n.add_argument("name")
     n.add_argument("--video", nargs="+", required=True, help="MP4 clip(s); the stem is the clip")
-    n.add_argument("--points", required=True, help="control points: CSV or OTVision .otrfpts")
+    cal = n.add_mutually_exclusive_group(required=True)
+    cal.add_argument("--points", help="control points: CSV or OTVision .otrfpts")
+    cal.add_argument("--segments", help="no survey: road-marking segments CSV (lines along / "
+                                        "across the road, known lengths; lib.calibration.lines)")
     n.add_argument("--crs", default=None, help="projected CRS of e,n / easting,northing, EPSG:N")
     n.add_argument("--description", default="")
     c = sub.add_parser("check", help="one line and exit 1 when params/NAME.yaml is missing")
@@ -319,21 +403,32 @@ def main(argv: Sequence[str] | None = None) -> int:
         if a.cmd == "check":
             check_configured(a.name)
             return 0
-        r = new_crossing(a.name, a.video, a.points, a.crs, a.description)
+        r = new_crossing(a.name, a.video, a.points, a.crs, a.description, a.segments)
     except CrossingError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    print(f"crossing {a.name}: {len(r['clips'])} clip(s) ({', '.join(r['clips'])}), "
-          f"{r['points']} control points ({r['world']}{', ' + r['crs'] if r['crs'] else ''})")
-    print(f"  raw folder  {r['raw']}  (videos, calibration/points.csv, manifest.json)")
+    if r["segments"]:
+        cal = f"{r['segments']} road-marking constraints (calibration.source lines)"
+    else:
+        cal = (f"{r['points']} control points ({r['world']}"
+               f"{', ' + r['crs'] if r['crs'] else ''})")
+    print(f"crossing {a.name}: {len(r['clips'])} clip(s) ({', '.join(r['clips'])}), {cal}")
+    print(f"  raw folder  {r['raw']}  (videos, calibration/"
+          f"{'segments' if r['segments'] else 'points'}.csv, manifest.json)")
     print(f"  params      {r['params']}")
     print(f"next: make demo CROSSING={a.name}   (every stage to the report)")
     rel = r["params"].relative_to(paths.ROOT) if r["params"].is_relative_to(paths.ROOT) \
         else r["params"]
-    print(f"      look at the points on a frame first (notebook 01; in JupyterLab click to "
-          f"correct them): .venv/bin/python -m papermill notebooks/01-pick-control-points.ipynb "
-          f"out.ipynb -p params_file {rel} -p crossing {a.name} -p interactive False  -> "
-          f"data/interim/{a.name}/pick/frame-grid.png")
+    if r["segments"]:
+        print(f"      the fitted road grid over the frame and every constraint's residual: "
+              f"{paths.processed_dir(a.name) / 'notebooks' / '10-calibrate-camera.html'} "
+              "(after the run)")
+    else:
+        print(f"      look at the points on a frame first (notebook 01; in JupyterLab click to "
+              f"correct them): .venv/bin/python -m papermill "
+              f"notebooks/01-pick-control-points.ipynb out.ipynb -p params_file {rel} "
+              f"-p crossing {a.name} -p interactive False  -> "
+              f"data/interim/{a.name}/pick/frame-grid.png")
     return 0
 
 

@@ -155,3 +155,60 @@ def test_radeberg_scaffold_from_the_shared_clips(root):
     cal = fit(pts, P)
     assert cal.rms_px < 3.0                    # the five surveyed points fit to a few pixels
     assert np.isfinite(cal.H_image_to_world).all()
+
+
+# road markings of a top-down arterial (benchmarks/real_segments, halved to the 320x180 clip)
+SEGMENTS = """# halved from benchmarks/real_segments/arterial-dusk-topdown.csv
+id,kind,u1,v1,u2,v2,length_m,sigma_m,direction,sigma_px,points
+L1,along,101.5,20,283,20.5,,,,0.35,140 20; 246 20.5
+L2,along,1,45.65,288,45.15,,,,0.35,60 45.45; 220 45.15
+L3,along,35,75.1,317.5,75.1,,,,0.35,90 75.1; 260 75.1
+L4,along,28.5,108.75,249,108.75,,,,0.35,75 108.75; 205 108.75
+L5,along,21,147.65,259.5,148,,,,0.35,67.5 147.65
+dashA1,length,101.5,20,140,20,3.05,0.15,along,0.35,
+dashC1,length,28.5,108.75,75,108.75,3.05,0.15,along,0.35,
+cycleA,length,101.5,20,246,20.5,12.19,0.3,along,0.35,
+cycleC,length,28.5,108.75,205,108.75,12.19,0.3,along,0.35,
+laneL4L5,length,50,108.75,50,147.65,3.66,0.3,none,0.35,
+laneL1L2,length,120,20,120,45.5,3.66,0.3,none,0.35,
+"""
+
+
+def test_new_crossing_from_road_markings(root, clip):
+    seg = root / "markings.csv"
+    seg.write_text(SEGMENTS)
+    r = crossing.new_crossing("dusk", [clip], segments=seg)
+    raw = paths.raw_dir("dusk")
+    assert r["segments"] == 11 and r["points"] == 0 and r["world"] is None
+    assert (raw / "calibration" / "segments.csv").read_text() == SEGMENTS   # as given
+    assert not (raw / "calibration" / "points.csv").exists()
+    man = json.loads((raw / "manifest.json").read_text())
+    assert man["segments"]["n"] == 11 and "points" not in man
+    P = params.load(paths.params_file("dusk"))
+    assert P["calibration"]["source"] == "lines"
+    assert P["calibration"]["segments_file"] == "calibration/segments.csv"
+    assert crossing.main(["new", "dusk2", "--video", str(clip), "--segments", str(seg)]) == 0
+
+
+@pytest.mark.parametrize("case, match", [
+    ("no scale", r"markings\.csv: .*length"),
+    ("outside", r"markings\.csv: .*L1"),
+    ("both", r"either --points .* or --segments"),
+    ("crs", r"--crs EPSG:25832: segments give a local road frame"),
+])
+def test_bad_road_markings_write_nothing(root, clip, case, match):
+    text = SEGMENTS
+    if case == "no scale":
+        text = "\n".join(l for l in SEGMENTS.splitlines() if ",length," not in l) + "\n"
+    elif case == "outside":
+        text = SEGMENTS.replace("L1,along,101.5,20,283,20.5", "L1,along,101.5,20,383,20.5")
+    seg = root / "markings.csv"
+    seg.write_text(text)
+    kw = {"segments": seg}
+    if case == "both":
+        kw["points"] = _points(root / "pts.csv", GOOD)
+    if case == "crs":
+        kw["crs"] = "EPSG:25832"
+    with pytest.raises(crossing.CrossingError, match=match):
+        crossing.new_crossing("dusk", [clip], **kw)
+    _nothing_written(root)
