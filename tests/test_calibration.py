@@ -606,3 +606,87 @@ def test_variance_factor_scales_sigmas_only_when_the_residuals_reject_them():
     sd_bad = np.sqrt(np.trace(c_bad.covariance(uv)[0]))
     sd_raw = np.sqrt(np.trace(c_raw.covariance(uv)[0]))
     assert sd_bad == pytest.approx(vt["scale"] * sd_raw, rel=0.35)
+
+
+# --- road markings: SegmentPicker and notebook 01 on a lines crossing ----------------------------
+
+def _marking_scene():
+    """A 640x360 frame and the road markings of a known camera (lib.calibration.lines'
+    forward model): three lane lines 3.5 m apart, 3 m dashes, one lane width."""
+    from lib.calibration import lines as LN
+
+    G, _ = LN.homography_from_params(900.0, np.radians(35.0), 0.0, np.radians(-90.0), 20.0,
+                                     320.0, 180.0)
+
+    def img(x, y):                   # road (x, y) m, y = 0 the middle lane line, 30 m ahead
+        p = G @ np.array([x, y - 30.0, 1.0])
+        return p[:2] / p[2]
+
+    frame = np.full((360, 640, 3), 90, np.uint8)
+    return frame, img
+
+
+def test_segment_picker_clicks_fits_and_saves(data_root, tmp_path):
+    frame, img = _marking_scene()
+    Q = P.validate({"crossing": "x", "calibration": {"source": "lines"}})
+    sp = C.SegmentPicker(frame, Q, C.picked_segments_path("x"))
+    for y in (-3.5, 0.0, 3.5):                       # three lane lines along the road
+        assert sp.click(*img(-6.0, y)) is None       # first click is held
+        assert sp.click(*img(6.0, y))["kind"] == "along"
+    assert sp.validate().startswith("NOT VALID") and "length" in sp.validate()
+    for x0, y in ((-5.0, 0.0), (2.0, 3.5)):          # two 3 m dashes
+        sp.click(*img(x0, y), kind="length")
+        sp.click(*img(x0 + 3.0, y), kind="length", length_m=3.0, sigma_m=0.05)
+    sp.click(*img(0.0, -3.5), kind="length")          # a lane width, across
+    sp.click(*img(0.0, 0.0), kind="length", length_m=3.5, sigma_m=0.05, direction="across")
+    assert [r["id"] for r in sp.rows] == ["A1", "A2", "A3", "L1", "L2", "L3"]
+    msg = sp.validate()
+    assert msg.startswith("OK: 6 constraints") and "picked segments" not in msg
+    cal = sp.fit()
+    p = cal.lines["params"]
+    assert p["focal_px"] == pytest.approx(900.0, rel=0.02)
+    assert p["tilt_deg"] == pytest.approx(35.0, abs=0.5) and p["height_m"] == pytest.approx(20.0, rel=0.02)
+    a, b = cal.image_to_world(np.array([img(-4.0, 0.0), img(4.0, 0.0)]), warn=False)
+    assert np.hypot(*(b - a)) == pytest.approx(8.0, rel=0.01)     # metres along the road
+    sp.remove_nearest(*img(0.0, -1.75))               # the lane width
+    assert len(sp.rows) == 5
+    assert sp.save(False).startswith("saved ")
+    assert sp.save(False).startswith("NOT SAVED") and "exists" in sp.save(False)
+    back = C.read_segments(C.picked_segments_path("x"), [640, 360], 0.5)
+    assert list(back["id"]) == ["A1", "A2", "A3", "L1", "L2"]
+    raw = C.SegmentPicker(frame, Q, paths.raw_dir("x") / "calibration" / "segments.csv")
+    raw.rows = sp.rows
+    assert "data/raw" in raw.save(True)               # raw inputs stay immutable
+    again = C.SegmentPicker(frame, Q, tmp_path / "s.csv", existing=back)
+    assert len(again.table()) == 5
+    msg = again.validate()       # without the lane width the scale across the road is unknown
+    assert msg.startswith("NOT VALID") and "undetermined" in msg and "lane width" in msg
+
+
+def test_notebook_01_shows_the_road_markings_of_a_lines_crossing(data_root, tmp_path):
+    import papermill as pm
+
+    from lib.bench import synthetic_clip
+
+    frame, img = _marking_scene()
+    synthetic_clip(paths.video_file("marks", "cam1"), width=640, height=360, duration_s=0.4)
+    rows = [("A1", "along", *img(-6, -3.5), *img(6, -3.5), "", "", ""),
+            ("A2", "along", *img(-6, 3.5), *img(6, 3.5), "", "", ""),
+            ("L1", "length", *img(-5, 0), *img(-2, 0), 3.0, 0.05, "along"),
+            ("L2", "length", *img(1, -3.5), *img(1, 0), 3.5, 0.05, "across")]
+    seg = paths.raw_dir("marks") / "calibration" / "segments.csv"
+    seg.parent.mkdir(parents=True)
+    pd.DataFrame(rows, columns=["id", "kind", "u1", "v1", "u2", "v2", "length_m", "sigma_m",
+                                "direction"]).to_csv(seg, index=False)
+    pf = tmp_path / "marks.yaml"
+    pf.write_text("crossing: marks\nclips: [cam1]\ncalibration: {source: lines}\n")
+    out = tmp_path / "01.ipynb"
+    pm.execute_notebook(str(paths.ROOT / "notebooks" / "01-pick-control-points.ipynb"), str(out),
+                        parameters={"params_file": str(pf), "crossing": "marks",
+                                    "interactive": False},
+                        cwd=str(paths.ROOT), kernel_name="python3", progress_bar=False)
+    text = out.read_text()
+    assert "OK: 4 constraints" in text and "existing segments: 4" in text
+    png = paths.interim_dir("marks") / "pick" / "segments-grid.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not C.picked_segments_path("marks").exists()          # nothing saved headless

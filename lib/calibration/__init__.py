@@ -64,7 +64,8 @@ Modules
 ``fitting``       residuals, leave-one-out, method selection, :func:`fit`
 ``stage``         the stage entry :func:`calibrate` (``points.csv`` or ``segments.csv`` ->
                   ``calibration.json``)
-``picking``       picking control points by hand and the clicking UI :class:`PointPicker`
+``picking``       picking control points by hand and the clicking UIs :class:`PointPicker` and
+                  :class:`SegmentPicker` (road markings for ``source: lines``)
                   (notebook 01)
 ``drawing``       world grid and bird's-eye view (notebook 10)
 ``plots``         the stage's figures: points, grid, bird's-eye, uncertainty map (notebook 10;
@@ -83,7 +84,8 @@ from .lens import distort_px, undistort_px
 from .lines import LineCalibration, fit_lines, read_segments, validate_segments
 from .params import METHODS, SELECT_BY, section
 from .picking import (
-    POINT_COLUMNS, PointPicker, export_pick_sheet, picked_points_path, points_frame, save_points,
+    POINT_COLUMNS, SEGMENT_KINDS, PointPicker, SegmentPicker, export_pick_sheet,
+    picked_points_path, picked_segments_path, points_frame, save_points, save_segments,
     write_points_template)
 from .plausibility import check_pinhole, pinhole_check
 from .points import check_geometry, load_points, read_points_table, validate_points
@@ -96,7 +98,8 @@ from .uncertainty import monte_carlo
 
 __all__ = ["METHODS", "POINT_COLUMNS", "SELECT_BY", "STAGE", "TIE_REL", "WORLD_GROUPS",
            "Calibration", "CalibrationError", "LineCalibration", "fit_lines", "read_segments",
-           "validate_segments", "PointPicker", "CalibrationWarning", "apply_h", "birdseye",
+           "validate_segments", "PointPicker", "SegmentPicker", "SEGMENT_KINDS",
+           "picked_segments_path", "save_segments", "CalibrationWarning", "apply_h", "birdseye",
            "calibrate", "check_geometry", "check_pinhole", "distort_px", "dlt",
            "export_pick_sheet", "fit", "fit_homography", "hartley", "jacobian", "load_points",
            "monte_carlo", "normalised_residuals", "orient", "picked_points_path", "pinhole_check",

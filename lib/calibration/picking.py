@@ -281,3 +281,255 @@ class PointPicker:
         redraw()
         return W.VBox([table_box, W.HBox([validate_btn, save_btn, overwrite_box]),
                        W.Label(f"target: {self.target}"), msg])
+
+
+# ------------------------------------------------------------------------------------------
+# road markings for calibration.source: lines
+# ------------------------------------------------------------------------------------------
+#: Kinds a click pair can make, and the id prefix of each (``A1``, ``X1``, ``L1``).
+SEGMENT_KINDS = {"along": "A", "across": "X", "length": "L"}
+
+
+def picked_segments_path(crossing: str) -> Path:
+    """Where notebook 01 saves clicked road markings: ``data/interim/<crossing>/
+    segments.picked.csv`` (copy it to ``data/raw/<crossing>/calibration/segments.csv``, or
+    give it to ``python -m lib.crossing new --segments``)."""
+    return paths.interim_dir(crossing) / "segments.picked.csv"
+
+
+def save_segments(df: pd.DataFrame, path: str | os.PathLike, image_size: Sequence[int],
+                  overwrite: bool = False, allow_raw: bool = False) -> Path:
+    """Validate a segments table (:func:`lib.calibration.lines.validate_segments` against the
+    frame size) and write it atomically as CSV; refuses ``data/raw`` unless ``allow_raw`` and
+    an existing file unless ``overwrite`` (:class:`CalibrationError`, nothing written)."""
+    from .lines import SEGMENT_COLUMNS, validate_segments
+
+    p = Path(path)
+    _guard_target(p, overwrite, allow_raw)
+    validate_segments(df, source=str(p), image_size=image_size)
+    cols = list(SEGMENT_COLUMNS) + [c for c in ("sigma_px", "points") if c in df.columns]
+    return provenance.write_csv(p, df[cols])
+
+
+class SegmentPicker:
+    """Interactive road-marking table over one frame (``calibration.source: lines``).
+
+    Two clicks make a segment of the kind chosen in the widget: ``along`` / ``across`` (a
+    lane line, kerb or stop line: its direction on the road) or ``length`` (two points a
+    known distance apart, e.g. the ends of a lane-line dash, with ``length_m`` and its
+    ``sigma_m`` and whether it runs ``along`` or ``across`` the road). *Fit* fits the camera
+    as the calibration stage would (:func:`lib.calibration.fit_segments`) and draws the 5 m
+    road grid over the frame, so a wrong click or a wrong assumed length shows at once (and
+    is named with its residual); *Save* writes the table (:func:`save_segments`).
+
+    Parameters
+    ----------
+    frame : ndarray (H, W, 3) uint8
+        RGB frame to click on.
+    params : mapping
+        The crossing's params (the ``calibration`` section: ``click_sigma_px``, ``lines``).
+    target : path
+        Where *Save* writes.
+    existing : DataFrame, optional
+        Segments to start from (a ``segments.csv`` read with
+        :func:`lib.calibration.read_segments`; never written back).
+    overwrite, allow_raw : bool
+        Initial state of the overwrite box; permission to write under ``data/raw``.
+    """
+
+    def __init__(self, frame: np.ndarray, params: Mapping[str, Any], target: Path,
+                 existing: pd.DataFrame | None = None, overwrite: bool = False,
+                 allow_raw: bool = False):
+        self.frame, self.params = frame, params
+        self.target, self.overwrite, self.allow_raw = Path(target), overwrite, allow_raw
+        self.image_size = [int(frame.shape[1]), int(frame.shape[0])]
+        self.rows: list[dict[str, Any]] = []
+        self.pending: tuple[float, float] | None = None     # first click of a segment
+        if existing is not None:
+            for r in existing.to_dict("records"):
+                row = {k: r.get(k) for k in ("id", "kind", "u1", "v1", "u2", "v2", "length_m",
+                                             "sigma_m", "direction")}
+                pts = r.get("points")
+                if pts:       # a polyline (read_segments gives its clicks as a list)
+                    row["points"] = "; ".join(f"{u:g} {v:g}" for u, v in pts)
+                if r.get("sigma_px") is not None and np.isfinite(r.get("sigma_px")):
+                    row["sigma_px"] = float(r["sigma_px"])
+                self.rows.append(row)
+
+    def next_id(self, kind: str) -> str:
+        """The first free id of ``kind``: its prefix (:data:`SEGMENT_KINDS`) and a number."""
+        pre = SEGMENT_KINDS[kind]
+        used = {str(r["id"]) for r in self.rows}
+        k = 1 + sum(str(r["kind"]) == kind for r in self.rows)
+        while f"{pre}{k}" in used:
+            k += 1
+        return f"{pre}{k}"
+
+    def click(self, u: float, v: float, kind: str = "along", length_m: float | None = None,
+              sigma_m: float | None = None, direction: str = "along") -> dict | None:
+        """A click at pixel (u, v): the first of a pair is held, the second makes the segment
+        (returned; None after a first click). ``length_m``, ``sigma_m`` (m) and ``direction``
+        (``along`` | ``across`` | ``none``) are used by ``kind="length"`` only."""
+        if kind not in SEGMENT_KINDS:
+            raise ValueError(f"kind must be one of {sorted(SEGMENT_KINDS)}, got {kind!r}")
+        if self.pending is None:
+            self.pending = (float(u), float(v))
+            return None
+        (u1, v1), self.pending = self.pending, None
+        row = {"id": self.next_id(kind), "kind": kind, "u1": u1, "v1": v1, "u2": float(u),
+               "v2": float(v), "length_m": None, "sigma_m": None, "direction": None}
+        if kind == "length":
+            row.update(length_m=None if length_m is None else float(length_m),
+                       sigma_m=None if sigma_m is None else float(sigma_m),
+                       direction=direction)
+        self.rows.append(row)
+        return row
+
+    def remove_nearest(self, u: float, v: float) -> None:
+        """Drop a pending first click, else the segment whose midpoint is nearest (u, v)."""
+        if self.pending is not None:
+            self.pending = None
+        elif self.rows:
+            d = [np.hypot((r["u1"] + r["u2"]) / 2 - u, (r["v1"] + r["v2"]) / 2 - v)
+                 for r in self.rows]
+            self.rows.pop(int(np.argmin(d)))
+
+    def table(self) -> pd.DataFrame:
+        """The segments as a ``segments.csv`` table (columns of
+        :data:`lib.calibration.lines.SEGMENT_COLUMNS`, plus ``sigma_px`` / ``points`` where
+        a row has them)."""
+        from .lines import SEGMENT_COLUMNS
+
+        cols = list(SEGMENT_COLUMNS) + [c for c in ("sigma_px", "points")
+                                        if any(c in r for r in self.rows)]
+        return pd.DataFrame([{c: r.get(c) for c in cols} for r in self.rows], columns=cols)
+
+    def fit(self):
+        """The camera fitted to the table (:func:`lib.calibration.fit_segments` with the
+        crossing's calibration section and this frame's size): a
+        :class:`lib.calibration.Calibration`. Raises :class:`CalibrationError` naming the
+        row and what is missing."""
+        import tempfile
+
+        from .stage import fit_segments
+
+        sec = dict(section(self.params), image_size=self.image_size, n_monte_carlo=0)
+        with tempfile.TemporaryDirectory() as tmp:
+            f = Path(tmp) / "segments.csv"
+            self.table().to_csv(f, index=False)
+            try:
+                return fit_segments(f, sec)
+            except CalibrationError as exc:      # name the table, not the scratch file
+                raise CalibrationError(str(exc).replace(str(f), "picked segments")) from None
+
+    def validate(self) -> str:
+        """One line: ``OK: n constraints; f ..., tilt ..., height ...; chi2 / dof`` or
+        ``NOT VALID: <reason>``."""
+        import warnings
+
+        try:
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                cal = self.fit()
+        except (CalibrationError, ValueError) as exc:
+            return f"NOT VALID: {exc}"
+        p, ln = cal.lines["params"], cal.lines
+        extra = "".join(f"; warning: {w.message}" for w in caught)
+        return (f"OK: {len(self.rows)} constraints; f {p['focal_px']:.0f} px, tilt "
+                f"{p['tilt_deg']:.1f} deg, height {p['height_m']:.2f} m; chi2 {ln['chi2']:.1f} "
+                f"on {ln['dof']} dof{extra}")
+
+    def save(self, overwrite: bool) -> str:
+        """Write the table to ``target``; one line ``saved <path>`` or ``NOT SAVED: <reason>``."""
+        try:
+            return f"saved {save_segments(self.table(), self.target, self.image_size, overwrite, self.allow_raw)}"
+        except (CalibrationError, ValueError) as exc:
+            return f"NOT SAVED: {exc}"
+
+    def figure(self, ax, cal=None) -> None:
+        """The segments (coloured by kind) on the frame and, with ``cal``, the fitted 5 m
+        road grid (:func:`lib.calibration.plots.plot_segments`, :func:`plot_grid`)."""
+        from . import plots
+
+        ax.clear()
+        if cal is None:
+            ax.imshow(self.frame)
+            for r in self.rows:
+                c = plots.KIND_COLOURS.get(r["kind"], "white")
+                ax.plot([r["u1"], r["u2"]], [r["v1"], r["v2"]], "-", color=c, lw=2)
+                ax.annotate(str(r["id"]), (r["u1"], r["v1"]), xytext=(5, -5),
+                            textcoords="offset points", color=c, fontsize=8)
+            ax.set_xlim(0, self.image_size[0])
+            ax.set_ylim(self.image_size[1], 0)
+        else:
+            seg = self.table()
+            plots.plot_grid(ax, self.frame, cal, plots.segment_points(cal, seg))
+            plots.plot_segments(ax, self.frame, cal, _read_table(seg, self.image_size),
+                                note="clicked")
+        if self.pending is not None:
+            ax.plot([self.pending[0]], [self.pending[1]], "x", color="red", ms=10, mew=2)
+
+    def widget(self):
+        """The clicking figure, the kind / length / sigma / direction controls, Fit and Save
+        buttons and a message area (an ``ipywidgets.VBox``; needs ``%matplotlib widget``)."""
+        import ipywidgets as W
+        import matplotlib.pyplot as plt
+
+        H_img, W_img = self.frame.shape[:2]
+        fig, ax = plt.subplots(figsize=(9, 9 * H_img / W_img))
+        kind = W.Dropdown(options=list(SEGMENT_KINDS), value="along", description="kind")
+        length = W.FloatText(value=3.0, description="length m")
+        sigma = W.FloatText(value=0.1, description="sigma m")
+        direction = W.Dropdown(options=["along", "across", "none"], value="along",
+                               description="direction")
+        overwrite_box = W.Checkbox(value=self.overwrite, description="overwrite")
+        msg = W.Output()
+
+        def say(text):
+            with msg:
+                msg.clear_output()
+                print(text)
+
+        def redraw(cal=None):
+            self.figure(ax, cal)
+            ax.set_title("two left-clicks: a segment of the chosen kind; right-click: remove "
+                         "the nearest (toolbar: zoom/pan)", fontsize=9)
+            fig.canvas.draw_idle()
+
+        def on_click(event):
+            if event.inaxes is not ax or event.xdata is None:
+                return
+            if getattr(fig.canvas.toolbar, "mode", ""):
+                return  # zoom/pan active
+            if event.button == 1:
+                row = self.click(event.xdata, event.ydata, kind.value, length.value,
+                                 sigma.value, direction.value)
+                if row is not None:
+                    say(f"{row['id']}: {row['kind']} ({row['u1']:.1f}, {row['v1']:.1f}) -> "
+                        f"({row['u2']:.1f}, {row['v2']:.1f})")
+            elif event.button == 3:
+                self.remove_nearest(event.xdata, event.ydata)
+            redraw()
+
+        def on_fit(_):
+            text = self.validate()
+            say(text)
+            if text.startswith("OK"):
+                redraw(self.fit())
+
+        fit_btn = W.Button(description="Fit")
+        save_btn = W.Button(description="Save", button_style="primary")
+        fit_btn.on_click(on_fit)
+        save_btn.on_click(lambda _: say(self.save(overwrite_box.value)))
+        fig.canvas.mpl_connect("button_press_event", on_click)
+        redraw()
+        return W.VBox([W.HBox([kind, direction]), W.HBox([length, sigma]),
+                       W.HBox([fit_btn, save_btn, overwrite_box]),
+                       W.Label(f"target: {self.target}"), msg])
+
+
+def _read_table(seg: pd.DataFrame, image_size: Sequence[int]) -> pd.DataFrame:
+    """A picker table as :func:`lib.calibration.read_segments` gives it (polylines parsed)."""
+    from .lines import validate_segments
+
+    return validate_segments(seg, source="picked segments", image_size=image_size)
