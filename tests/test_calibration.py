@@ -690,3 +690,38 @@ def test_notebook_01_shows_the_road_markings_of_a_lines_crossing(data_root, tmp_
     png = paths.interim_dir("marks") / "pick" / "segments-grid.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not C.picked_segments_path("marks").exists()          # nothing saved headless
+
+
+def test_picker_widgets_take_clicks(tmp_path):
+    """The clicking UIs built without a browser: two clicks on the figure make a segment, one
+    a point (Matplotlib events sent to the canvas)."""
+    pytest.importorskip("ipywidgets")
+    import matplotlib.pyplot as plt
+    from matplotlib.backend_bases import MouseEvent
+
+    def click(fig, u, v):
+        ax = fig.axes[0]
+        x, y = ax.transData.transform((u, v))
+        fig.canvas.callbacks.process("button_press_event",
+                                     MouseEvent("button_press_event", fig.canvas, x, y, button=1))
+
+    frame = np.full((360, 640, 3), 90, np.uint8)
+    sp = C.SegmentPicker(frame, P.validate({"crossing": "x", "calibration": {"source": "lines"}}),
+                         tmp_path / "s.csv")
+    ui = sp.widget()
+    fig = plt.gcf()
+    click(fig, 100, 100)
+    assert sp.pending is not None and not sp.rows
+    click(fig, 500, 110)
+    assert [(r["id"], r["kind"], r["u1"], r["v2"]) for r in sp.rows] == [("A1", "along",
+                                                                          pytest.approx(100.0),
+                                                                          pytest.approx(110.0))]
+    assert len(ui.children) == 5
+    plt.close(fig)
+    pp = C.PointPicker(frame, "xy", P.validate({"crossing": "x"}), tmp_path / "p.csv")
+    pp.widget()
+    fig = plt.gcf()
+    click(fig, 50, 60)
+    assert [(r["point_id"], r["u"], r["v"]) for r in pp.rows] == [("P1", pytest.approx(50.0),
+                                                                    pytest.approx(60.0))]
+    plt.close(fig)

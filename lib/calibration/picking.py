@@ -134,6 +134,14 @@ def export_pick_sheet(frame: np.ndarray, path: str | os.PathLike, grid_px: int =
     return provenance.save_figure(fig, path, dpi=dpi, tight=False)
 
 
+def _on_image(event, ax, fig) -> bool:
+    """Whether a Matplotlib mouse event is a click on the image ``ax`` (not outside it, and
+    not while the toolbar's zoom or pan mode is active)."""
+    if event.inaxes is not ax or event.xdata is None:
+        return False
+    return not getattr(fig.canvas.toolbar, "mode", "")
+
+
 class PointPicker:
     """Interactive control-point table over one frame.
 
@@ -256,10 +264,8 @@ class PointPicker:
             table_box.children = widgets
 
         def on_click(event):
-            if event.inaxes is not ax or event.xdata is None:
+            if not _on_image(event, ax, fig):
                 return
-            if getattr(fig.canvas.toolbar, "mode", ""):
-                return  # zoom/pan active
             if event.button == 1:
                 self.add(event.xdata, event.ydata)
             elif event.button == 3:
@@ -497,10 +503,8 @@ class SegmentPicker:
             fig.canvas.draw_idle()
 
         def on_click(event):
-            if event.inaxes is not ax or event.xdata is None:
+            if not _on_image(event, ax, fig):
                 return
-            if getattr(fig.canvas.toolbar, "mode", ""):
-                return  # zoom/pan active
             if event.button == 1:
                 row = self.click(event.xdata, event.ydata, kind.value, length.value,
                                  sigma.value, direction.value)
