@@ -208,7 +208,6 @@ def detect_chunk(video: str | Path, chunk: Chunk, params: Mapping[str, Any],
     """
     from . import detection as D
     from . import video as _video
-    from .params import section_params
     from .provenance import write_json
 
     times = _video.frame_times(video)
@@ -223,10 +222,8 @@ def detect_chunk(video: str | Path, chunk: Chunk, params: Mapping[str, Any],
         # estimated at a busy moment inside a long recording takes in the dark parts that the
         # vehicles queuing at a stop line share, and keeps them as a ghost for minutes; the
         # warm-up then adapts it to the chunk's own light (frozen pixels are learned there)
-        m = section_params("detection", params)["mog2"]
-        bg = (0, float(m["init_background_s"]), None)
         det = D.detect_video(video, params, start=w0, stop=i1, errors="skip", faults=faults,
-                             record_from=i0, background=bg)
+                             record_from=i0, background_from=0)
     else:
         det = D.detections_frame([])
     # each undecodable frame is reported once: by the chunk that owns it (eq. 1)

@@ -257,15 +257,13 @@ def _checked_points(points: str | os.PathLike, crs: str | None,
 
 
 def _checked_segments(segments: str | os.PathLike, sizes: set) -> int:
-    """Number of constraints in the segments file, after reading it against every clip's frame
-    size and fitting the camera once with the schema's ``calibration.lines`` defaults
-    (:func:`lib.calibration.lines.fit_lines`); :class:`CrossingError` names the file and the
-    constraint otherwise."""
+    """Number of constraints in the segments file, after fitting the camera to it once as the
+    calibration stage would with the schema's defaults (:func:`lib.calibration.fit_segments`,
+    against the clips' frame size); :class:`CrossingError` names the file and the constraint
+    otherwise."""
     import warnings
 
-    from . import params as P
-    from .calibration import CalibrationError
-    from .calibration import lines as LN
+    from .calibration import CalibrationError, fit_segments, section
 
     p = Path(segments)
     if not p.is_file():
@@ -273,20 +271,16 @@ def _checked_segments(segments: str | os.PathLike, sizes: set) -> int:
     if len(sizes) != 1:
         raise CrossingError(f"{p}: the clips have different frame sizes {sorted(sizes)}; "
                             "one segments file calibrates clips of one camera")
-    size = next(iter(sizes))
-    opts = P.defaults("calibration", "lines")
-    sigma = float(P.defaults("calibration", "click_sigma_px"))
+    sec = dict(section({"source": "lines"}), image_size=list(next(iter(sizes))),
+               n_monte_carlo=0)
     try:
-        seg = LN.read_segments(p, image_size=size, sigma_px=sigma)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")     # contradictions are the stage's to report
-            LN.fit_lines(seg, image_size=size, sigma_px=sigma,
-                         free_principal_point=bool(opts["free_principal_point"]),
-                         distortion=str(opts["distortion"]), source=str(p))
+            cal = fit_segments(p, sec)
     except (CalibrationError, ValueError) as exc:
         msg = str(exc)
         raise CrossingError(msg if str(p) in msg else f"{p}: {msg}") from exc
-    return int(len(seg))
+    return int(cal.methods["lines"]["n_segments"])
 
 
 def new_crossing(name: str, videos: Sequence[str | os.PathLike],

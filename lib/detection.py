@@ -457,8 +457,7 @@ class Mog2Detector(Detector):
             small = cv2.GaussianBlur(small, (k, k), 0)
         return small, s
 
-    def initialise_background(self, images: Iterable[np.ndarray],
-                              early_weight: float | None = None) -> np.ndarray:
+    def initialise_background(self, images: Iterable[np.ndarray]) -> np.ndarray:
         """Start the background model from the per-pixel temporal median of ``images``.
 
         The median (at processing size) is learned as if it had been seen for ``history``
@@ -470,10 +469,6 @@ class Mog2Detector(Detector):
         ----------
         images : iterable of (H, W, 3) uint8 arrays
             BGR frames sampled from the clip start (full-frame size).
-        early_weight : float, optional
-            ``mode``: weight of the first sample against the last (default
-            ``mog2.init_background_early_weight``; 1 where the first sample is not the scene
-            before any vehicle arrived, e.g. a chunk of a long recording).
 
         Returns
         -------
@@ -487,8 +482,7 @@ class Mog2Detector(Detector):
         stack = np.stack(prepared)
         if self.m["init_background_method"] == "mode":
             med = modal_background(stack, float(self.m["init_background_tol"]),
-                                   early_weight=float(self.m["init_background_early_weight"]
-                                                      if early_weight is None else early_weight))
+                                   early_weight=float(self.m["init_background_early_weight"]))
         else:
             med = np.median(stack, axis=0).astype(np.uint8)
         hist = int(self.m["history"])
@@ -1203,7 +1197,7 @@ def detect_video(video_path: str | os.PathLike, params: Mapping[str, Any],
                  progress: bool = False, start: int = 0, stop: int | None = None,
                  errors: str = "raise", faults: list | None = None,
                  record_from: int | None = None,
-                 background: tuple[int, float, float] | None = None) -> pd.DataFrame:
+                 background_from: int | None = None) -> pd.DataFrame:
     """Run the configured detector over a clip.
 
     Parameters
@@ -1230,10 +1224,10 @@ def detect_video(video_path: str | os.PathLike, params: Mapping[str, Any],
     record_from : int, optional
         Frames ``[start, record_from)`` are a warm-up: the detector sees them (MOG2 learns the
         background as in a continuous run) but their detections are not kept.
-    background : (int, float, float), optional
-        MOG2's starting background sampled from ``seconds`` after frame ``first`` with mode
-        weight ``early_weight`` (``(first, seconds, early_weight)``) instead of from
-        ``mog2.init_background_s`` after ``start`` (a chunk: :func:`lib.chunks.detect_chunk`).
+    background_from : int, optional
+        MOG2's starting background is sampled from ``mog2.init_background_s`` after this frame
+        instead of after ``start`` (a chunk starts from the clip's own background, frame 0:
+        :func:`lib.chunks.detect_chunk`).
 
     Returns
     -------
@@ -1245,11 +1239,10 @@ def detect_video(video_path: str | os.PathLike, params: Mapping[str, Any],
     if max_frames is not None:
         stop = max_frames if stop is None else min(stop, max_frames)
     if isinstance(det, Mog2Detector) and float(det.m["init_background_s"]) > 0:
-        b0, bs, bw = (start, float(det.m["init_background_s"]), None) if background is None \
-            else background
-        det.initialise_background(_start_frames(video_path, bs,
+        b0 = start if background_from is None else int(background_from)
+        det.initialise_background(_start_frames(video_path, float(det.m["init_background_s"]),
                                                 int(det.m["init_background_frames"]), max_frames,
-                                                start=b0, errors=errors), early_weight=bw)
+                                                start=b0, errors=errors))
     if isinstance(det, Mog2Detector) and record_from is not None and record_from > start:
         det.free_frames = record_from - start
     rows = []

@@ -428,9 +428,11 @@ class SegmentPicker:
             except CalibrationError as exc:      # name the table, not the scratch file
                 raise CalibrationError(str(exc).replace(str(f), "picked segments")) from None
 
-    def validate(self) -> str:
-        """One line: ``OK: n constraints; f ..., tilt ..., height ...; chi2 / dof`` or
-        ``NOT VALID: <reason>``."""
+    def check(self):
+        """Fit the table once: ``(message, calibration)``, the message one line ``OK: n
+        constraints; f ..., tilt ..., height ...; chi2 / dof`` (with any contradiction
+        warning) and the :class:`lib.calibration.Calibration`, or ``NOT VALID: <reason>``
+        and None."""
         import warnings
 
         try:
@@ -438,12 +440,16 @@ class SegmentPicker:
                 warnings.simplefilter("always")
                 cal = self.fit()
         except (CalibrationError, ValueError) as exc:
-            return f"NOT VALID: {exc}"
+            return f"NOT VALID: {exc}", None
         p, ln = cal.lines["params"], cal.lines
         extra = "".join(f"; warning: {w.message}" for w in caught)
         return (f"OK: {len(self.rows)} constraints; f {p['focal_px']:.0f} px, tilt "
                 f"{p['tilt_deg']:.1f} deg, height {p['height_m']:.2f} m; chi2 {ln['chi2']:.1f} "
-                f"on {ln['dof']} dof{extra}")
+                f"on {ln['dof']} dof{extra}"), cal
+
+    def validate(self) -> str:
+        """The message of :meth:`check`."""
+        return self.check()[0]
 
     def save(self, overwrite: bool) -> str:
         """Write the table to ``target``; one line ``saved <path>`` or ``NOT SAVED: <reason>``."""
@@ -516,10 +522,10 @@ class SegmentPicker:
             redraw()
 
         def on_fit(_):
-            text = self.validate()
+            text, cal = self.check()
             say(text)
-            if text.startswith("OK"):
-                redraw(self.fit())
+            if cal is not None:
+                redraw(cal)
 
         fit_btn = W.Button(description="Fit")
         save_btn = W.Button(description="Save", button_style="primary")
