@@ -300,9 +300,42 @@ def _kernel(size_px: float, scale: float) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
 
 
+def foreground_window(mask: np.ndarray, pad: int) -> tuple[slice, slice] | None:
+    """Rows and columns of ``mask``'s non-zero pixels' bounding box widened by ``pad`` px on
+    each side (clipped to the frame), or None when the mask is empty.
+
+    A morphological opening and closing whose structuring elements reach ``r_open`` and
+    ``r_close`` px from their centre (iterations counted) change no pixel farther than
+    ``r_open + 2 r_close`` from the foreground, and pixels outside the window are zero: run on
+    the window alone (its border treated as the frame's) they give the same mask there, and
+    connected components on the window the same blobs, at the cost of the window's area
+    instead of the frame's (a frame with a few vehicles: a fraction of it)."""
+    import cv2
+
+    x, y, w, h = cv2.boundingRect(mask)
+    if w == 0 or h == 0:
+        return None
+    H, W = mask.shape[:2]
+    return (slice(max(0, y - pad), min(H, y + h + pad)), slice(max(0, x - pad), min(W, x + w + pad)))
+
+
+def _reach(cfg: Mapping, s: float) -> int:
+    """How far (px at processing scale) :meth:`Mog2Detector._morph` with ``cfg`` can change a
+    mask from its foreground: the opening's radius times its iterations plus twice the
+    closing's (its dilation, then its erosion reading as far again), plus one."""
+    r = 0
+    if cfg["open_iterations"] > 0:
+        r += (_kernel(cfg["open_kernel_px"], s).shape[0] // 2) * int(cfg["open_iterations"])
+    if cfg["close_iterations"] > 0:
+        r += 2 * (_kernel(cfg["close_kernel_px"], s).shape[0] // 2) * int(cfg["close_iterations"])
+    return r + 1
+
+
 def _components(mask: np.ndarray, min_area: float, max_area: float | None = None,
-                min_side: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Boxes (N, 4; x1,y1,x2,y2 with x2 = right edge exclusive) and fill fractions."""
+                min_side: float = 0.0, origin: tuple[int, int] = (0, 0)
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes (N, 4; x1,y1,x2,y2 with x2 = right edge exclusive) and fill fractions; ``origin``
+    ``(x, y)`` (px) is added to the boxes (``mask`` a window of the frame)."""
     import cv2
 
     n, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
@@ -317,6 +350,8 @@ def _components(mask: np.ndarray, min_area: float, max_area: float | None = None
     x, y = st[:, cv2.CC_STAT_LEFT], st[:, cv2.CC_STAT_TOP]
     w, h = st[:, cv2.CC_STAT_WIDTH], st[:, cv2.CC_STAT_HEIGHT]
     boxes = np.column_stack([x, y, x + w, y + h]).astype(np.float64)
+    if origin != (0, 0):
+        boxes += np.array([origin[0], origin[1], origin[0], origin[1]], dtype=np.float64)
     fill = area / np.maximum(1.0, (w * h).astype(float))
     return boxes, fill
 
@@ -438,6 +473,26 @@ class Mog2Detector(Detector):
         self.free_frames = 0
         self.last_mask: np.ndarray | None = None
         self._fg_count: np.ndarray | None = None
+        #: the frame's selective background update, running in a worker thread while the
+        #: caller turns the mask into boxes and tracks them (:meth:`sync` waits for it)
+        self._learning = None
+        self._worker = None
+
+    def sync(self) -> None:
+        """Wait for the previous frame's background update (re-raising its error): the
+        model is then the one a serial run would have at this point."""
+        if self._learning is not None:
+            job, self._learning = self._learning, None
+            job.result()
+
+    def _learn(self, small: np.ndarray, hold: np.ndarray, lr: float) -> None:
+        """Selective update: learn ``small`` with the ``hold`` pixels (uint8 255) replaced by
+        the current background estimate."""
+        import cv2
+
+        upd = small.copy()
+        cv2.copyTo(self.bg.getBackgroundImage(), hold, upd)
+        self.bg.apply(upd, learningRate=lr)
 
     def _scale(self, w: int) -> float:
         mw = int(self.m["max_width_px"])
@@ -475,6 +530,7 @@ class Mog2Detector(Detector):
         ndarray
             The median background image at processing size (uint8).
         """
+        self.sync()
         prepared = [self._prepare(im)[0] for im in images]
         if len(prepared) < 3:
             raise DetectionError("detection.mog2.init_background_s: need at least 3 frames for "
@@ -497,6 +553,7 @@ class Mog2Detector(Detector):
         import cv2
 
         small, s = self._prepare(image)
+        self.sync()
         # a configured rate still learns fast (1/n) while the model builds up
         lr = self.learning_rate if self.learning_rate <= 0 else \
             max(self.learning_rate, 1.0 / (self.n_seen + 1))
@@ -518,23 +575,32 @@ class Mog2Detector(Detector):
         # not learned either: pixels MOG2 calls shadow (127). A vehicle's dark, grey parts
         # (windows, a dark roof) are classified as shadow; learned, they pile up where
         # vehicles stop one after another and the background grows ghosts of cars there
-        held = fg > 0 if self.m["freeze_shadows"] else fg > 127
-        # shadows are 127 in MOG2's mask: drop them, then binarise
-        fg[fg == 127] = 0
-        _, fg = cv2.threshold(fg, int(self.m["threshold"]), 255, cv2.THRESH_BINARY)
+        if hold_max > 0:    # 255 where held (uint8 masks and OpenCV calls throughout: a
+            # boolean-indexed update of the frame costs more than a MOG2 pass)
+            on = cv2.compare(fg, 0 if self.m["freeze_shadows"] else 127, cv2.CMP_GT)
+        # shadows are 127 in MOG2's mask: drop them (a threshold of 127 or more does), binarise
+        thr = int(self.m["threshold"])
+        if thr < 127:
+            fg[fg == 127] = 0
+        _, fg = cv2.threshold(fg, thr, 255, cv2.THRESH_BINARY)
         if hold_max > 0:
             if self._fg_count is None or self._fg_count.shape != fg.shape:
                 self._fg_count = np.zeros(fg.shape, np.int32)
-            on = held
-            self._fg_count[on] += 1
-            self._fg_count[~on] = 0
+            cnt = self._fg_count        # consecutive frames each pixel has been held
+            cnt += 1
+            cnt *= on > 0
             k = max(3, int(round(float(self.m["freeze_dilate_px"]) * s)) | 1)
-            hold = cv2.dilate(on.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE,
-                                                                               (k, k))) > 0
-            hold &= self._fg_count < hold_max
-            upd = small.copy()
-            upd[hold] = self.bg.getBackgroundImage()[hold]
-            self.bg.apply(upd, learningRate=lr)
+            hold = cv2.dilate(on, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+            hold &= (cnt < hold_max).view(np.uint8) * np.uint8(255)
+            # learned in a worker thread (OpenCV releases the GIL): the next frame's
+            # foreground() waits for it, so the model sees the same updates in the same order
+            if self._worker is None:
+                from concurrent.futures import ThreadPoolExecutor
+
+                self._worker = ThreadPoolExecutor(max_workers=1,
+                                                  thread_name_prefix="mog2-learn")
+            self._learning = self._worker.submit(
+                self._learn, small.copy() if small is image else small, hold, lr)
         return fg, s
 
     def _morph(self, fg: np.ndarray, cfg: Mapping, s: float) -> np.ndarray:
@@ -549,6 +615,20 @@ class Mog2Detector(Detector):
                                    _kernel(cfg["close_kernel_px"], s),
                                    iterations=int(cfg["close_iterations"]))
         return out
+
+    def _blobs(self, fg: np.ndarray, cfg: Mapping, s: float, min_area: float, side: float
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`_morph` of ``fg`` (full-size mask) and its components' boxes and fills
+        (processing px), both computed on :func:`foreground_window` only (the same result
+        as on the whole frame)."""
+        out = np.zeros_like(fg)
+        win = foreground_window(fg, _reach(cfg, s))
+        if win is None:
+            return out, np.zeros((0, 4)), np.zeros(0)
+        sub = self._morph(np.ascontiguousarray(fg[win]), cfg, s)
+        out[win] = sub
+        b, f = _components(sub, min_area, min_side=side, origin=(win[1].start, win[0].start))
+        return out, b, f
 
     def _detect_raw(self, image):
         fg, s = self.foreground(image)
@@ -587,10 +667,9 @@ class Mog2Detector(Detector):
 
         s2 = s * s
         large = self.m["large"]
-        mask_l = self._morph(fg, large, s)
         side = float(self.m["min_side_px"]) * s
-        boxes_l, fill_l = _components(mask_l, float(large["min_area_px"]) * s2,
-                                      min_side=side)
+        mask_l, boxes_l, fill_l = self._blobs(fg, large, s, float(large["min_area_px"]) * s2,
+                                              side)
         boxes, fills = [boxes_l], [fill_l]
         mask = mask_l
         small = self.m["small"]
@@ -600,9 +679,8 @@ class Mog2Detector(Detector):
             pad = int(round(float(small["exclusion_margin_px"]) * s))
             for x1, y1, x2, y2 in boxes_l.astype(int):
                 rest[max(0, y1 - pad):y2 + pad, max(0, x1 - pad):x2 + pad] = 0
-            mask_s = self._morph(rest, small, s)
-            boxes_s, fill_s = _components(mask_s, float(small["min_area_px"]) * s2,
-                                          min_side=side)
+            mask_s, boxes_s, fill_s = self._blobs(rest, small, s,
+                                                  float(small["min_area_px"]) * s2, side)
             boxes.append(boxes_s)
             fills.append(fill_s)
             mask = cv2.bitwise_or(mask_l, mask_s)

@@ -668,6 +668,87 @@ def test_mog2_keeps_a_ragged_blob_between_the_passes():
     assert boxes[0, 0] <= 62 and boxes[0, 2] >= 138 and boxes[0, 1] <= 50 and boxes[0, 3] >= 62
 
 
+def test_mog2_blobs_on_the_foreground_window_equal_the_whole_frame():
+    """Morphology and connected components on :func:`foreground_window` give the whole
+    frame's mask and boxes: masks with blobs in the middle, touching every frame edge,
+    a lone pixel, and an empty one (reference: the same calls on the whole frame)."""
+    import cv2
+
+    det = detection.Mog2Detector({"backend": "mog2", "mog2": {}})
+    rng = np.random.default_rng(3)
+    masks = [np.zeros((90, 160), np.uint8) for _ in range(6)]
+    masks[0][30:50, 60:100] = 255
+    masks[1][0:20, 0:30] = 255
+    masks[1][70:90, 130:160] = 255
+    masks[2][44, 80] = 255
+    masks[3][:] = (rng.random((90, 160)) < 0.08) * 255
+    masks[4][10:80, 5:12] = 255
+    masks[4][40:44, 20:150] = 255
+    for m in masks:
+        for cfg, area in ((det.m["large"], 40.0), (det.m["small"], 4.0)):
+            for s in (1.0, 0.5):
+                ref = det._morph(m, cfg, s)
+                n, _, st, _ = cv2.connectedComponentsWithStats(ref, connectivity=8)
+                st = st[1:]
+                keep = (st[:, 4] >= area) & (st[:, 2] >= 2) & (st[:, 3] >= 2)
+                ref_boxes = np.column_stack([st[keep, 0], st[keep, 1], st[keep, 0] + st[keep, 2],
+                                             st[keep, 1] + st[keep, 3]])
+                out, boxes, fill = det._blobs(m, cfg, s, area, 2.0)
+                np.testing.assert_array_equal(out, ref)
+                np.testing.assert_array_equal(boxes, ref_boxes)
+                assert len(fill) == len(boxes)
+
+
+def test_mog2_fast_selective_update_equals_the_serial_reference():
+    """The selective update (uint8 masks, learned in a worker thread while the caller works)
+    gives the same masks frame by frame as the plain serial code it replaces: a car that
+    drives in, stands for longer than ``freeze_max_frames`` and is absorbed, and a second car
+    passing it."""
+    import cv2
+
+    h, w, n = 96, 180, 150
+    rng = np.random.default_rng(4)
+    road = np.full((h, w, 3), 95, np.uint8)
+    imgs = []
+    for k in range(n):
+        img = road.copy()
+        x = min(5 + 3 * k, 100)
+        img[40:58, x:x + 28] = (40, 40, 200)
+        x2 = 170 - 4 * k
+        if 0 < x2 < w:
+            img[10:26, max(0, x2 - 30):x2] = (200, 180, 60)
+        imgs.append(np.clip(img + rng.normal(0, 2, img.shape), 0, 255).astype(np.uint8))
+    prm = {"backend": "mog2", "mog2": {"history": 20, "max_width_px": 0,
+                                       "freeze_max_frames": 60}}
+    det = detection.make_detector(prm)
+    m = det.m
+    ref = cv2.createBackgroundSubtractorMOG2(history=20, varThreshold=float(m["var_threshold"]),
+                                             detectShadows=bool(m["detect_shadows"]))
+    ref.setBackgroundRatio(float(m["background_ratio"]))
+    count = np.zeros((h, w), np.int32)
+    k_el = cv2.getStructuringElement(cv2.MORPH_ELLIPSE,
+                                     (max(3, int(round(m["freeze_dilate_px"])) | 1),) * 2)
+    for i, img in enumerate(imgs):
+        got, _ = det.foreground(img)     # learning_rate -1: OpenCV's automatic rate
+        if i < 20:                                       # no freezing while it builds up
+            fg = ref.apply(img, learningRate=-1)
+        else:
+            fg = ref.apply(img, learningRate=0.0)
+        held = fg > 0
+        fg[fg == 127] = 0
+        _, fg = cv2.threshold(fg, int(m["threshold"]), 255, cv2.THRESH_BINARY)
+        if i >= 20:
+            count[held] += 1
+            count[~held] = 0
+            hold = cv2.dilate(held.astype(np.uint8), k_el) > 0
+            hold &= count < 60
+            upd = img.copy()
+            upd[hold] = ref.getBackgroundImage()[hold]
+            ref.apply(upd, learningRate=-1)
+        np.testing.assert_array_equal(got, fg, err_msg=f"frame {i}")
+    det.sync()
+
+
 # ---------------------------------------------------------------- scoring on labelled frames ---
 
 def test_score_detections_counts_hits_misses_and_false_boxes():
