@@ -187,8 +187,9 @@ def detect_chunk(video: str | Path, chunk: Chunk, params: Mapping[str, Any],
     Undecodable frames are skipped and their time ranges recorded (``faults`` of the decode
     log). A stateful detector (MOG2) starts from the background the whole clip starts from
     (``mog2.init_background_s`` at the clip's start) and runs ``warmup_s`` before the chunk's
-    first frame, learning without freezing, so that at the chunk's start its model is close
-    to that of one continuous run.
+    first frame as in a continuous run (its selective update included: a vehicle standing in
+    the warm-up is held, not learned), so that at the chunk's start its model is close to that
+    of one continuous run.
 
     Parameters
     ----------
@@ -221,7 +222,9 @@ def detect_chunk(video: str | Path, chunk: Chunk, params: Mapping[str, Any],
         # background of the clip's first seconds, where no queue has formed yet): a background
         # estimated at a busy moment inside a long recording takes in the dark parts that the
         # vehicles queuing at a stop line share, and keeps them as a ghost for minutes; the
-        # warm-up then adapts it to the chunk's own light (frozen pixels are learned there)
+        # warm-up then adapts it to the chunk's own light as a continuous run would (with the
+        # selective update: learned freely, the car standing at the stop line in the warm-up
+        # became such a ghost, and the cars queuing after it merged with it)
         det = D.detect_video(video, params, start=w0, stop=i1, errors="skip", faults=faults,
                              record_from=i0, background_from=0)
     else:

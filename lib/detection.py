@@ -468,9 +468,6 @@ class Mog2Detector(Detector):
         self.bg.setBackgroundRatio(float(m["background_ratio"]))
         self.learning_rate = float(m["learning_rate"])
         self.n_seen = 0
-        #: frames still to be learned without freezing (a chunk's warm-up: a ghost the
-        #: starting background holds is learned away before the chunk's own frames)
-        self.free_frames = 0
         self.last_mask: np.ndarray | None = None
         self._fg_count: np.ndarray | None = None
         #: the frame's selective background update, running in a worker thread while the
@@ -560,9 +557,8 @@ class Mog2Detector(Detector):
         hold_max = int(self.m["freeze_max_frames"])
         # no freezing while the model builds up (the first `history` frames): vehicles in view
         # at the start of the clip would otherwise leave frozen "ghosts" where they stood
-        if hold_max > 0 and (self.n_seen < int(self.m["history"]) or self.free_frames > 0):
+        if hold_max > 0 and self.n_seen < int(self.m["history"]):
             hold_max = 0
-        self.free_frames = max(0, self.free_frames - 1)
         if hold_max > 0:
             # selective update: classify without learning, then learn from a frame in which the
             # current foreground is replaced by the background estimate, so that a vehicle that
@@ -1301,7 +1297,8 @@ def detect_video(video_path: str | os.PathLike, params: Mapping[str, Any],
         and appends their time ranges to ``faults``.
     record_from : int, optional
         Frames ``[start, record_from)`` are a warm-up: the detector sees them (MOG2 learns the
-        background as in a continuous run) but their detections are not kept.
+        background as in a continuous run, the selective update included) but their
+        detections are not kept.
     background_from : int, optional
         MOG2's starting background is sampled from ``mog2.init_background_s`` after this frame
         instead of after ``start`` (a chunk starts from the clip's own background, frame 0:
@@ -1321,8 +1318,6 @@ def detect_video(video_path: str | os.PathLike, params: Mapping[str, Any],
         det.initialise_background(_start_frames(video_path, float(det.m["init_background_s"]),
                                                 int(det.m["init_background_frames"]), max_frames,
                                                 start=b0, errors=errors))
-    if isinstance(det, Mog2Detector) and record_from is not None and record_from > start:
-        det.free_frames = record_from - start
     rows = []
     frames = _video.prefetch(_video.iter_frames(video_path, start=start, stop=stop,
                                                  errors=errors, faults=faults))

@@ -210,6 +210,44 @@ def test_chunked_detection_equals_one_job_in_the_first_chunk_and_reports_a_corru
     pd.testing.assert_frame_equal(a, b)
 
 
+def test_a_car_standing_in_a_chunks_warm_up_leaves_no_ghost(tmp_path):
+    """A car stands on one spot through a chunk's warm-up, then drives off: the chunk's MOG2
+    holds it as a continuous run does (learned freely in the warm-up, it became background
+    and its spot a ghost blob once it had gone, which the next cars there merged with), so
+    after it has gone the chunk finds nothing on the spot, and as many boxes as the whole
+    clip."""
+    from lib import detection as D
+
+    rng = np.random.default_rng(7)
+    w, h, n = 320, 160, 200
+    road = (60 + rng.integers(0, 25, (h, w, 3))).astype(np.uint8)
+    car = (150 + rng.integers(0, 100, (22, 36, 3))).astype(np.uint8)
+    frames = []
+    for i in range(n):
+        t = i / FPS
+        x = (-40 + 180 * t if t < 1.0 else 140 if t < 4.4 else 140 + 120 * (t - 4.4))
+        img = road + rng.integers(0, 4, road.shape, dtype=np.uint8)
+        x = int(round(x))
+        if -36 < x < w:
+            img[60:82, max(0, x):min(w, x + 36)] = car[:, max(0, -x):min(36, w - x)]
+        frames.append(img)
+    clip = tmp_path / "cam1.mp4"
+    V.write_video(clip, frames, np.arange(n) / FPS)
+    prm = {"backend": "mog2", "mog2": {"init_background_s": 0.9, "history": 20,
+                                       "min_side_px": 4}}
+    plan = CH.plan(V.frame_times(clip)[-1], 4.0, 1.0)
+    ch = plan[1]
+    assert ch.start_s < 4.0 and ch.start_s - 2.0 > 1.0      # the warm-up: the car stands
+    f = tmp_path / "c001.parquet"
+    CH.detect_chunk(clip, ch, prm, f, tmp_path / "c001.json", warmup_s=2.0)
+    part = pd.read_parquet(f)
+    whole = D.detect_video(clip, prm)
+    whole = whole[whole.t >= ch.start_s - 1e-9]
+    gone = part[part.t > 6.0]                                 # the car is out of view
+    assert gone.empty, gone
+    assert abs(len(part) - len(whole)) <= 2
+
+
 def test_stage_30_stitches_chunk_tracks_into_the_clip_tracks(clip, tmp_path):
     """Chunk jobs (detect + track) then stage 30's stitch: the two boxes are two tracks over
     the whole clip, as one job finds them."""
