@@ -85,15 +85,21 @@ def test_mfdd_analytic_constant_deceleration():
     sb, se = (v0 ** 2 - vb ** 2) / (2 * d), (v0 ** 2 - ve ** 2) / (2 * d)
     assert E.mfdd(vb, ve, sb, se) == pytest.approx(d, rel=1e-12)
     assert E.mfdd_kmh(vb * 3.6, ve * 3.6, sb, se) == pytest.approx(d, rel=1e-12)
-    # through the detector on a noise-free constant-deceleration stop sampled at 5 ms
-    t = np.arange(0, 10, 0.005)
-    tt = np.clip(t - 2.0, 0, None)
-    v = np.maximum(v0 - d * tt, 0)
-    a = np.where((t >= 2.0) & (v > 0), -d, 0.0)
-    s = np.where(t < 2.0, v0 * t, v0 * 2.0 + v0 * tt - 0.5 * d * tt ** 2)
-    s = np.where(v > 0, s, v0 * 2.0 + v0 ** 2 / (2 * d))
-    kin = pd.DataFrame({"track_id": 1, "t": t, "frame": np.arange(len(t)), "segment": 0, "x": s,
-                        "y": 0.0, "s": s, "v": v, "a": a, "heading": 0.0, "matched": True})
+
+    def stop(dt):
+        """Kinematics of a noise-free constant-deceleration stop sampled every ``dt`` s."""
+        t = np.arange(0, 10, dt)
+        tt = np.clip(t - 2.0, 0, None)
+        v = np.maximum(v0 - d * tt, 0)
+        a = np.where((t >= 2.0) & (v > 0), -d, 0.0)
+        s = np.where(t < 2.0, v0 * t, v0 * 2.0 + v0 * tt - 0.5 * d * tt ** 2)
+        s = np.where(v > 0, s, v0 * 2.0 + v0 ** 2 / (2 * d))
+        return pd.DataFrame({"track_id": 1, "t": t, "frame": np.arange(len(t)), "segment": 0,
+                             "x": s, "y": 0.0, "s": s, "v": v, "a": a, "heading": 0.0,
+                             "matched": True})
+
+    # through the detector at a camera's 25 fps (the phase model is exact at any rate)
+    kin = stop(0.04)
     ev, _ = E.detect_events(kin, PRM)
     assert len(ev) == 1
     assert ev.mfdd_decel_ms2[0] == pytest.approx(d, abs=1e-3)
@@ -102,9 +108,10 @@ def test_mfdd_analytic_constant_deceleration():
     # braking distance to the standstill, v0^2 / 2d
     assert ev.braking_distance_m[0] == pytest.approx(v0 ** 2 / (2 * d), abs=0.02)
     assert ev.t_stop_s[0] == pytest.approx(2.0 + v0 / d, abs=0.005)
-    # the threshold method: the stop is where v falls below v_stop_ms (v_stop / d earlier)
+    # the threshold method: the stop is where v falls below v_stop_ms (v_stop / d earlier);
+    # its braking distance is read at a sample, so sampled every 5 ms
     prm = {**PRM, "phase": {**PRM["phase"], "method": "threshold"}}
-    ev2, _ = E.detect_events(kin, prm)
+    ev2, _ = E.detect_events(stop(0.005), prm)
     assert ev2.t_stop_s[0] == pytest.approx(2.0 + (v0 - prm["v_stop_ms"]) / d, abs=0.005)
     assert ev2.braking_distance_m[0] == pytest.approx((v0 ** 2 - prm["v_stop_ms"] ** 2) / (2 * d),
                                                       abs=0.05)
