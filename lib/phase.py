@@ -62,7 +62,8 @@ import numpy as np
 
 __all__ = ["PARAMS", "VARIANTS", "PARTS", "pieces", "evaluate", "PhaseFit", "fit_phase",
            "Whitener", "covariance_parts", "white_scale", "error_whitener",
-           "calibration_covariance", "profile", "population", "posterior", "posterior_parts"]
+           "calibration_covariance", "profile", "population", "posterior", "posterior_parts",
+           "robust_parts"]
 
 #: Parameter names, in the order of ``theta``.
 PARAMS = ("s_eq", "v0", "t_eq", "tau_r", "D", "tau_e", "r")
@@ -844,15 +845,17 @@ def posterior(prof: Profile, weights: np.ndarray | None = None) -> tuple[dict, d
     return mean, sd, p
 
 
-def posterior_parts(prof: Profile, p: np.ndarray) -> dict:
+def posterior_parts(prof: Profile, p: np.ndarray, centre: Mapping | None = None) -> dict:
     """The posterior standard deviations of :func:`posterior` split by error source (eq. 12
     per part of eq. 14)::
 
-        Var_part q = sum_k p_k sd_part,k^2   (+ sum_k p_k (q_k - E q)^2 for ``track``)
+        Var_part q = sum_k p_k sd_part,k^2   (+ sum_k p_k (q_k - c)^2 for ``track``)
 
-    The spread over the grid (the build-up and release themselves) is the boxes' noise
-    failing to pin them down, so it is counted as ``track``. Returns ``{part: {quantity:
-    sd}}``; empty without :attr:`Profile.parts`."""
+    with ``c = E q = sum_k p_k q_k`` (or ``centre[q]`` when given: the posterior mean
+    squared error about a value reported from another posterior, eq. 18). The spread over
+    the grid (the build-up and release themselves) is the boxes' noise failing to pin them
+    down, so it is counted as ``track``. Returns ``{part: {quantity: sd}}``; empty without
+    :attr:`Profile.parts`."""
     if len(prof.parts) != len(prof.grid) or not len(prof.grid):
         return {}
     keys = list(prof.q[0])
@@ -863,7 +866,57 @@ def posterior_parts(prof: Profile, p: np.ndarray) -> dict:
             var = sum(pi * (d[part].get(k, 0.0) ** 2 if np.isfinite(d[part].get(k, 0.0))
                             else 0.0) for pi, d in zip(p, prof.parts))
             if part == "track":
-                m = sum(pi * q[k] for pi, q in zip(p, prof.q))
+                m = sum(pi * q[k] for pi, q in zip(p, prof.q)) if centre is None \
+                    else float(centre[k])
                 var += sum(pi * (q[k] - m) ** 2 for pi, q in zip(p, prof.q))
             out[part][k] = float(np.sqrt(max(var, 0.0)))
+    return out
+
+
+def robust_parts(prof: Profile, p: np.ndarray, centre: Mapping) -> dict:
+    """:func:`posterior_parts` that hold whichever build-up and release distribution the
+    drivers at this camera have, among the pooled one and none (the stop's own evidence).
+
+    The reported values ``centre`` are the pooled posterior means (:func:`posterior` with
+    the weights of :func:`population`). Those weights are an estimate from a handful of
+    stops, and the build-up moves the positions by only ``D tau_r^2 / 24`` (a few cm): where
+    the stops cannot show it, the pooled distribution is set by the ``step_prior``
+    pseudo-stop, and its posterior is sure of an onset the data do not fix (far, small
+    vehicles braking with a real build-up: onsets 0.1-0.4 s late inside stated sds of
+    0.02-0.04 s). So each quantity's variance is the larger posterior mean squared error
+    about ``centre`` over the two priors (a posterior-robust risk over the prior class
+    ``{pooled, uniform}``; Berger 1985, *Statistical Decision Theory and Bayesian Analysis*,
+    sec. 4.7)::
+
+        Var q = max_{pi in {p, u}} [ sum_k pi_k sd_k^2 + sum_k pi_k (q_k - centre_q)^2 ]   (18)
+
+    with ``u_k ∝ exp(-nll_k)`` the uniform-prior posterior over the grid. The parts of the
+    larger one are returned (the ``track`` part carries the spread). Where the stop's own
+    data pin the build-up down, both agree and nothing widens.
+
+    Parameters
+    ----------
+    prof : Profile
+        The stop's profile over the (build-up, release) grid.
+    p : ndarray, shape (K,)
+        Its pooled posterior weights.
+    centre : mapping
+        The reported values (SI units), the pooled posterior means.
+
+    Returns
+    -------
+    dict
+        ``{part: {quantity: sd}}`` as :func:`posterior_parts`; empty without parts.
+    """
+    pooled = posterior_parts(prof, p, centre)
+    if not pooled:
+        return pooled
+    u = posterior(prof, None)[2]
+    own = posterior_parts(prof, u, centre)
+    out = {part: {} for part in PARTS}
+    for k in pooled[PARTS[0]]:
+        var = [sum(d[part][k] ** 2 for part in PARTS) for d in (pooled, own)]
+        pick = own if var[1] > var[0] else pooled
+        for part in PARTS:
+            out[part][k] = pick[part][k]
     return out

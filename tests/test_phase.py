@@ -107,6 +107,57 @@ def test_posterior_sd_is_the_total_variance_over_the_grid():
     assert phase.posterior(one)[1]["t_onset_s"] == pytest.approx(0.02)
 
 
+def test_robust_parts_take_the_larger_risk_about_the_reported_value():
+    """Eq. 18: per quantity, the larger of the pooled posterior's and the stop's own
+    (uniform-prior) posterior's mean squared error about the reported value; the spread
+    goes to the track part, and a stop whose own data pin the grid point down is unchanged."""
+    q = [{"mean_decel_ms2": 3.0, "t_onset_s": 10.0}, {"mean_decel_ms2": 3.4, "t_onset_s": 9.6}]
+    sd = [{"mean_decel_ms2": 0.05, "t_onset_s": 0.02}] * 2
+    parts = [{"calib": {"mean_decel_ms2": 0.03, "t_onset_s": 0.01},
+              "track": {"mean_decel_ms2": 0.04, "t_onset_s": 0.017},
+              "time": {"mean_decel_ms2": 0.0, "t_onset_s": 0.0}}] * 2
+    flat = phase.Profile([(0.0, 0.0), (0.8, 0.0)], np.zeros(2), np.zeros((2, 7)), q, 100,
+                         0.05, 1.0, sd=sd, parts=parts)      # the data cannot tell the two
+    p_pooled = np.array([0.98, 0.02])                          # the pooled prior decides
+    centre = {k: sum(pi * x[k] for pi, x in zip(p_pooled, q)) for k in q[0]}
+    rob = phase.robust_parts(flat, p_pooled, centre)
+    pooled = phase.posterior_parts(flat, p_pooled)
+    for k in q[0]:
+        spread = 0.5 * (q[0][k] - centre[k]) ** 2 + 0.5 * (q[1][k] - centre[k]) ** 2
+        assert rob["track"][k] == pytest.approx(np.sqrt(parts[0]["track"][k] ** 2 + spread))
+        assert rob["calib"][k] == pytest.approx(parts[0]["calib"][k])
+        assert rob["track"][k] > 2 * pooled["track"][k]
+    sharp = phase.Profile(flat.grid, np.array([0.0, 50.0]), flat.theta, q, 100, 0.05, 1.0,
+                          sd=sd, parts=parts)                # the stop itself shows point 0
+    centre = {k: sum(pi * x[k] for pi, x in zip(p_pooled, q)) for k in q[0]}
+    assert phase.robust_parts(sharp, p_pooled, centre) == phase.posterior_parts(sharp,
+                                                                                  p_pooled)
+
+
+def test_robust_intervals_hold_where_the_pooled_prior_decides_the_onset():
+    """12 stops with a real build-up (3-6 m/s^3) in 0.3 m noise, too noisy to show it: the
+    pooled distribution leans on the step prior and puts the onsets late; the pooled
+    posterior's 95 % intervals of the mean deceleration miss the truth, the robust ones
+    (eq. 18, the reported values unchanged) hold it for every stop."""
+    rng = np.random.default_rng(14)
+    data = _stops(rng, 12, lambda r: {"J": r.uniform(3, 6)}, 0.3)
+    profs = [phase.profile(t, s, 0.3, init={"v0": v0 + 0.3, "t_on": t_on + 0.15, "D": D})
+             for t, s, t_on, t_st, dm, v0, D in data]
+    w = phase.population(profs)
+    z = {"pooled": [], "robust": []}
+    late = []
+    for p, (t, s, t_on, t_st, dm, v0, D) in zip(profs, data):
+        q, _, pk = phase.posterior(p, w)
+        late.append(q["t_onset_s"] - t_on)
+        for name, parts in (("pooled", phase.posterior_parts(p, pk)),
+                            ("robust", phase.robust_parts(p, pk, q))):
+            sd = np.sqrt(sum(parts[x]["mean_decel_ms2"] ** 2 for x in phase.PARTS))
+            z[name].append(abs(q["mean_decel_ms2"] - dm) / sd)
+    assert np.median(late) > 0.2, late                     # the step prior's late lean
+    assert np.sum(np.array(z["pooled"]) > 1.96) >= 2, z["pooled"]
+    assert np.all(np.array(z["robust"]) < 1.96), z["robust"]
+
+
 def test_profile_states_each_grid_points_own_sd():
     rng = np.random.default_rng(5)
     (t, s, t_on, t_st, dm, v0, D), = _stops(rng, 1, lambda r: {}, 0.05)
