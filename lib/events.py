@@ -117,10 +117,11 @@ EVENT_COLUMNS = [
 #: Quantities that carry a 95 % interval and an error budget (``events.intervals``).
 UNCERTAIN_QUANTITIES = ("v0_ms", "mean_decel_ms2", "mfdd_decel_ms2", "braking_distance_m",
                         "duration_s")
-#: Error sources of the budget.
-ERROR_PARTS = PARTS
+#: Error sources of the budget: the phase fit's (calibration, boxes, timestamps) and the
+#: pooled build-up's (:func:`lib.phase.robust_parts`).
+ERROR_PARTS = PARTS + ("build_up",)
 EVENT_COLUMNS += [f"{q}_{x}" for q in UNCERTAIN_QUANTITIES
-                  for x in ("lo", "hi", "sd_calib", "sd_track", "sd_time")]
+                  for x in ("lo", "hi", *(f"sd_{p}" for p in ERROR_PARTS))]
 #: Columns of ``events.rejected.csv``.
 REJECTED_COLUMNS = ["clip", "track_id", "t_onset_s", "t_stop_s", "v_max_ms", "reason", "detail"]
 
@@ -552,12 +553,13 @@ def error_budget(q: Mapping, sd: Mapping, parts: Mapping | None, timed: bool,
     / :attr:`lib.phase.PhaseFit.sd_parts`, eq. 14 of :mod:`lib.phase`) combine as
     independent errors::
 
-        sd_x = sqrt(sd_calib^2 + sd_track^2 + sd_time^2)                              (15)
+        sd_x = sqrt(sd_calib^2 + sd_track^2 + sd_time^2 + sd_build_up^2)              (15)
         x_lo, x_hi = x -/+ z sd_x,   z = Phi^-1((1 + level) / 2)  (1.96 for 0.95)     (16)
 
     ``sd_time`` is NaN (and left out of eq. 15) when the clip has no frame-timing analysis
-    (``timed`` False). Without ``parts`` (an older fit) the total ``sd`` is used and the
-    parts are NaN.
+    (``timed`` False); ``sd_build_up`` (eq. 18 of :mod:`lib.phase`) is NaN where it is not
+    assessed (``events.intervals.prior: pooled``, or each stop fitted alone). Without
+    ``parts`` (an older fit) the total ``sd`` is used and the parts are NaN.
 
     Parameters
     ----------
@@ -566,7 +568,7 @@ def error_budget(q: Mapping, sd: Mapping, parts: Mapping | None, timed: bool,
     sd : mapping
         Their total standard deviations from the fit.
     parts : mapping or None
-        ``{"calib" | "track" | "time": {quantity: sd}}``.
+        ``{"calib" | "track" | "time" | "build_up": {quantity: sd}}``.
     timed : bool
         Whether timestamp sigmas entered ``parts["time"]``.
     level : float
@@ -575,7 +577,7 @@ def error_budget(q: Mapping, sd: Mapping, parts: Mapping | None, timed: bool,
     Returns
     -------
     dict
-        ``<x>_lo, <x>_hi, <x>_sd_calib, <x>_sd_track, <x>_sd_time`` plus
+        ``<x>_lo, <x>_hi, <x>_sd_calib, <x>_sd_track, <x>_sd_time, <x>_sd_build_up`` plus
         ``mean_decel_sd_ms2, t_onset_sd_s, t_stop_sd_s`` (eq. 15).
     """
     from scipy.stats import norm
@@ -1093,7 +1095,7 @@ def interval_table(events: pd.DataFrame, digits: int = 2) -> pd.DataFrame:
         parts = np.array([float(e.get(f"mean_decel_ms2_sd_{p}", np.nan)) for p in ERROR_PARTS])
         var = np.where(np.isfinite(parts), parts ** 2, 0.0)
         tot = var.sum()
-        r["mean decel. variance calib / track / time [%]"] = (
+        r["mean decel. variance calib / track / time / build-up [%]"] = (
             " / ".join("–" if not np.isfinite(x) else f"{100 * v / tot:.0f}"
                        for x, v in zip(parts, var)) if tot > 0 else "–")
         rows.append(r)

@@ -874,25 +874,31 @@ def posterior_parts(prof: Profile, p: np.ndarray, centre: Mapping | None = None)
 
 
 def robust_parts(prof: Profile, p: np.ndarray, centre: Mapping) -> dict:
-    """:func:`posterior_parts` that hold whichever build-up and release distribution the
-    drivers at this camera have, among the pooled one and none (the stop's own evidence).
+    """:func:`posterior_parts` plus a ``build_up`` part: what the intervals need to hold
+    whichever build-up and release distribution the drivers at this camera have, among the
+    pooled one and none (the stop's own evidence).
 
     The reported values ``centre`` are the pooled posterior means (:func:`posterior` with
-    the weights of :func:`population`). Those weights are an estimate from a handful of
+    the weights of :func:`population`). Those weights are an estimate from the crossing's
     stops, and the build-up moves the positions by only ``D tau_r^2 / 24`` (a few cm): where
-    the stops cannot show it, the pooled distribution is set by the ``step_prior``
-    pseudo-stop, and its posterior is sure of an onset the data do not fix (far, small
-    vehicles braking with a real build-up: onsets 0.1-0.4 s late inside stated sds of
-    0.02-0.04 s). So each quantity's variance is the larger posterior mean squared error
-    about ``centre`` over the two priors (a posterior-robust risk over the prior class
-    ``{pooled, uniform}``; Berger 1985, *Statistical Decision Theory and Bayesian Analysis*,
-    sec. 4.7)::
+    the stops cannot show it, each stop's own likelihood over ``tau_r`` is nearly flat (on
+    the demo and on the sweep's ramp-law scenes alike, whatever the true build-up), the
+    pooled distribution is set by the ``step_prior`` pseudo-stop and the stops' common
+    lean, and its posterior is sure of an onset the data do not fix (far, small vehicles
+    braking with a real build-up: onsets 0.1-0.4 s late inside stated sds of 0.02-0.04 s).
+    So each quantity's variance is the larger posterior mean squared error about ``centre``
+    over the two priors (a posterior-robust risk over the prior class ``{pooled,
+    uniform}``; Berger 1985, *Statistical Decision Theory and Bayesian Analysis*, sec.
+    4.7)::
 
-        Var q = max_{pi in {p, u}} [ sum_k pi_k sd_k^2 + sum_k pi_k (q_k - centre_q)^2 ]   (18)
+        V_pi  = sum_k pi_k sd_k^2 + sum_k pi_k (q_k - centre_q)^2,    pi in {p, u}
+        Var q = max(V_p, V_u) = V_p + sd_build_up^2                                     (18)
 
     with ``u_k ∝ exp(-nll_k)`` the uniform-prior posterior over the grid. The parts of the
-    larger one are returned (the ``track`` part carries the spread). Where the stop's own
-    data pin the build-up down, both agree and nothing widens.
+    pooled posterior are kept and the excess ``max(0, V_u - V_p)`` is the ``build_up`` part.
+    It is shared: were the pooled distribution wrong, every stop of the crossing would lean
+    the same way (like the calibration's error, not like the boxes' noise). Where the stop's
+    own data pin the build-up down, both agree and ``sd_build_up`` is 0.
 
     Parameters
     ----------
@@ -906,17 +912,16 @@ def robust_parts(prof: Profile, p: np.ndarray, centre: Mapping) -> dict:
     Returns
     -------
     dict
-        ``{part: {quantity: sd}}`` as :func:`posterior_parts`; empty without parts.
+        ``{part: {quantity: sd}}`` for the parts of :data:`PARTS` and ``build_up``; empty
+        without :attr:`Profile.parts`.
     """
     pooled = posterior_parts(prof, p, centre)
     if not pooled:
         return pooled
-    u = posterior(prof, None)[2]
-    own = posterior_parts(prof, u, centre)
-    out = {part: {} for part in PARTS}
+    own = posterior_parts(prof, posterior(prof, None)[2], centre)
+    out = {part: dict(pooled[part]) for part in PARTS}
+    out["build_up"] = {}
     for k in pooled[PARTS[0]]:
-        var = [sum(d[part][k] ** 2 for part in PARTS) for d in (pooled, own)]
-        pick = own if var[1] > var[0] else pooled
-        for part in PARTS:
-            out[part][k] = pick[part][k]
+        v_p, v_u = (sum(d[part][k] ** 2 for part in PARTS) for d in (pooled, own))
+        out["build_up"][k] = float(np.sqrt(max(v_u - v_p, 0.0)))
     return out

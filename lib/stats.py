@@ -27,7 +27,8 @@ Measurement noise (:func:`deconvolve`)
 --------------------------------------
 Each event's figure is the driver's true value plus a measurement error whose standard
 deviation the events stage states (``<q>_sd_track``, ``<q>_sd_time``: independent per event;
-``<q>_sd_calib``: the calibration's, shared by every event of a crossing). The observed
+``<q>_sd_calib``, the calibration's, and ``<q>_sd_build_up``, the pooled build-up's
+(:func:`lib.phase.robust_parts`): shared by every event of a crossing). The observed
 variance is the drivers' spread plus the mean error variance, so the drivers' own is (eq. 1)::
 
     sd_c^2 = sd_obs^2 - mean_i(sd_track,i^2 + sd_time,i^2)                            (1)
@@ -39,8 +40,9 @@ the corrected spread and the sample's shape::
 
     x_i' = mean + (x_i - mean) sd_c / sd_obs                                           (2)
 
-The calibration's error does not widen the spread (it moves all events alike) but it moves
-the mean: the mean's CI with it is ``mean +/- z sqrt(se^2 + mean_i(sd_calib,i)^2)`` (eq. 3).
+The shared errors do not widen the spread (they move all events alike) but they move the
+mean: the mean's CI with them is ``mean +/- z sqrt(se^2 + mean_i(sd_shared,i)^2)`` with
+``sd_shared^2 = sd_calib^2 + sd_build_up^2`` (eq. 3).
 
 Normality
 ---------
@@ -401,7 +403,9 @@ def deconvolve(x: Sequence[float], noise_sd: Sequence[float], shared_sd: Sequenc
         Each event's independent measurement error sd (track and timing parts combined in
         quadrature), m/s^2.
     shared_sd : (n,) sequence, optional
-        Each event's calibration error sd (shared by all events), m/s^2.
+        Each event's error sd shared by all events (the calibration's and the pooled
+        build-up's in quadrature, :func:`_corrected`), m/s^2; ``calibration_sd`` and
+        ``mean_ci_with_calibration`` are built from it.
     thresholds : sequence of mapping, optional
         As for :func:`thresholds_table` (default: the schema's).
     z, coverage, confidence, tolerance_method, n_bootstrap, seed
@@ -463,8 +467,8 @@ def deconvolve(x: Sequence[float], noise_sd: Sequence[float], shared_sd: Sequenc
         out["calibration_sd"] = cal
         out["mean_ci_with_calibration"] = {"low": mean - half, "high": mean + half,
                                            "confidence": confidence,
-                                           "method": "normal, se and the mean calibration sd "
-                                                     "in quadrature"}
+                                           "method": "normal, se and the mean shared "
+                                                     "(calibration, build-up) sd in quadrature"}
     th = thresholds if thresholds is not None else defaults("stats", "thresholds")
     out["thresholds"] = [_shares(xs, t) for t in th]
     return out
@@ -565,7 +569,8 @@ def summarise(events, prm: Mapping | None = None) -> dict:
 
 def _corrected(events, q: str, x: np.ndarray, th, prm: Mapping) -> dict | str:
     """:func:`deconvolve` of one quantity from its events' error columns (``<q>_sd_track``,
-    ``<q>_sd_time`` independent, ``<q>_sd_calib`` shared)."""
+    ``<q>_sd_time`` independent; ``<q>_sd_calib`` and ``<q>_sd_build_up`` shared, in
+    quadrature)."""
     cols = [f"{q}_sd_track", f"{q}_sd_time"]
     if f"{q}_sd_track" not in events.columns:
         return "not computed (events.csv has no error budget columns)"
@@ -573,8 +578,13 @@ def _corrected(events, q: str, x: np.ndarray, th, prm: Mapping) -> dict | str:
                              else np.full(len(events), np.nan) for c in cols])
     noise = np.sqrt(np.nansum(parts ** 2, axis=1))
     noise[~np.isfinite(parts[:, 0])] = np.nan
-    shared = (events[f"{q}_sd_calib"].to_numpy(float) if f"{q}_sd_calib" in events.columns
-              else None)
+    sh = [events[f"{q}_sd_{p}"].to_numpy(float) for p in ("calib", "build_up")
+          if f"{q}_sd_{p}" in events.columns]
+    shared = None
+    if sh:      # the shared parts in quadrature; NaN only where every one is
+        sh = np.column_stack(sh)
+        shared = np.sqrt(np.nansum(sh ** 2, axis=1))
+        shared[~np.isfinite(sh).any(axis=1)] = np.nan
     return deconvolve(x, noise, shared, th, z=prm["z"], coverage=prm["coverage"],
                       confidence=prm["confidence"], tolerance_method=prm["tolerance_method"],
                       n_bootstrap=prm["n_bootstrap"], seed=prm["seed"])
@@ -663,7 +673,7 @@ def corrected_frame(summary: Mapping, quantity: str | None = None):
             ("95/95 tolerance interval [m/s²]", iv(d.get("tolerance_interval")),
              iv(c.get("tolerance_interval"))),
             ("mean 95 % CI [m/s²]", iv(d.get("bootstrap_ci_mean")) + " (bootstrap)",
-             iv(c.get("mean_ci_with_calibration")) + " (with calibration error)"
+             iv(c.get("mean_ci_with_calibration")) + " (with calibration and build-up errors)"
              if c.get("mean_ci_with_calibration") else "–")]
     cs = {t["name"]: t for t in c.get("thresholds", [])}
     for t in d.get("thresholds", []):

@@ -259,8 +259,9 @@ def test_a_speed_spike_elsewhere_in_the_track_does_not_reject_a_clean_stop():
 
 
 def test_events_carry_intervals_and_an_error_budget():
-    """Every uncertain quantity gets lo < value < hi from its parts (eq. 15-16); the timing
-    part is NaN without a timing analysis and positive with one; intervals hold the truth."""
+    """Every uncertain quantity gets lo < value < hi from its parts (eq. 15-16, the pooled
+    build-up's among them, eq. 18 of lib.phase); the timing part is NaN without a timing
+    analysis and positive with one; intervals hold the truth."""
     rng = np.random.default_rng(11)
     tracks = []
     for i, (d, v0) in enumerate([(2.8, 12.0), (3.4, 14.0)]):
@@ -279,9 +280,13 @@ def test_events_carry_intervals_and_an_error_budget():
         assert ev[f"{q}_sd_time"].isna().all()
         assert (ev_t[f"{q}_sd_time"] > 0).all(), q
         assert (ev[f"{q}_sd_calib"] == 0).all()
+        assert (ev[f"{q}_sd_build_up"] >= 0).all(), q
         half = (ev[f"{q}_hi"] - ev[f"{q}_lo"]) / 2
-        np.testing.assert_allclose(half, 1.959964 * ev[f"{q}_sd_track"], rtol=1e-5)
-    np.testing.assert_allclose(ev.mean_decel_sd_ms2, ev.mean_decel_ms2_sd_track, rtol=1e-9)
+        np.testing.assert_allclose(half, 1.959964 * np.hypot(ev[f"{q}_sd_track"],
+                                                             ev[f"{q}_sd_build_up"]), rtol=1e-5)
+    np.testing.assert_allclose(ev.mean_decel_sd_ms2, np.hypot(ev.mean_decel_ms2_sd_track,
+                                                              ev.mean_decel_ms2_sd_build_up),
+                               rtol=1e-9)
     for (_, e), v0 in zip(ev.iterrows(), (12.0, 14.0)):
         assert e.v0_ms_lo < v0 < e.v0_ms_hi
 
@@ -302,5 +307,7 @@ def test_interval_table_is_readable_with_and_without_intervals():
     t = E.interval_table(ev)
     assert t.loc[0, "mean_decel_ms2"] == "2.90 (2.80–3.00)"
     assert t.loc[0, "v0_ms"] == "12.00" and t.loc[1, "mean_decel_ms2"] == "–"
-    assert t.iloc[0, -1] == "36 / 64 / –"
+    assert t.iloc[0, -1] == "36 / 64 / – / –"          # no build-up column: not assessed
+    ev["mean_decel_ms2_sd_build_up"] = [0.04, np.nan]
+    assert E.interval_table(ev).iloc[0, -1] == "22 / 39 / – / 39"
     assert "nan" not in t.to_string().lower()

@@ -107,10 +107,10 @@ def test_posterior_sd_is_the_total_variance_over_the_grid():
     assert phase.posterior(one)[1]["t_onset_s"] == pytest.approx(0.02)
 
 
-def test_robust_parts_take_the_larger_risk_about_the_reported_value():
-    """Eq. 18: per quantity, the larger of the pooled posterior's and the stop's own
-    (uniform-prior) posterior's mean squared error about the reported value; the spread
-    goes to the track part, and a stop whose own data pin the grid point down is unchanged."""
+def test_robust_parts_add_the_larger_risk_about_the_reported_value():
+    """Eq. 18: the pooled posterior's parts are kept, and ``build_up`` is what the stop's own
+    (uniform-prior) posterior's mean squared error about the reported value adds to them;
+    0 where the stop's own data pin the grid point down."""
     q = [{"mean_decel_ms2": 3.0, "t_onset_s": 10.0}, {"mean_decel_ms2": 3.4, "t_onset_s": 9.6}]
     sd = [{"mean_decel_ms2": 0.05, "t_onset_s": 0.02}] * 2
     parts = [{"calib": {"mean_decel_ms2": 0.03, "t_onset_s": 0.01},
@@ -123,15 +123,17 @@ def test_robust_parts_take_the_larger_risk_about_the_reported_value():
     rob = phase.robust_parts(flat, p_pooled, centre)
     pooled = phase.posterior_parts(flat, p_pooled)
     for k in q[0]:
-        spread = 0.5 * (q[0][k] - centre[k]) ** 2 + 0.5 * (q[1][k] - centre[k]) ** 2
-        assert rob["track"][k] == pytest.approx(np.sqrt(parts[0]["track"][k] ** 2 + spread))
-        assert rob["calib"][k] == pytest.approx(parts[0]["calib"][k])
-        assert rob["track"][k] > 2 * pooled["track"][k]
+        for part in phase.PARTS:
+            assert rob[part][k] == pytest.approx(pooled[part][k])
+        own = sum(parts[0][x][k] ** 2 for x in phase.PARTS) + \
+            0.5 * (q[0][k] - centre[k]) ** 2 + 0.5 * (q[1][k] - centre[k]) ** 2
+        tot = sum(rob[x][k] ** 2 for x in (*phase.PARTS, "build_up"))
+        assert tot == pytest.approx(own)
+        assert rob["build_up"][k] > 2 * pooled["track"][k]
     sharp = phase.Profile(flat.grid, np.array([0.0, 50.0]), flat.theta, q, 100, 0.05, 1.0,
                           sd=sd, parts=parts)                # the stop itself shows point 0
-    centre = {k: sum(pi * x[k] for pi, x in zip(p_pooled, q)) for k in q[0]}
-    assert phase.robust_parts(sharp, p_pooled, centre) == phase.posterior_parts(sharp,
-                                                                                  p_pooled)
+    rob = phase.robust_parts(sharp, p_pooled, centre)
+    assert all(rob["build_up"][k] == pytest.approx(0.0, abs=1e-9) for k in q[0])
 
 
 def test_robust_intervals_hold_where_the_pooled_prior_decides_the_onset():
@@ -151,7 +153,7 @@ def test_robust_intervals_hold_where_the_pooled_prior_decides_the_onset():
         late.append(q["t_onset_s"] - t_on)
         for name, parts in (("pooled", phase.posterior_parts(p, pk)),
                             ("robust", phase.robust_parts(p, pk, q))):
-            sd = np.sqrt(sum(parts[x]["mean_decel_ms2"] ** 2 for x in phase.PARTS))
+            sd = np.sqrt(sum(v["mean_decel_ms2"] ** 2 for v in parts.values()))
             z[name].append(abs(q["mean_decel_ms2"] - dm) / sd)
     assert np.median(late) > 0.2, late                     # the step prior's late lean
     assert np.sum(np.array(z["pooled"]) > 1.96) >= 2, z["pooled"]

@@ -121,6 +121,24 @@ def test_deconvolve_recovers_the_drivers_spread():
                                                      S.defaults("stats", "thresholds")]
 
 
+def test_the_build_up_part_is_shared_like_the_calibrations():
+    """``<q>_sd_build_up`` moves every event alike: it is not taken out of the spread, and
+    it widens the mean's CI with the calibration's part in quadrature (eq. 1, 3)."""
+    rng = np.random.default_rng(6)
+    n = 40
+    ev = pd.DataFrame({"mean_decel_ms2": rng.normal(2.9, 0.25, n)})
+    ev["mean_decel_ms2_sd_track"], ev["mean_decel_ms2_sd_time"] = 0.05, np.nan
+    ev["mean_decel_ms2_sd_calib"] = 0.03
+    prm = {"n_bootstrap": 300, "quantities": ["mean_decel_ms2"]}
+    base = S.summarise(ev, prm)["quantities"]["mean_decel_ms2"]["corrected"]
+    ev["mean_decel_ms2_sd_build_up"] = 0.04
+    c = S.summarise(ev, prm)["quantities"]["mean_decel_ms2"]["corrected"]
+    assert c["sd"] == pytest.approx(base["sd"])
+    assert c["calibration_sd"] == pytest.approx(0.05)
+    half = (c["mean_ci_with_calibration"]["high"] - c["mean_ci_with_calibration"]["low"]) / 2
+    assert half == pytest.approx(1.96 * np.hypot(c["sd_observed"] / np.sqrt(n), 0.05), rel=1e-3)
+
+
 def test_deconvolve_noise_larger_than_spread_gives_zero_and_short_samples_say_so():
     x = np.array([3.0, 3.1, 2.9, 3.05, 2.95])
     d = S.deconvolve(x, np.full(5, 0.5), n_bootstrap=500)
