@@ -53,8 +53,8 @@ def headline_markdown(summary: Mapping, quantity: str | None = None) -> str:
                 "distribution; section 4 lists the rejected candidates and their reasons.")
     cor = d.get("corrected") if isinstance(d.get("corrected"), Mapping) else None
     ci = (cor or {}).get("mean_ci_with_calibration") or d.get("bootstrap_ci_mean")
-    ci_what = ("sampling and calibration error" if cor and cor.get("mean_ci_with_calibration")
-               else "bootstrap")
+    ci_what = ("sampling, calibration and build-up error"
+               if cor and cor.get("mean_ci_with_calibration") else "bootstrap")
     out = [f"**{n} stops: {label} {_num(d.get('mean'))} m/s² "
            f"(95 % CI {_iv(ci)}, {ci_what}).**", ""]
     if cor:
