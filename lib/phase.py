@@ -885,7 +885,8 @@ def robust_parts(prof: Profile, p: np.ndarray, centre: Mapping) -> dict:
     the demo and on the sweep's ramp-law scenes alike, whatever the true build-up), the
     pooled distribution is set by the ``step_prior`` pseudo-stop and the stops' common
     lean, and its posterior is sure of an onset the data do not fix (far, small vehicles
-    braking with a real build-up: onsets 0.1-0.4 s late inside stated sds of 0.02-0.04 s).
+    braking with a real build-up: onsets 0.1-0.4 s late inside stated onset sds of
+    0.02-0.10 s).
     So each quantity's variance is the larger posterior mean squared error about ``centre``
     over the two priors (a posterior-robust risk over the prior class ``{pooled,
     uniform}``; Berger 1985, *Statistical Decision Theory and Bayesian Analysis*, sec.
