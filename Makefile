@@ -4,6 +4,9 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 CROSSING ?= demo
 CORES  ?= 2
+# pytest processes of make test (pytest-xdist; each test file stays in one process, so a
+# module's fixture is built once)
+TEST_JOBS ?= $(CORES)
 
 .PHONY: venv test demo verify bench clean-demo lab
 
@@ -19,7 +22,7 @@ $(VENV)/.installed: environment.txt environment-nodeps.txt pyproject.toml
 venv: $(VENV)/.installed
 
 test: venv
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile
 
 demo: venv
 	@$(PY) -m lib.crossing check $(CROSSING)
