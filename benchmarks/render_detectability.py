@@ -8,11 +8,22 @@ shadows darken the photograph by ``lib.simulate.render.SHADOW``), and run throug
 (``--backend``, default yolox, schema defaults). Recall = truth boxes at least ``--min-px``
 tall and at least 50 % visible with a detection at IoU >= 0.5.
 
+The other way round, ``--real-vehicles DATA`` (the shared data folder) measures the scene's
+share: the hand-labelled real vehicles of ``benchmarks/real_detection_labels.csv`` (at least
+``--min-px`` tall, not occluded, no bicycles), each cut out with a margin of ``--margins`` px of
+its own surroundings (feathered, Gaussian sigma margin / 3) and pasted at its own place onto the
+static rendered background of a matrix scene (scaled to the real frame; the matrix's twelve in
+turn), and onto a flat grey (``FLAT_GREY``) as a control, beside their recall on the real frames
+themselves (the figures: README, Benchmarks). If the pasted real vehicles fare on the rendered
+background no better than on flat grey, the renders need a road and surroundings that look real
+to the CNN as much as vehicles that do.
+
 Usage::
 
     python benchmarks/render_detectability.py [--vehicle-model blocks|detailed]
         [--background ../shared/data/brnocompspeed/session0_right/screen.png] [--grey]
         [--frames 6] [--json F]
+    python benchmarks/render_detectability.py --real-vehicles ../shared/data [--margins 0 8 20 40]
 
 Evaluation only. A background photograph from ``../shared`` is read at run time and never
 written anywhere.
@@ -85,6 +96,80 @@ def scene_recall(name: str, det, n_frames: int, model: str, background, min_px: 
     return {"scene": name, "hits": hit, "boxes": tot, "recall": hit / tot if tot else None}
 
 
+#: Grey level of the flat control background of ``--real-vehicles`` (about the rendered asphalt).
+FLAT_GREY = 110.0
+
+
+def paste_mask(shape: tuple[int, int], boxes: np.ndarray, margin: float) -> np.ndarray:
+    """Blend weight (h, w) float32 of pasted boxes: 1 inside each box grown by ``margin`` px,
+    then a Gaussian fall-off (sigma ``margin / 3``, at least 1 px) outside it; ``margin`` 0 is
+    the hard box."""
+    import cv2
+
+    h, w = shape
+    m = np.zeros((h, w), np.float32)
+    g = int(round(margin))
+    for x1, y1, x2, y2 in np.asarray(boxes, float):
+        m[max(0, int(y1) - g):max(0, int(np.ceil(y2)) + g),
+          max(0, int(x1) - g):max(0, int(np.ceil(x2)) + g)] = 1.0
+    if margin > 0:
+        hard = m.copy()
+        m = np.clip(np.maximum(cv2.GaussianBlur(m, (0, 0), max(1.0, margin / 3.0)), hard), 0, 1)
+    return m
+
+
+def real_vehicles_recall(det, data: Path, scenes: list[str], margins: list[float],
+                         min_px: float) -> dict:
+    """Recall of the labelled real vehicles on their own frames and pasted (with ``margins``
+    px of their surroundings) onto the rendered backgrounds of ``scenes`` (one per frame, in
+    turn). Labelled frames whose source is absent are skipped."""
+    import cv2
+
+    from lib import params
+    from lib.simulate import build_scene
+    from lib.tracking import box_iou
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from real_detection import read_labels, source_frames
+
+    lab, fr = read_labels()
+    bgs = [build_scene(copy.deepcopy(params.load(ROOT / "params" / f"{n}.yaml")["scene"])
+                       ).renderer.bg for n in scenes]
+    hits = {"own frame": 0, **{f"margin {m:g} px": 0 for m in margins},
+            **{f"flat grey, margin {m:g} px": 0 for m in margins}}
+    tot, k, skipped = 0, 0, set()
+
+    def hit(img, tb):
+        D = det.detect(img)
+        return int((box_iou(tb, D.boxes).max(1) >= 0.5).sum()) if len(D) else 0
+
+    for src, g in fr.groupby("source"):
+        path = data / src
+        if not path.is_file():
+            skipped.add(src)
+            continue
+        for f, img in source_frames(path, sorted(int(x) for x in g.frame)):
+            L = lab[(lab.source == src) & (lab.frame == f)]
+            L = L[(L.y2 - L.y1 >= min_px) & (L["class"] != "bicycle") & (L.occluded == 0)]
+            if not len(L):
+                continue
+            tb = L[["x1", "y1", "x2", "y2"]].to_numpy(float)
+            tot += len(tb)
+            hits["own frame"] += hit(img, tb)
+            bg = cv2.resize(bgs[k % len(bgs)], (img.shape[1], img.shape[0]),
+                            interpolation=cv2.INTER_AREA).astype(np.float32)
+            k += 1
+            flat = np.full_like(bg, FLAT_GREY)
+            for m in margins:
+                a = paste_mask(img.shape[:2], tb, m)[:, :, None]
+                for key, under in ((f"margin {m:g} px", bg), (f"flat grey, margin {m:g} px", flat)):
+                    pasted = np.clip(img * a + under * (1 - a) + 0.5, 0, 255).astype(np.uint8)
+                    hits[key] += hit(pasted, tb)
+    return {"vehicles": tot, "recall": {key: (v / tot if tot else None)
+                                        for key, v in hits.items()},
+            "skipped_sources": sorted(skipped)}
+
+
 def main(argv=None) -> int:
     import cv2
 
@@ -99,7 +184,32 @@ def main(argv=None) -> int:
     ap.add_argument("--grey", action="store_true", help="the photograph in greyscale")
     ap.add_argument("--min-px", type=float, default=30.0)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--real-vehicles", default=None, metavar="DATA",
+                    help="the shared data folder: paste its labelled real vehicles onto the "
+                         "rendered backgrounds instead")
+    ap.add_argument("--margins", nargs="*", type=float, default=[0.0, 8.0, 20.0, 40.0],
+                    help="px of each real vehicle's own surroundings kept (--real-vehicles)")
     a = ap.parse_args(argv)
+    if a.real_vehicles:
+        data = Path(a.real_vehicles)
+        if not (data / "videos").is_dir() and not (data / "brnocompspeed").is_dir():
+            print(f"error: {data}: not the shared data folder (no videos/ or brnocompspeed/)",
+                  file=sys.stderr)
+            return 2
+        det = detection.make_detector(params.section_params("detection",
+                                                            {"backend": a.backend}))
+        r = real_vehicles_recall(det, data, a.scenes, a.margins, a.min_px)
+        for key, v in r["recall"].items():
+            print(f"{key:26s} {a.backend} recall "
+                  f"{'-' if v is None else format(v, '.3f')} of {r['vehicles']} real vehicles "
+                  f">= {a.min_px:g} px" + ("" if key == "own frame" or key.startswith("flat")
+                                           else " on the rendered background"))
+        if r["skipped_sources"]:
+            print("skipped (absent): " + ", ".join(r["skipped_sources"]))
+        if a.json:
+            Path(a.json).write_text(json.dumps(dict(r, backend=a.backend, scenes=a.scenes),
+                                               indent=1))
+        return 0
     bg = None
     if a.background:
         bg = cv2.imread(a.background)

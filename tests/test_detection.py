@@ -785,3 +785,19 @@ def test_committed_real_frame_labels_are_well_formed():
     assert (lab.x1 >= 0).all() and (lab.y1 >= 0).all()
     srcs = {s.split("/")[0] for s in fr.source}
     assert srcs == {"videos", "otvision-radeberg", "brnocompspeed"}
+
+
+def test_real_vehicle_paste_mask_keeps_the_box_and_its_margin_and_fades_outside():
+    sys.path.insert(0, str(paths.ROOT / "benchmarks"))
+    import render_detectability as rd
+
+    box = np.array([[40.0, 30.0, 60.0, 50.0]])
+    hard = rd.paste_mask((100, 120), box, 0)
+    assert hard[30:50, 40:60].min() == 1.0 and hard.sum() == 20 * 20
+    m = rd.paste_mask((100, 120), box, 9)
+    assert m[21:59, 31:69].min() == 1.0            # the box grown by the margin is kept whole
+    assert 0.0 < m[40, 71] < 1.0 and m[40, 71] > m[40, 74]     # then a Gaussian fall-off
+    assert m[0, 0] == 0.0 and m.max() == 1.0
+    # at the frame's edge the grown box is clipped, not wrapped
+    edge = rd.paste_mask((100, 120), np.array([[0.0, 0.0, 10.0, 10.0]]), 5)
+    assert edge[0, 0] == 1.0 and edge[99, 119] == 0.0
