@@ -585,6 +585,36 @@ def test_k1_from_polylines_and_the_stage_lens_block(data_root):
     assert str(src) in json.dumps(d["provenance"])
 
 
+def test_homography_samples_carry_the_lens_draws():
+    """With k1 fitted (sim-brake4-30's camera, k1 = -0.05), eq. (13): the spread of a distance
+    over the H samples (pixels undistorted with the fitted lens, as every consumer does) is that
+    of the reference -- the exact distance under each drawn parameter vector, its own lens
+    included -- and of the delta method; the draws' own homographies with the lens held at its
+    fit miss it by over 10 % here."""
+    sc = _distorted_scene(-0.05)
+    seg = sc.segments_table()
+    lc = fit_lines(seg, sc.camera.image_size, sigma_px=0.5, distortion="k1")
+    ends = np.vstack([seg[["u1", "v1"]].to_numpy(float), seg[["u2", "v2"]].dropna().to_numpy(float)])
+    uv = sc.camera.project(np.array([[0.0, -5.0], [40.0, 5.0], [10.0, 6.0], [30.0, -6.0]]))
+    pairs = ((0, 1), (2, 3))
+    und = np.column_stack([lc.undistort(uv), np.ones(len(uv))])
+
+    def spread(Hs):
+        q = np.einsum("nij,kj->nki", Hs, und)
+        w = q[..., :2] / q[..., 2:]
+        return np.array([np.std(np.linalg.norm(w[:, b] - w[:, a], axis=1)) for a, b in pairs])
+
+    X = np.random.default_rng(1).multivariate_normal(lc.x, lc.cov, size=400, method="eigh")
+    exact = np.array([np.std([np.linalg.norm(lc._world(x, uv[[b]]) - lc._world(x, uv[[a]]))
+                              for x in X]) for a, b in pairs])
+    new = spread(lc.homography_samples(400, rng=1, region_uv=ends))
+    held = spread(np.stack([lc._H(x) for x in X]))
+    _, s = lc.distance(uv[[0, 2]], uv[[1, 3]])
+    assert np.allclose(new, exact, rtol=0.08)
+    assert np.allclose(new, s, rtol=0.15)
+    assert np.all(np.abs(held / exact - 1) > 0.10)
+
+
 def test_polyline_cells_are_checked():
     rows = scene(camera())
     rows[0]["points"] = "10 20; 30"

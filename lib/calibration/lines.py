@@ -107,6 +107,20 @@ The fit starts with ``k1 = k2 = 0``.
 Without distortion a polyline is just a better-determined line. ``H_image_to_world`` then
 maps undistorted pixels; :meth:`LineCalibration.image_to_world` undistorts first.
 
+Monte-Carlo homographies with a fitted lens. A consumer of ``H_samples`` undistorts with the
+fitted lens and then applies each draw ``H_k``, so a draw ``x_k`` of the parameters whose
+``k1, k2`` differ from the fit would lose the lens's share of the uncertainty if ``H_k`` were
+just :func:`homography_from_params` of ``x_k``. Instead each draw is the homography that best
+carries the fitted-lens pixels to the draw's own road positions over a grid ``u_i`` of raw
+pixels in the measured region (:meth:`LineCalibration.homography_samples`)::
+
+    H_k = argmin_H sum_i | H(und(u_i; x)) - W(u_i; x_k) |^2                              (13)
+
+(``und`` eq. 11 inverted with the fitted lens, ``W`` the road position of a raw pixel under a
+parameter vector: its own undistortion, then its own homography; normalised DLT). A change of
+``k1`` is not a homography, so this is the draw's best homography over the region; without a
+fitted lens ``H_k`` is the draw's own homography exactly.
+
 Not yet modelled: tangential distortion, the road's slope or crown (a single plane), the pan
 of a survey frame not aligned with the road.
 
@@ -149,6 +163,8 @@ OPTIONAL_COLUMNS = ("sigma_px", "x_m", "y_m", "points")
 #: Relative smallest singular value of the column-normalised Jacobian below which a
 #: parameter counts as undetermined.
 RANK_TOL = 1e-6
+#: Grid points per side of eq. (13) (Monte-Carlo homographies with a fitted lens).
+LENS_GRID = 15
 #: Lens models of ``fit_lines(distortion=...)``: the fitted radial coefficients.
 DISTORTION = {"none": (), "k1": ("k1",), "k1k2": ("k1", "k2")}
 #: Focal-length guesses (image widths) when no across direction gives the focal length.
@@ -552,14 +568,47 @@ class LineCalibration:
         return out
 
     def homography_samples(self, n: int, rng: np.random.Generator | int | None = 0,
-                           apriori: bool = False) -> np.ndarray:
+                           apriori: bool = False, region_uv=None) -> np.ndarray:
         """``n`` homographies (n, 3, 3) image -> world of parameter vectors drawn from
         ``N(x, Cov)`` (eq. 10, or eq. 8 with ``apriori``): the form of
-        :attr:`lib.calibration.Calibration.H_samples`, for a Monte-Carlo consumer."""
+        :attr:`lib.calibration.Calibration.H_samples` (maps pixels undistorted with the
+        *fitted* lens), for a Monte-Carlo consumer.
+
+        With a fitted lens (``k1`` or ``k2`` among :attr:`param_names`) each draw is eq. (13)
+        over a grid of raw pixels: :data:`LENS_GRID` points per side over the bounding box of
+        ``region_uv`` (raw px, e.g. the segments' endpoints; default the whole image), those
+        mapped in front of the camera. A wider region spreads the fit of eq. (13) over more
+        of the image (a looser fit inside it)."""
         rng = np.random.default_rng(rng)
         C = self.cov_apriori if apriori else self.cov
         X = rng.multivariate_normal(self.x, C, size=int(n), method="eigh")
-        return np.stack([self._H(x) for x in X])
+        if not any(p in self.param_names for p in ("k1", "k2")):
+            return np.stack([self._H(x) for x in X])
+        from .homography import dlt
+
+        grid = self._lens_grid(region_uv)
+        src = self.undistort(grid)
+        return np.stack([dlt(src, self._world(x, grid)) for x in X])
+
+    def _lens_grid(self, region_uv=None) -> np.ndarray:
+        """Raw pixels (M, 2) of eq. (13): a :data:`LENS_GRID` x :data:`LENS_GRID` grid over the
+        bounding box of ``region_uv`` (default the image), those the fitted camera maps to the
+        road in front of it."""
+        w, h = self.image_size
+        if region_uv is None:
+            lo, hi = np.array([0.0, 0.0]), np.array([w, h], float)
+        else:
+            r = np.asarray(region_uv, float).reshape(-1, 2)
+            lo, hi = np.clip(r.min(0), 0, [w, h]), np.clip(r.max(0), 0, [w, h])
+        g = np.stack(np.meshgrid(np.linspace(lo[0], hi[0], LENS_GRID),
+                                 np.linspace(lo[1], hi[1], LENS_GRID)), -1).reshape(-1, 2)
+        und = self.undistort(g)
+        q = np.column_stack([und, np.ones(len(und))]) @ self._H(self.x).T
+        ok = np.isfinite(q).all(1) & (np.sign(q[:, 2]) == np.sign(np.nanmedian(q[:, 2])))
+        if ok.sum() < 4:
+            raise ValueError("lines: fewer than 4 grid pixels of the region map to the road "
+                             "(eq. 13)")
+        return g[ok]
 
     @property
     def H_world_to_image(self) -> np.ndarray:

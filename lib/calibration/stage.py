@@ -14,7 +14,8 @@ that of the direction residuals (eq. 4) in pixels; ``lines`` holds the fitted ca
 constraint's residual; ``world_frame`` is ``local`` with ``origin_source`` saying how its axes
 are defined; with ``calibration.lines.distortion`` the fitted lens is ``camera`` ``{K, dist}``
 (OpenCV ``k1, k2, 0, 0, 0``: every projection undistorts with it, as for the point methods'
-lens block; the H samples hold the lens at its fitted value)."""
+lens block; each H sample carries its draw of the lens as well, eq. 13 of
+:mod:`lib.calibration.lines`)."""
 from __future__ import annotations
 
 import os
@@ -108,7 +109,8 @@ def fit_segments(src: str | os.PathLike, sec: Mapping) -> Calibration:
     samples = None
     if n > 0:
         samples = np.stack([orient(h, ends_u) for h in
-                            lc.homography_samples(n, np.random.default_rng(int(sec["seed"])))])
+                            lc.homography_samples(n, np.random.default_rng(int(sec["seed"])),
+                                                     region_uv=ends)])
     res = lc.residuals
     metric = res[res.term.isin(["length", "x", "y"])]["value"].to_numpy(float)
     direc = res[res.term.isin(["direction", "straightness"])]["value"].to_numpy(float)
