@@ -122,6 +122,9 @@ UNCERTAIN_QUANTITIES = ("v0_ms", "mean_decel_ms2", "mfdd_decel_ms2", "braking_di
 ERROR_PARTS = PARTS + ("build_up",)
 EVENT_COLUMNS += [f"{q}_{x}" for q in UNCERTAIN_QUANTITIES
                   for x in ("lo", "hi", *(f"sd_{p}" for p in ERROR_PARTS))]
+#: The cruise check of ``v0_ms`` (:func:`cruise_part`, eq. 19): the smoothed speed before the
+#: onset and the part of v0's sd it adds.
+EVENT_COLUMNS += ["v0_pre_onset_ms", "v0_ms_sd_cruise"]
 #: Columns of ``events.rejected.csv``.
 REJECTED_COLUMNS = ["clip", "track_id", "t_onset_s", "t_stop_s", "v_max_ms", "reason", "detail"]
 
@@ -487,7 +490,7 @@ def phase_problem(g, row, w0, prm, sigma, noise=None
               "budget_cov": bias}
     return {"t": t[m], "s": sraw[m], "sigma": None if sigma is None else sigma[m],
             "init": {"v0": _interp(t_on0 - 0.3, t, v), "t_on": t_on0, "D": max(d0, 0.5)},
-            "s_smooth": g["s"], "t_all": t, "errors": errors}, None
+            "s_smooth": g["s"], "v_smooth": v, "t_all": t, "errors": errors}, None
 
 
 def _standstill_check(prob: dict, t_stop: float, prm) -> tuple[str, str] | None:
@@ -526,11 +529,13 @@ def _consistency_check(row: Mapping, q: Mapping, prm, decel: float) -> tuple[str
 
 
 def apply_phase(row: dict, prob: dict, q: Mapping, sd: Mapping, extra: Mapping,
-                parts: Mapping | None = None, level: float = 0.95) -> None:
+                parts: Mapping | None = None, level: float = 0.95,
+                cruise: Mapping | None = None) -> None:
     """Write the phase model's quantities ``q`` (see :func:`lib.phase.PhaseFit.quantities`),
-    their standard deviations ``sd`` (by error source in ``parts``, :func:`error_budget`)
-    and descriptive ``extra`` columns into ``row``; the MFDD distances are put on the
-    track's (smoothed) path-length scale."""
+    their standard deviations ``sd`` (by error source in ``parts``, :func:`error_budget`;
+    with ``cruise``, the ``events.intervals.cruise_check`` section, also v0's cruise part,
+    :func:`cruise_part`) and descriptive ``extra`` columns into ``row``; the MFDD distances are
+    put on the track's (smoothed) path-length scale."""
     t = prob["t_all"]
     s_on = _interp(q["t_onset_s"], t, prob["s_smooth"])
     row.update({k: float(q[k]) for k in ("t_onset_s", "t_stop_s", "duration_s", "v0_ms",
@@ -541,7 +546,63 @@ def apply_phase(row: dict, prob: dict, q: Mapping, sd: Mapping, extra: Mapping,
                 "mfdd_sb_m": s_on + q["mfdd_sb_m"], "mfdd_se_m": s_on + q["mfdd_se_m"],
                 **dict(extra)})
     timed = prob["errors"].get("time_sigma") is not None
+    if cruise is not None and parts:
+        tot0 = error_budget(q, sd, parts, timed, level)
+        sd0 = (tot0["v0_ms_hi"] - tot0["v0_ms_lo"]) / (2 * _z(level))
+        v_pre, c = cruise_part(prob["t_all"], prob["v_smooth"], q["t_onset_s"], q["v0_ms"],
+                               sd0, cruise)
+        parts = {**parts, "cruise": {"v0_ms": c}}
+        row["v0_pre_onset_ms"] = v_pre
     row.update(error_budget(q, sd, parts, timed, level))
+
+
+def _z(level: float) -> float:
+    """Two-sided normal quantile ``Phi^-1((1 + level) / 2)`` (1.96 for 0.95)."""
+    from scipy.stats import norm
+
+    return float(norm.ppf(0.5 + float(level) / 2))
+
+
+def cruise_part(t, v, t_onset: float, v0: float, sd_v0: float, cfg: Mapping
+                ) -> tuple[float, float]:
+    """The cruise check of one event's ``v0_ms`` (``events.intervals.cruise_check``).
+
+    The phase model holds the cruise speed ``v0`` constant up to the onset; the smoothed
+    speed over the stretch before it says what the vehicle did there::
+
+        v_pre = median{ v_k : t_on - gap - window <= t_k <= t_on - gap }
+        sd_cruise = |v0 - v_pre|  if |v0 - v_pre| > z sd_v0,  else 0                  (19)
+
+    ``sd_cruise`` joins eq. (15) in quadrature, so a flagged interval reaches ``v_pre``
+    (``z sqrt(sd_v0^2 + d^2) > |d|``). A model that gave up part of the cruise (a robust fit
+    on the noisy far positions of a small car) or took a slowing before the onset for the
+    cruise is flagged; where the two agree within the stated sd nothing changes.
+
+    Parameters
+    ----------
+    t, v : (n,) arrays
+        The track's times (s) and smoothed speeds (m/s).
+    t_onset, v0 : float
+        The model's onset (s) and cruise speed (m/s).
+    sd_v0 : float
+        v0's standard deviation (m/s) from the other parts (eq. 15).
+    cfg : mapping
+        ``z``, ``window_s``, ``gap_s``, ``min_samples``.
+
+    Returns
+    -------
+    v_pre, sd_cruise : float
+        m/s; both NaN with fewer than ``min_samples`` finite speeds in the stretch.
+    """
+    t = np.asarray(t, float)
+    v = np.asarray(v, float)
+    b = float(t_onset) - float(cfg["gap_s"])
+    sel = (t >= b - float(cfg["window_s"])) & (t <= b) & np.isfinite(v)
+    if int(sel.sum()) < int(cfg["min_samples"]):
+        return float("nan"), float("nan")
+    v_pre = float(np.median(v[sel]))
+    d = abs(float(v0) - v_pre)
+    return v_pre, (d if d > float(cfg["z"]) * float(sd_v0) else 0.0)
 
 
 def error_budget(q: Mapping, sd: Mapping, parts: Mapping | None, timed: bool,
@@ -555,6 +616,9 @@ def error_budget(q: Mapping, sd: Mapping, parts: Mapping | None, timed: bool,
 
         sd_x = sqrt(sd_calib^2 + sd_track^2 + sd_time^2 + sd_build_up^2)              (15)
         x_lo, x_hi = x -/+ z sd_x,   z = Phi^-1((1 + level) / 2)  (1.96 for 0.95)     (16)
+
+    For ``v0_ms`` eq. (15) also takes ``sd_cruise^2`` where ``parts["cruise"]["v0_ms"]`` is
+    finite (the cruise check, :func:`cruise_part`, eq. 19).
 
     ``sd_time`` is NaN (and left out of eq. 15) when the clip has no frame-timing analysis
     (``timed`` False); ``sd_build_up`` (eq. 18 of :mod:`lib.phase`) is NaN where it is not
@@ -578,11 +642,10 @@ def error_budget(q: Mapping, sd: Mapping, parts: Mapping | None, timed: bool,
     -------
     dict
         ``<x>_lo, <x>_hi, <x>_sd_calib, <x>_sd_track, <x>_sd_time, <x>_sd_build_up`` plus
-        ``mean_decel_sd_ms2, t_onset_sd_s, t_stop_sd_s`` (eq. 15).
+        ``mean_decel_sd_ms2, t_onset_sd_s, t_stop_sd_s`` (eq. 15), and ``v0_ms_sd_cruise``
+        with a cruise part.
     """
-    from scipy.stats import norm
-
-    z = float(norm.ppf(0.5 + float(level) / 2))
+    z = _z(level)
     out = {}
 
     def total(x):
@@ -596,6 +659,11 @@ def error_budget(q: Mapping, sd: Mapping, parts: Mapping | None, timed: bool,
 
     for x in UNCERTAIN_QUANTITIES:
         tot, vals = total(x)
+        if x == "v0_ms" and parts and "cruise" in parts:
+            c = float(parts["cruise"].get("v0_ms", np.nan))
+            out["v0_ms_sd_cruise"] = c
+            if np.isfinite(c):
+                tot = float(np.hypot(tot, c)) if np.isfinite(tot) else c
         val = float(q.get(x, np.nan))
         out.update({f"{x}_lo": val - z * tot, f"{x}_hi": val + z * tot,
                     **{f"{x}_sd_{p}": vals[p] for p in ERROR_PARTS}})
@@ -629,7 +697,7 @@ def _fit_limits(g, row, w0, i_stop, prm, sigma, noise=None) -> tuple[str, str] |
         "developed_decel_ms2": float(f.theta[4]), "phase_model": f.variant,
         "build_up_s": float(f.theta[3]), "release_s": float(f.theta[5]),
         "release_ratio": float(f.theta[6]), "fit_rms_m": f.rms_m}, f.sd_parts,
-        float(prm["intervals"]["level"]))
+        float(prm["intervals"]["level"]), prm["intervals"]["cruise_check"])
     return None
 
 
@@ -666,7 +734,8 @@ def _pooled_limits(items: list, prm: Mapping) -> None:
             "release_s": float(sum(p * g[1] for p, g in zip(pk, pr.grid))),
             "release_ratio": phase.RELEASE_RATIO, "fit_rms_m": float(np.sqrt(np.mean(res ** 2)))},
             phase.robust_parts(pr, pk, q) if prm["intervals"]["prior"] == "robust"
-            else phase.posterior_parts(pr, pk), float(prm["intervals"]["level"]))
+            else phase.posterior_parts(pr, pk), float(prm["intervals"]["level"]),
+            prm["intervals"]["cruise_check"])
 
 
 def _checks(g, row, fails, w0, prm, region) -> None:

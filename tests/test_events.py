@@ -289,6 +289,34 @@ def test_events_carry_intervals_and_an_error_budget():
                                rtol=1e-9)
     for (_, e), v0 in zip(ev.iterrows(), (12.0, 14.0)):
         assert e.v0_ms_lo < v0 < e.v0_ms_hi
+    # the cruise check (eq. 19): model and smoothed cruise agree, so it adds nothing
+    assert (ev.v0_ms_sd_cruise == 0).all()
+    np.testing.assert_allclose(ev.v0_pre_onset_ms, ev.v0_ms, atol=0.1)
+
+
+def test_cruise_check_adds_a_missed_cruise_to_v0_only():
+    """Eq. 19: a cruise speed off the smoothed speed before the onset by more than z sd is
+    added to v0's sd, so the interval reaches the smoothed speed; within z sd nothing is added;
+    too few samples: not assessed."""
+    cfg = {"z": 1.96, "window_s": 0.8, "gap_s": 0.2, "min_samples": 3}
+    t = np.arange(0.0, 6.0, 0.04)
+    v = np.where(t < 3.0, 13.0, 13.0 - 3.0 * (t - 3.0))
+    v_pre, c = E.cruise_part(t, v, 3.0, 12.9, 0.1, cfg)
+    assert v_pre == pytest.approx(13.0) and c == 0.0          # 0.1 m/s = 1 sd: agrees
+    v_pre, c = E.cruise_part(t, v, 3.0, 11.8, 0.1, cfg)
+    assert c == pytest.approx(1.2)                            # gave up the cruise: flagged
+    assert np.isnan(E.cruise_part(t[:5], v[:5], 3.0, 11.8, 0.1, cfg)).all()
+    q = {"v0_ms": 11.8, "mean_decel_ms2": 3.0, "mfdd_decel_ms2": 3.0,
+         "braking_distance_m": 23.0, "duration_s": 3.9, "t_onset_s": 3.0, "t_stop_s": 6.9}
+    parts = {"calib": {k: 0.0 for k in q}, "track": {k: 0.1 for k in q},
+             "time": {k: 0.0 for k in q}, "cruise": {"v0_ms": c}}
+    out = E.error_budget(q, {}, parts, True)
+    assert out["v0_ms_sd_cruise"] == pytest.approx(1.2)
+    assert out["v0_ms_lo"] < v_pre < out["v0_ms_hi"]
+    assert out["v0_ms_hi"] - q["v0_ms"] == pytest.approx(1.959964 * np.hypot(0.1, 1.2),
+                                                             rel=1e-5)
+    # the other quantities keep their own parts
+    assert out["mean_decel_ms2_hi"] - 3.0 == pytest.approx(1.959964 * 0.1, rel=1e-5)
 
 
 def test_frame_time_sigma_maps_frames_and_fills_gaps():
