@@ -733,7 +733,8 @@ def _pooled_limits(items: list, prm: Mapping) -> None:
                                                              zip(pk, pr.grid))),
             "release_s": float(sum(p * g[1] for p, g in zip(pk, pr.grid))),
             "release_ratio": phase.RELEASE_RATIO, "fit_rms_m": float(np.sqrt(np.mean(res ** 2)))},
-            phase.robust_parts(pr, pk, q) if prm["intervals"]["prior"] == "robust"
+            phase.robust_parts(pr, pk, q, w, prm["intervals"]["contamination"])
+            if prm["intervals"]["prior"] == "robust"
             else phase.posterior_parts(pr, pk), float(prm["intervals"]["level"]),
             prm["intervals"]["cruise_check"])
 

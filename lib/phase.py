@@ -873,10 +873,11 @@ def posterior_parts(prof: Profile, p: np.ndarray, centre: Mapping | None = None)
     return out
 
 
-def robust_parts(prof: Profile, p: np.ndarray, centre: Mapping) -> dict:
+def robust_parts(prof: Profile, p: np.ndarray, centre: Mapping,
+                 weights: np.ndarray | None = None, contamination: float | None = None) -> dict:
     """:func:`posterior_parts` plus a ``build_up`` part: what the intervals need to hold
-    whichever build-up and release distribution the drivers at this camera have, among the
-    pooled one and none (the stop's own evidence).
+    whichever build-up and release distribution the drivers at this camera have, within a
+    class of priors around the pooled one.
 
     The reported values ``centre`` are the pooled posterior means (:func:`posterior` with
     the weights of :func:`population`). Those weights are an estimate from the crossing's
@@ -887,19 +888,35 @@ def robust_parts(prof: Profile, p: np.ndarray, centre: Mapping) -> dict:
     lean, and its posterior is sure of an onset the data do not fix (far, small vehicles
     braking with a real build-up: onsets 0.1-0.4 s late inside stated onset sds of
     0.02-0.10 s).
-    So each quantity's variance is the larger posterior mean squared error about ``centre``
-    over the two priors (a posterior-robust risk over the prior class ``{pooled,
-    uniform}``; Berger 1985, *Statistical Decision Theory and Bayesian Analysis*, sec.
-    4.7)::
+    So each quantity's variance is the largest posterior mean squared error about ``centre``
+    over a class of priors (a posterior-robust risk; Berger 1985, *Statistical Decision
+    Theory and Bayesian Analysis*, sec. 4.7). With ``V_k = sd_k^2 + (q_k - centre_q)^2`` the
+    squared error at grid point ``k``::
 
-        V_pi  = sum_k pi_k sd_k^2 + sum_k pi_k (q_k - centre_q)^2,    pi in {p, u}
-        Var q = max(V_p, V_u) = V_p + sd_build_up^2                                     (18)
+        V_pi  = sum_k pi_k V_k,    pi a posterior over the grid
+        Var q = max_pi V_pi = V_p + sd_build_up^2                                       (18)
 
-    with ``u_k ∝ exp(-nll_k)`` the uniform-prior posterior over the grid. The parts of the
-    pooled posterior are kept and the excess ``max(0, V_u - V_p)`` is the ``build_up`` part.
-    It is shared: were the pooled distribution wrong, every stop of the crossing would lean
-    the same way (like the calibration's error, not like the boxes' noise). Where the stop's
-    own data pin the build-up down, both agree and ``sd_build_up`` is 0.
+    ``contamination`` None: the class ``{pooled, uniform}``, ``pi in {p, u}`` with
+    ``u_k ∝ exp(-nll_k)`` the stop's own (uniform-prior) posterior. ``contamination = eps``:
+    the epsilon-contamination class ``{(1 - eps) w + eps g : g any distribution on the
+    grid}`` around the pooled prior ``w`` (``weights``; Berger & Berliner 1986, Ann. Statist.
+    14, 461). Its posterior under ``g`` mixes the pooled posterior ``p`` with ``g``'s; the
+    risk is linear-fractional in ``g``, so its largest value is at a point mass ``g =
+    delta_k``::
+
+        a_k   = (1 - eps) m_p / ((1 - eps) m_p + eps L_k),   m_p = sum_j w_j L_j
+        V_eps = max_k ( a_k V_p + (1 - a_k) V_k )                                      (18b)
+
+    with ``L_k = exp(-(nll_k - min nll))`` the stop's likelihood at grid point ``k``. A grid
+    point the stop's own data favour over the pooled prediction (``L_k`` above ``m_p``)
+    takes weight from the pooled posterior; where the pooled distribution predicts the stop
+    as well as any single grid point, ``V_eps`` stays near ``V_p``. Raising ``eps`` trusts
+    the pooled distribution less (wider intervals); ``eps = 1`` is the largest ``V_k``.
+
+    The parts of the pooled posterior are kept and the excess over ``V_p`` is the
+    ``build_up`` part. It is shared: were the pooled distribution wrong, every stop of the
+    crossing would lean the same way (like the calibration's error, not like the boxes'
+    noise). Where the stop's own data pin the build-up down, ``sd_build_up`` is about 0.
 
     Parameters
     ----------
@@ -909,6 +926,10 @@ def robust_parts(prof: Profile, p: np.ndarray, centre: Mapping) -> dict:
         Its pooled posterior weights.
     centre : mapping
         The reported values (SI units), the pooled posterior means.
+    weights : ndarray, shape (K,), optional
+        The pooled prior ``w`` (:func:`population`); needed with ``contamination``.
+    contamination : float in (0, 1], optional
+        ``eps`` of eq. (18b); None: the class ``{pooled, uniform}``.
 
     Returns
     -------
@@ -919,10 +940,29 @@ def robust_parts(prof: Profile, p: np.ndarray, centre: Mapping) -> dict:
     pooled = posterior_parts(prof, p, centre)
     if not pooled:
         return pooled
-    own = posterior_parts(prof, posterior(prof, None)[2], centre)
     out = {part: dict(pooled[part]) for part in PARTS}
     out["build_up"] = {}
+    if contamination is None:
+        own = posterior_parts(prof, posterior(prof, None)[2], centre)
+        for k in pooled[PARTS[0]]:
+            v_p, v_u = (sum(d[part][k] ** 2 for part in PARTS) for d in (pooled, own))
+            out["build_up"][k] = float(np.sqrt(max(v_u - v_p, 0.0)))
+        return out
+    eps = float(contamination)
+    if not 0.0 < eps <= 1.0:
+        raise ValueError(f"robust_parts: contamination must be in (0, 1], got {eps!r}")
+    K = len(prof.grid)
+    if weights is None or len(weights) != K:
+        raise ValueError("robust_parts: the pooled prior weights are needed with contamination")
+    L = np.exp(-(np.asarray(prof.nll, float) - float(np.min(prof.nll))))
+    m_p = float(np.dot(np.asarray(weights, float), L))
+    a = (1.0 - eps) * m_p / np.maximum((1.0 - eps) * m_p + eps * L, 1e-300)
     for k in pooled[PARTS[0]]:
-        v_p, v_u = (sum(d[part][k] ** 2 for part in PARTS) for d in (pooled, own))
-        out["build_up"][k] = float(np.sqrt(max(v_u - v_p, 0.0)))
+        v_p = sum(pooled[part][k] ** 2 for part in PARTS)
+        # V_k: the grid point's own variance (every part) plus its squared distance from centre
+        v_k = np.array([sum(np.nan_to_num(prof.parts[j][part].get(k, 0.0)) ** 2
+                            for part in PARTS) + (prof.q[j][k] - float(centre[k])) ** 2
+                        for j in range(K)])
+        v_eps = float(np.max(a * v_p + (1.0 - a) * v_k))
+        out["build_up"][k] = float(np.sqrt(max(v_eps - v_p, 0.0)))
     return out

@@ -136,6 +136,52 @@ def test_robust_parts_add_the_larger_risk_about_the_reported_value():
     assert all(rob["build_up"][k] == pytest.approx(0.0, abs=1e-9) for k in q[0])
 
 
+def test_contamination_class_risk_is_the_brute_force_supremum():
+    """Eq. 18b against a brute-force reference: the posterior mean squared error about the
+    reported value under priors (1 - eps) w + eps g, for the point masses and for 4000 random
+    g on the grid, never exceeds the formula's value, and a point mass attains it; a stop
+    the pooled prior predicts as well as any grid point keeps (about) its pooled variance."""
+    rng = np.random.default_rng(3)
+    K = 5
+    q = [{"mean_decel_ms2": 3.0 + 0.1 * j} for j in range(K)]
+    parts = [{"calib": {"mean_decel_ms2": 0.02}, "track": {"mean_decel_ms2": 0.03 + 0.01 * j},
+              "time": {"mean_decel_ms2": 0.0}} for j in range(K)]
+    sd = [{"mean_decel_ms2": float(np.hypot(0.02, 0.03 + 0.01 * j))} for j in range(K)]
+    nll = np.array([0.0, 0.4, 1.5, 0.2, 3.0])
+    prof = phase.Profile([(0.1 * j, 0.0) for j in range(K)], nll, np.zeros((K, 7)), q, 100,
+                         0.05, 1.0, sd=sd, parts=parts)
+    w = np.array([0.6, 0.25, 0.1, 0.04, 0.01])
+    _, _, p = phase.posterior(prof, w)
+    c = {"mean_decel_ms2": float(sum(pi * x["mean_decel_ms2"] for pi, x in zip(p, q)))}
+    L = np.exp(-(nll - nll.min()))
+    Vk = np.array([sd[j]["mean_decel_ms2"] ** 2 + (q[j]["mean_decel_ms2"] - c["mean_decel_ms2"]) ** 2
+                   for j in range(K)])
+
+    def risk(prior):
+        post = prior * L / np.dot(prior, L)
+        return float(np.dot(post, Vk))
+
+    Vp = risk(w)
+    for eps in (0.05, 0.1, 0.5):
+        rob = phase.robust_parts(prof, p, c, w, eps)
+        tot = sum(rob[x]["mean_decel_ms2"] ** 2 for x in (*phase.PARTS, "build_up"))
+        brute = [risk((1 - eps) * w + eps * g) for g in np.eye(K)] + \
+                [risk((1 - eps) * w + eps * g) for g in rng.dirichlet(np.ones(K) * 0.3, 4000)]
+        assert tot == pytest.approx(max(brute), rel=1e-9)
+        assert tot >= Vp - 1e-12
+        assert rob["track"]["mean_decel_ms2"] == pytest.approx(
+            phase.posterior_parts(prof, p, c)["track"]["mean_decel_ms2"])
+    # the pooled distribution predicts the stop as well as its best grid point: little added
+    sharp = phase.Profile(prof.grid, np.array([0.0, 60, 60, 60, 60.0]), prof.theta, q, 100,
+                          0.05, 1.0, sd=sd, parts=parts)
+    w1 = np.array([0.97, 0.01, 0.01, 0.005, 0.005])
+    q1, _, p1 = phase.posterior(sharp, w1)
+    rob = phase.robust_parts(sharp, p1, q1, w1, 0.1)
+    assert rob["build_up"]["mean_decel_ms2"] < 0.2 * rob["track"]["mean_decel_ms2"]
+    with pytest.raises(ValueError, match="contamination must be in"):
+        phase.robust_parts(prof, p, c, w, 0.0)
+
+
 def test_robust_intervals_hold_where_the_pooled_prior_decides_the_onset():
     """12 stops with a real build-up (3-6 m/s^3) in 0.3 m noise, too noisy to show it: the
     pooled distribution leans on the step prior and puts the onsets late; the pooled
