@@ -547,20 +547,11 @@ def apply_phase(row: dict, prob: dict, q: Mapping, sd: Mapping, extra: Mapping,
                 **dict(extra)})
     timed = prob["errors"].get("time_sigma") is not None
     if cruise is not None and parts:
-        tot0 = error_budget(q, sd, parts, timed, level)
-        sd0 = (tot0["v0_ms_hi"] - tot0["v0_ms_lo"]) / (2 * _z(level))
         v_pre, c = cruise_part(prob["t_all"], prob["v_smooth"], q["t_onset_s"], q["v0_ms"],
-                               sd0, cruise)
+                               combined_sd("v0_ms", sd, parts, timed)[0], cruise)
         parts = {**parts, "cruise": {"v0_ms": c}}
         row["v0_pre_onset_ms"] = v_pre
     row.update(error_budget(q, sd, parts, timed, level))
-
-
-def _z(level: float) -> float:
-    """Two-sided normal quantile ``Phi^-1((1 + level) / 2)`` (1.96 for 0.95)."""
-    from scipy.stats import norm
-
-    return float(norm.ppf(0.5 + float(level) / 2))
 
 
 def cruise_part(t, v, t_onset: float, v0: float, sd_v0: float, cfg: Mapping
@@ -617,8 +608,9 @@ def error_budget(q: Mapping, sd: Mapping, parts: Mapping | None, timed: bool,
         sd_x = sqrt(sd_calib^2 + sd_track^2 + sd_time^2 + sd_build_up^2)              (15)
         x_lo, x_hi = x -/+ z sd_x,   z = Phi^-1((1 + level) / 2)  (1.96 for 0.95)     (16)
 
-    For ``v0_ms`` eq. (15) also takes ``sd_cruise^2`` where ``parts["cruise"]["v0_ms"]`` is
-    finite (the cruise check, :func:`cruise_part`, eq. 19).
+    A part of ``parts`` beyond :data:`ERROR_PARTS` joins eq. (15) for the quantities it has
+    (the cruise check's ``parts["cruise"]["v0_ms"]``, :func:`cruise_part`, eq. 19) and is
+    written as ``<x>_sd_<part>`` (:func:`combined_sd`).
 
     ``sd_time`` is NaN (and left out of eq. 15) when the clip has no frame-timing analysis
     (``timed`` False); ``sd_build_up`` (eq. 18 of :mod:`lib.phase`) is NaN where it is not
@@ -645,32 +637,35 @@ def error_budget(q: Mapping, sd: Mapping, parts: Mapping | None, timed: bool,
         ``mean_decel_sd_ms2, t_onset_sd_s, t_stop_sd_s`` (eq. 15), and ``v0_ms_sd_cruise``
         with a cruise part.
     """
-    z = _z(level)
+    from scipy.stats import norm
+
+    z = float(norm.ppf(0.5 + float(level) / 2))
     out = {}
-
-    def total(x):
-        if not parts:
-            return float(sd.get(x, np.nan)), {p: np.nan for p in ERROR_PARTS}
-        vals = {p: float(parts.get(p, {}).get(x, np.nan)) for p in ERROR_PARTS}
-        if not timed:
-            vals["time"] = np.nan
-        fin = [v for v in vals.values() if np.isfinite(v)]
-        return (float(np.sqrt(sum(v * v for v in fin))) if fin else np.nan), vals
-
     for x in UNCERTAIN_QUANTITIES:
-        tot, vals = total(x)
-        if x == "v0_ms" and parts and "cruise" in parts:
-            c = float(parts["cruise"].get("v0_ms", np.nan))
-            out["v0_ms_sd_cruise"] = c
-            if np.isfinite(c):
-                tot = float(np.hypot(tot, c)) if np.isfinite(tot) else c
+        tot, vals = combined_sd(x, sd, parts, timed)
         val = float(q.get(x, np.nan))
         out.update({f"{x}_lo": val - z * tot, f"{x}_hi": val + z * tot,
-                    **{f"{x}_sd_{p}": vals[p] for p in ERROR_PARTS}})
-    out["mean_decel_sd_ms2"] = total("mean_decel_ms2")[0]
-    out["t_onset_sd_s"] = total("t_onset_s")[0]
-    out["t_stop_sd_s"] = total("t_stop_s")[0]
+                    **{f"{x}_sd_{p}": v for p, v in vals.items()}})
+    out["mean_decel_sd_ms2"] = combined_sd("mean_decel_ms2", sd, parts, timed)[0]
+    out["t_onset_sd_s"] = combined_sd("t_onset_s", sd, parts, timed)[0]
+    out["t_stop_sd_s"] = combined_sd("t_stop_s", sd, parts, timed)[0]
     return out
+
+
+def combined_sd(x: str, sd: Mapping, parts: Mapping | None, timed: bool
+                ) -> tuple[float, dict]:
+    """Eq. (15) for one quantity ``x``: its total standard deviation and the parts it came
+    from, ``{part: sd}`` -- every part of :data:`ERROR_PARTS` (NaN where ``parts`` lacks it;
+    ``time`` NaN when not ``timed``) and any further part of ``parts`` that has ``x`` (the
+    cruise check's, eq. 19, for ``v0_ms``). Without ``parts`` the fit's total ``sd[x]``."""
+    if not parts:
+        return float(sd.get(x, np.nan)), {p: np.nan for p in ERROR_PARTS}
+    vals = {p: float(parts.get(p, {}).get(x, np.nan)) for p in ERROR_PARTS}
+    if not timed:
+        vals["time"] = np.nan
+    vals.update({p: float(d[x]) for p, d in parts.items() if p not in ERROR_PARTS and x in d})
+    fin = [v for v in vals.values() if np.isfinite(v)]
+    return (float(np.sqrt(sum(v * v for v in fin))) if fin else np.nan), vals
 
 
 def _fit_limits(g, row, w0, i_stop, prm, sigma, noise=None) -> tuple[str, str] | None:

@@ -602,9 +602,10 @@ class LineCalibration:
             lo, hi = np.clip(r.min(0), 0, [w, h]), np.clip(r.max(0), 0, [w, h])
         g = np.stack(np.meshgrid(np.linspace(lo[0], hi[0], LENS_GRID),
                                  np.linspace(lo[1], hi[1], LENS_GRID)), -1).reshape(-1, 2)
-        und = self.undistort(g)
-        q = np.column_stack([und, np.ones(len(und))]) @ self._H(self.x).T
-        ok = np.isfinite(q).all(1) & (np.sign(q[:, 2]) == np.sign(np.nanmedian(q[:, 2])))
+        from .homography import apply_h
+
+        xy, w = apply_h(self._H(self.x), self.undistort(g))
+        ok = np.isfinite(xy).all(1) & (np.sign(w) == np.sign(np.nanmedian(w)))
         if ok.sum() < 4:
             raise ValueError("lines: fewer than 4 grid pixels of the region map to the road "
                              "(eq. 13)")
