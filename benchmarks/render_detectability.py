@@ -61,13 +61,21 @@ def composite(renderer, states, background: np.ndarray) -> np.ndarray:
     return renderer.post(out)
 
 
+def detected(det, img: np.ndarray, boxes: np.ndarray) -> int:
+    """How many of the truth ``boxes`` (N, 4) px the detector finds in ``img``: a detection
+    at IoU >= 0.5."""
+    from lib.tracking import box_iou
+
+    D = det.detect(img)
+    return int((box_iou(boxes, D.boxes).max(1) >= 0.5).sum()) if len(D) else 0
+
+
 def scene_recall(name: str, det, n_frames: int, model: str, background, min_px: float) -> dict:
     """Hits and truth boxes of one scene."""
     import cv2
 
     from lib import params
     from lib.simulate import build_scene
-    from lib.tracking import box_iou
 
     P = params.load(ROOT / "params" / f"{name}.yaml")
     spec = copy.deepcopy(P["scene"])
@@ -88,10 +96,7 @@ def scene_recall(name: str, det, n_frames: int, model: str, background, min_px: 
         g = [r for r in rows if r["visibility"] >= 0.5 and r["y2"] - r["y1"] >= min_px]
         if not g:
             continue
-        D = det.detect(img)
-        tb = np.array([[r["x1"], r["y1"], r["x2"], r["y2"]] for r in g])
-        ok = box_iou(tb, D.boxes).max(1) >= 0.5 if len(D) else np.zeros(len(g), bool)
-        hit += int(ok.sum())
+        hit += detected(det, img, np.array([[r["x1"], r["y1"], r["x2"], r["y2"]] for r in g]))
         tot += len(g)
     return {"scene": name, "hits": hit, "boxes": tot, "recall": hit / tot if tot else None}
 
@@ -127,7 +132,6 @@ def real_vehicles_recall(det, data: Path, scenes: list[str], margins: list[float
 
     from lib import params
     from lib.simulate import build_scene
-    from lib.tracking import box_iou
 
     sys.path.insert(0, str(ROOT / "benchmarks"))
     from real_detection import read_labels, source_frames
@@ -138,10 +142,6 @@ def real_vehicles_recall(det, data: Path, scenes: list[str], margins: list[float
     hits = {"own frame": 0, **{f"margin {m:g} px": 0 for m in margins},
             **{f"flat grey, margin {m:g} px": 0 for m in margins}}
     tot, k, skipped = 0, 0, set()
-
-    def hit(img, tb):
-        D = det.detect(img)
-        return int((box_iou(tb, D.boxes).max(1) >= 0.5).sum()) if len(D) else 0
 
     for src, g in fr.groupby("source"):
         path = data / src
@@ -155,7 +155,7 @@ def real_vehicles_recall(det, data: Path, scenes: list[str], margins: list[float
                 continue
             tb = L[["x1", "y1", "x2", "y2"]].to_numpy(float)
             tot += len(tb)
-            hits["own frame"] += hit(img, tb)
+            hits["own frame"] += detected(det, img, tb)
             bg = cv2.resize(bgs[k % len(bgs)], (img.shape[1], img.shape[0]),
                             interpolation=cv2.INTER_AREA).astype(np.float32)
             k += 1
@@ -164,7 +164,7 @@ def real_vehicles_recall(det, data: Path, scenes: list[str], margins: list[float
                 a = paste_mask(img.shape[:2], tb, m)[:, :, None]
                 for key, under in ((f"margin {m:g} px", bg), (f"flat grey, margin {m:g} px", flat)):
                     pasted = np.clip(img * a + under * (1 - a) + 0.5, 0, 255).astype(np.uint8)
-                    hits[key] += hit(pasted, tb)
+                    hits[key] += detected(det, pasted, tb)
     return {"vehicles": tot, "recall": {key: (v / tot if tot else None)
                                         for key, v in hits.items()},
             "skipped_sources": sorted(skipped)}
