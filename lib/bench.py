@@ -162,32 +162,31 @@ def decode_fps(path, max_frames=None) -> tuple[float, float]:
 def run_pipeline(path, det_params: dict, trk_params: dict, max_frames: int | None = None
                  ) -> tuple[float, pd.DataFrame, dict]:
     """Decode + detect + track in one pass (as the two stages do together; frames decoded
-    ahead in a thread, :func:`lib.video.prefetch`, as the stages do).
+    ahead in a thread, :func:`lib.video.prefetch`, and detected as the detection stage does,
+    :func:`lib.detection.detect_frames`: YOLOX detects ``detection.threads`` frames at once).
 
-    Returns (wall-clock fps, tracks table, per-frame ms {decode, detect, track: wall clock;
-    cpu: CPU time of this process, all threads})."""
+    Returns (wall-clock fps, tracks table, per-frame ms {detect: wall clock waiting for the
+    next detected frame (decode included), track: wall clock; cpu: CPU time of this
+    process, all threads})."""
     from . import detection, tracking
 
     det = detection.make_detector(det_params)
     times = _video.frame_times(path)
     tr = tracking.make_tracker(trk_params, _video.median_frame_interval(times))
-    parts = {"decode": 0.0, "detect": 0.0, "track": 0.0}
+    parts = {"detect": 0.0, "track": 0.0}
     n = 0
     t_start, c_start = time.perf_counter(), time.process_time()
-    it = _video.prefetch(_video.iter_frames(path, stop=max_frames))
+    it = detection.detect_frames(det, _video.prefetch(_video.iter_frames(path, stop=max_frames)))
     while True:
         a = time.perf_counter()
         try:
-            fr = next(it)
+            fr, d = next(it)
         except StopIteration:
             break
-        b = time.perf_counter()
-        d = det.detect(fr.image)
         c = time.perf_counter()
         tr.update(fr.index, fr.t, d.boxes, d.scores, d.classes, fr.image)
         e = time.perf_counter()
-        parts["decode"] += b - a
-        parts["detect"] += c - b
+        parts["detect"] += c - a
         parts["track"] += e - c
         n += 1
     fps = n / (time.perf_counter() - t_start)
@@ -225,6 +224,9 @@ def yolox_runtimes(clip: str | os.PathLike, sizes: tuple[int, ...] = (416,), rep
         det = YoloxDetector(validate({"crossing": "bench", "detection": {
             "backend": "yolox", "threads": threads, "yolox": {"input_px": px}}})["detection"])
         blob, _ = det._letterbox(frame)
+        # one pass on ``threads`` intra-op threads (the detector itself runs one thread per
+        # frame and several frames at once: detect_frames)
+        sess = det._session(det.model_file, threads)
         cv2.setNumThreads(threads)
         net = cv2.dnn.readNetFromONNX(str(yolox_model_file()))
 
@@ -233,7 +235,7 @@ def yolox_runtimes(clip: str | os.PathLike, sizes: tuple[int, ...] = (416,), rep
             return net.forward()
 
         def run_ort():
-            return det.session.run(None, {det.input_name: blob})[0]
+            return sess.run(None, {det.input_name: blob})[0]
 
         res = []
         for f in (run_cv, run_ort):

@@ -40,7 +40,7 @@ import importlib.util
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -49,7 +49,8 @@ from . import video as _video
 
 __all__ = [
     "DetectionError", "Detections", "Detector", "Mog2Detector", "SsdMobilenetDetector",
-    "YoloDetector", "YoloxDetector", "BACKENDS", "make_detector", "detect_video", "write_detections",
+    "YoloDetector", "YoloxDetector", "BACKENDS", "make_detector", "detect_frames", "detect_video",
+    "write_detections",
     "empty_detections", "DETECTION_COLUMNS", "COCO_SSD_NAMES", "COCO80_NAMES",
     "ssd_model_files", "nms", "nms_inside", "yolox_model_file", "decode_yolox", "yolox_grid",
     "ort_session_options",
@@ -193,6 +194,9 @@ class Detector:
     stateful = False
     #: ``nms_inside`` when the params leave it null (None = no IoS suppression)
     default_nms_inside: float | None = None
+    #: frames :func:`detect_frames` may detect at once, each on its own thread (a stateless
+    #: detector whose runtime is thread-safe); 1 = one frame after the other
+    frame_workers = 1
 
     def __init__(self, params: Mapping[str, Any]):
         from .params import section_params
@@ -1093,7 +1097,13 @@ class YoloxDetector(Detector):
             raise DetectionError(f"detection.yolox.input_px: {self.input_px} is not a multiple "
                                  "of 32 (the largest YOLOX stride)")
         self.model_file = yolox_model_file()
-        self.session = self._session(self.model_file, int(self.params["threads"]))
+        threads = int(self.params["threads"])
+        # one inference thread per frame, ``threads`` frames at once (detect_frames): YOLOX-Nano's
+        # small convolutions scale poorly over intra-op threads (2 threads: 18 ms of wall and
+        # 34 ms of CPU per 416 px window against 22 ms on 1), two frames side by side on one
+        # thread each use both cores fully (about 12 ms per window)
+        self.frame_workers = max(1, threads)
+        self.session = self._session(self.model_file, 1 if threads > 1 else threads)
         self.input_name = self.session.get_inputs()[0].name
 
     @staticmethod
@@ -1325,18 +1335,51 @@ def detect_video(video_path: str | os.PathLike, params: Mapping[str, Any],
         from tqdm.auto import tqdm
 
         frames = tqdm(frames, desc=f"detect {Path(video_path).name}", unit="frame")
-    first = True
-    for fr in frames:
-        if first:
-            det.check_frame(fr.image.shape[1], fr.image.shape[0], str(video_path))
-            first = False
-        d = det.detect(fr.image)
+
+    def checked(frames):
+        first = True
+        for fr in frames:
+            if first:
+                det.check_frame(fr.image.shape[1], fr.image.shape[0], str(video_path))
+                first = False
+            yield fr
+
+    for fr, d in detect_frames(det, checked(frames)):
         if record_from is not None and fr.index < record_from:
             continue
         rows.append((fr.index, fr.t, d))
         if on_frame is not None:
             on_frame(fr, d)
     return detections_frame(rows)
+
+
+def detect_frames(det: Detector, frames: Iterable) -> Iterator[tuple[Any, Detections]]:
+    """``(frame, detections)`` of each frame (a :class:`lib.video.Frame`), in frame order.
+
+    A detector with ``frame_workers`` > 1 (YOLOX: ``detection.threads``) detects that many
+    frames at once on a thread pool, each frame on one inference thread, at most
+    ``2 frame_workers`` frames ahead of the consumer; the detections are those of
+    ``det.detect(frame.image)`` one after the other (each frame's inference is independent
+    and single-threaded, so the result does not depend on the scheduling). Other detectors
+    (MOG2's background model depends on the frames before) run frame after frame."""
+    n = int(getattr(det, "frame_workers", 1))
+    if n <= 1:
+        for fr in frames:
+            yield fr, det.detect(fr.image)
+        return
+    from collections import deque
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(n, thread_name_prefix="detect") as pool:
+        pending: deque = deque()
+        for fr in frames:
+            pending.append((fr, pool.submit(det.detect, fr.image)))
+            if len(pending) >= 2 * n:
+                fr0, fut = pending.popleft()
+                yield fr0, fut.result()
+        while pending:
+            fr0, fut = pending.popleft()
+            yield fr0, fut.result()
 
 
 def write_detections(path: str | os.PathLike, df: pd.DataFrame, params: Mapping[str, Any],

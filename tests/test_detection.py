@@ -364,6 +364,57 @@ def test_yolox_runs_the_windows_as_one_batch_with_the_outputs_of_single_passes()
         np.testing.assert_array_equal(d.classes, one.classes)
 
 
+def test_detect_frames_runs_several_frames_at_once_and_yields_them_in_order():
+    """detect_frames: a detector with frame_workers > 1 detects frames on a pool whose
+    calls overlap in time and finish out of order; the frames come back in their order, each
+    with its own detections. A one-worker detector (MOG2) runs frame after frame."""
+    import threading
+    import time
+
+    class Slow:
+        frame_workers = 3
+
+        def __init__(self):
+            self.lock, self.busy, self.most = threading.Lock(), 0, 0
+
+        def detect(self, image):
+            with self.lock:
+                self.busy += 1
+                self.most = max(self.most, self.busy)
+            k = int(image[0, 0, 0])
+            time.sleep(0.002 * ((7 * k) % 5))          # later frames often finish first
+            with self.lock:
+                self.busy -= 1
+            return detection.Detections(np.array([[k, 0.0, k + 1, 1]]), np.array([0.5]),
+                                        np.array(["car"], dtype=object))
+
+    frames = [video.Frame(k, k / 25, np.full((2, 2, 3), k, np.uint8)) for k in range(40)]
+    det = Slow()
+    out = list(detection.detect_frames(det, iter(frames)))
+    assert [f.index for f, _ in out] == list(range(40))
+    assert [d.boxes[0, 0] for _, d in out] == list(range(40))
+    assert det.most >= 2                                    # the calls did overlap
+    assert detection.make_detector(P(backend="mog2")).frame_workers == 1
+    assert detection.make_detector(P(backend="yolox", threads=2)).frame_workers == 2
+    assert detection.make_detector(P(backend="yolox", threads=0)).frame_workers == 1
+
+
+def test_yolox_on_two_frames_at_once_gives_the_detections_of_one_at_a_time():
+    """detection.threads 2 (two frames at once, one inference thread each) against
+    threads 1 (one frame after the other) on real frames: the same boxes."""
+    p = require_shared("videos", "arterial-dusk-topdown.mp4")
+    frames = list(video.iter_frames(p, start=100, stop=108))
+    par = detection.make_detector(P(backend="yolox", threads=2))
+    one = detection.make_detector(P(backend="yolox", threads=1))
+    got = list(detection.detect_frames(par, iter(frames)))
+    assert [f.index for f, _ in got] == [f.index for f in frames]
+    assert sum(len(d) for _, d in got) >= 2 * len(frames)     # cars on every frame
+    for (_, d), fr in zip(got, frames):
+        ref = one.detect(fr.image)
+        np.testing.assert_allclose(d.boxes, ref.boxes, atol=1e-3)
+        np.testing.assert_array_equal(d.classes, ref.classes)
+
+
 def test_nms_inside_drops_a_part_found_inside_a_vehicle_and_keeps_neighbours():
     truck = [100, 100, 300, 180]
     cab = [230, 105, 298, 178]             # wholly inside the truck's box, IoU 0.31
