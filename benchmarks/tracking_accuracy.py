@@ -130,7 +130,9 @@ def evaluate_scene(name: str, data: Path, det_backend: str, tracker: str, jobs_l
     P = params.load(pf)
     if sets:
         P = params.validate(params.apply_overrides(P, sets), f"{pf} with --set")
-    if raw is not None and not paths.raw_dir(name).exists():
+    if (raw is not None and (raw / name).is_dir() and not paths.raw_dir(name).exists()
+            and not paths.raw_dir(name).is_symlink()):
+        # link an already rendered scene; one missing from --raw is rendered below
         paths.raw_dir(name).parent.mkdir(parents=True, exist_ok=True)
         paths.raw_dir(name).symlink_to((raw / name).resolve())
     raw = paths.raw_dir(name)
