@@ -151,6 +151,7 @@ import pandas as pd
 from scipy.optimize import least_squares
 
 from .errors import CalibrationError, CalibrationWarning
+from .homography import apply_h, dlt
 
 __all__ = ["KINDS", "DIRECTIONS", "DISTORTION", "SEGMENT_COLUMNS", "LineCalibration",
            "camera_rotation", "distort", "fit_lines", "undistort", "homography_from_params", "read_segments", "validate_segments",
@@ -584,8 +585,6 @@ class LineCalibration:
         X = rng.multivariate_normal(self.x, C, size=int(n), method="eigh")
         if not any(p in self.param_names for p in ("k1", "k2")):
             return np.stack([self._H(x) for x in X])
-        from .homography import dlt
-
         grid = self._lens_grid(region_uv)
         src = self.undistort(grid)
         return np.stack([dlt(src, self._world(x, grid)) for x in X])
@@ -602,10 +601,8 @@ class LineCalibration:
             lo, hi = np.clip(r.min(0), 0, [w, h]), np.clip(r.max(0), 0, [w, h])
         g = np.stack(np.meshgrid(np.linspace(lo[0], hi[0], LENS_GRID),
                                  np.linspace(lo[1], hi[1], LENS_GRID)), -1).reshape(-1, 2)
-        from .homography import apply_h
-
-        xy, w = apply_h(self._H(self.x), self.undistort(g))
-        ok = np.isfinite(xy).all(1) & (np.sign(w) == np.sign(np.nanmedian(w)))
+        xy, den = apply_h(self._H(self.x), self.undistort(g))
+        ok = np.isfinite(xy).all(1) & (np.sign(den) == np.sign(np.nanmedian(den)))
         if ok.sum() < 4:
             raise ValueError("lines: fewer than 4 grid pixels of the region map to the road "
                              "(eq. 13)")
