@@ -547,7 +547,7 @@ def apply_phase(row: dict, prob: dict, q: Mapping, sd: Mapping, extra: Mapping,
                 **dict(extra)})
     timed = prob["errors"].get("time_sigma") is not None
     if cruise is not None and parts:
-        v_pre, c = cruise_part(prob["t_all"], prob["v_smooth"], q["t_onset_s"], q["v0_ms"],
+        v_pre, c = cruise_part(t, prob["v_smooth"], q["t_onset_s"], q["v0_ms"],
                                combined_sd("v0_ms", sd, parts, timed)[0], cruise)
         parts = {**parts, "cruise": {"v0_ms": c}}
         row["v0_pre_onset_ms"] = v_pre
